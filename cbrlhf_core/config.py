@@ -1,0 +1,349 @@
+"""Typed configuration: the one place where every setting and its default lives.
+
+Defaults follow the paper (appendix A.10) where it gives a value; the choices it leaves open are
+documented on the field. `preset()` gives named configurations (``paper``, ``demo``, ``test``) and
+`apply_overrides()` sets nested fields from ``key=value`` strings (``sac.lr=3e-4``), which is how
+the command line reaches every field without a flag per field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A setting has a value that cannot work; the message says which and why."""
+
+
+@dataclass
+class CostConfig:
+    kind: str = "paper"
+    """"paper": the paper's per-step cost (appendix A.10); "velocity": Safety-Gymnasium's
+    binary forward-velocity cost."""
+    threshold: float | None = None
+    """Per-quantity threshold; None takes the task's default for `kind`."""
+    quantity: str | None = None
+    """Which physical quantity the paper cost reads (task-dependent); None = task default."""
+
+
+@dataclass
+class SACConfig:
+    """Lower level: soft actor-critic on r_phi - lambda * c_psi with a separate cost critic."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.999)
+    batch_size: int = 100
+    gamma: float = 0.99
+    tau: float = 0.005
+    """Polyak factor of the target critics."""
+    target_update_every: int = 10
+    """Critic target update period in gradient steps (paper table: 10)."""
+    init_temperature: float = 0.2
+    learn_temperature: bool = True
+    buffer_size: int = 1_000_000
+    learning_starts: int = 1000
+    """Env steps of uniformly random actions before the first update."""
+    updates_per_step: int = 1
+
+
+@dataclass
+class LagrangeConfig:
+    """Projected dual steps lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max) (alg. 1 l.5)."""
+
+    init: float = 0.0
+    lr: float = 0.05
+    """omega: the dual step size."""
+    every: int = 100
+    """Env steps between dual steps."""
+    lambda_max: float = 100.0
+    """Cap for lambda; an infeasible learned cost would otherwise send it to infinity."""
+    start_states: int = 256
+    """Number of stored episode-start observations used to estimate J_c(pi) with the cost critic."""
+
+
+@dataclass
+class ModelConfig:
+    """A reward r_phi(s, a) or cost c_psi(s, a) network."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    ensemble: int = 1
+    """Members of an ensemble (PEBBLE's disagreement sampling needs > 1); the model is their mean."""
+    output: str = "tanh"
+    """"tanh" bounds the per-step value to [-1, 1] (as in PEBBLE); "linear" leaves it free."""
+
+
+@dataclass
+class UpperConfig:
+    """Upper level: fitting r_phi, c_psi to the labels (eq. 3-5) with hypergradients (eq. 7-10)."""
+
+    reward_lr: float = 3e-4
+    """alpha_0: alpha_k = alpha_0 / sqrt(k)."""
+    cost_lr: float = 3e-4
+    """beta_0: beta_k = beta_0 / sqrt(k)."""
+    optimizer: str = "adam"
+    """"sgd" is the paper's plain step; "adam" rescales it per parameter (same 1/sqrt(k) decay)."""
+    steps_per_iter: int = 50
+    """Upper-level gradient steps per outer iteration."""
+    batch_pairs: int = 64
+    """Labelled pairs per upper-level gradient step (direct term of grad F)."""
+    score_estimator: str = "mc"
+    """How the f-weighted score terms of grad F are estimated for neural r/c (algorithm.md s.4):
+    "mc" (Monte-Carlo successor gradients along the sampled clip; biased, see
+    docs/hypergradient-estimators.md) or "off" (drop them: a plain Bradley-Terry fit). Algorithms
+    without a hypergradient always use "off"."""
+    action_samples: int = 8
+    """Actions sampled per visited state for A_c and Var_a Q_c."""
+    curvature_floor: float = 1e-6
+    """Lower bound on d2G/dlambda2 before inverting it (logged when it binds)."""
+    label_window: int = 0
+    """Outer iterations of labels used by the direct term (0 = all labels so far)."""
+
+
+@dataclass
+class TeacherConfig:
+    """Synthetic oracle: the paper's rule plus the B-Pref simulated-teacher family."""
+
+    beta: float = float("inf")
+    """Bradley-Terry rationality; inf = deterministic (the paper's oracle)."""
+    mistake: float = 0.0
+    """Probability of flipping each answer."""
+    gamma: float = 1.0
+    """Myopic discount: weight gamma^(T-1-t) on step t (1 = not myopic)."""
+    skip_threshold: float = 0.0
+    """Skip (can't tell) when both clips' returns are below this (0 disables)."""
+    equal_threshold: float = 0.0
+    """Answer "equal" (0.5) when returns are within this margin (0 disables)."""
+
+
+@dataclass
+class FeedbackConfig:
+    pairs_per_iter: int = 30
+    """Trajectory pairs sent for labelling every outer iteration."""
+    clip_length: int = 50
+    """Steps per clip (trajectory segment) shown to a labeller."""
+    candidates_factor: int = 4
+    """For disagreement-based selection: candidates sampled per selected pair."""
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 100
+    max_steps: int = 1000
+    every: int = 1
+    """Evaluate every this many outer iterations (the last iteration is always evaluated)."""
+
+
+@dataclass
+class ExperimentConfig:
+    env: str = "Swimmer"
+    algo: str = "cb-rlhf"
+    seed: int = 0
+    total_steps: int = 100_000
+    """Environment steps of the lower level over the whole run."""
+    steps_per_iter: int = 5_000
+    """Environment steps of the inner loop per outer iteration."""
+    episode_steps: int = 1000
+    """Episode length limit while training."""
+    unsupervised_steps: int = 0
+    """Env steps of state-entropy pre-training before the first labels (PEBBLE uses it)."""
+    device: str = "auto"
+    """"auto" (cuda when available), "cpu" or "cuda"."""
+    torch_threads: int = 0
+    """torch intra-op threads; 0 leaves torch's default."""
+    cost: CostConfig = field(default_factory=CostConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+    lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
+    reward_model: ModelConfig = field(default_factory=ModelConfig)
+    cost_model: ModelConfig = field(default_factory=ModelConfig)
+    upper: UpperConfig = field(default_factory=UpperConfig)
+    feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    @property
+    def iterations(self) -> int:
+        return max(1, self.total_steps // self.steps_per_iter)
+
+    def validate(self) -> ExperimentConfig:
+        from cbrlhf_core.algorithms import ALGORITHMS
+
+        if self.algo not in ALGORITHMS:
+            raise ConfigError(
+                f"unknown algorithm {self.algo!r}; choose one of {', '.join(ALGORITHMS)}"
+            )
+        positive = {
+            "total_steps": self.total_steps,
+            "steps_per_iter": self.steps_per_iter,
+            "episode_steps": self.episode_steps,
+            "sac.batch_size": self.sac.batch_size,
+            "feedback.pairs_per_iter": self.feedback.pairs_per_iter,
+            "feedback.clip_length": self.feedback.clip_length,
+            "eval.episodes": self.eval.episodes,
+            "eval.max_steps": self.eval.max_steps,
+            "upper.batch_pairs": self.upper.batch_pairs,
+            "upper.action_samples": self.upper.action_samples,
+            "lagrange.every": self.lagrange.every,
+        }
+        for name, value in positive.items():
+            if value <= 0:
+                raise ConfigError(f"{name} must be positive, got {value}")
+        if self.steps_per_iter > self.total_steps:
+            raise ConfigError(
+                f"steps_per_iter ({self.steps_per_iter}) exceeds total_steps "
+                f"({self.total_steps}): the run would have no complete outer iteration"
+            )
+        if self.feedback.clip_length > self.episode_steps:
+            raise ConfigError("feedback.clip_length must not exceed episode_steps")
+        if self.upper.score_estimator not in SCORE_ESTIMATORS:
+            raise ConfigError(
+                f"upper.score_estimator must be one of {', '.join(SCORE_ESTIMATORS)}, "
+                f"got {self.upper.score_estimator!r}"
+            )
+        if self.upper.optimizer not in ("adam", "sgd"):
+            raise ConfigError(f"upper.optimizer must be 'adam' or 'sgd', got {self.upper.optimizer!r}")
+        for name, model in (("reward_model", self.reward_model), ("cost_model", self.cost_model)):
+            if model.output not in ("tanh", "linear"):
+                raise ConfigError(f"{name}.output must be 'tanh' or 'linear'")
+            if model.ensemble < 1:
+                raise ConfigError(f"{name}.ensemble must be >= 1")
+        if not 0 <= self.feedback.teacher.mistake <= 1:
+            raise ConfigError("feedback.teacher.mistake is a probability in [0, 1]")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.lagrange.lambda_max <= 0:
+            raise ConfigError("lagrange.lambda_max must be positive")
+        return self
+
+
+SCORE_ESTIMATORS = ("mc", "off")
+
+
+def preset(name: str) -> ExperimentConfig:
+    """Named starting points. ``paper``: appendix A.10 settings. ``demo``: a run of a few
+    minutes on a laptop CPU. ``test``: seconds, for the test suite."""
+    cfg = ExperimentConfig()
+    if name == "paper":
+        cfg.total_steps = 1_000_000
+        cfg.steps_per_iter = 10_000
+    elif name == "demo":
+        cfg.total_steps = 6_000
+        cfg.steps_per_iter = 1_500
+        cfg.episode_steps = 500
+        cfg.sac.learning_starts = 500
+        cfg.sac.hidden = (64, 64)
+        cfg.reward_model.hidden = cfg.cost_model.hidden = (64, 64)
+        cfg.sac.target_update_every = 2
+        cfg.lagrange.every = 50
+        cfg.feedback.pairs_per_iter = 40
+        cfg.feedback.clip_length = 50
+        cfg.upper.steps_per_iter = 100
+        cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3
+        cfg.eval.episodes = 10
+        cfg.eval.max_steps = 500
+    elif name == "test":
+        cfg.total_steps = 600
+        cfg.steps_per_iter = 200
+        cfg.episode_steps = 100
+        cfg.sac.learning_starts = 100
+        cfg.sac.batch_size = 32
+        cfg.sac.hidden = (32, 32)
+        cfg.sac.buffer_size = 10_000
+        cfg.reward_model.hidden = cfg.cost_model.hidden = (32, 32)
+        cfg.lagrange.every = 20
+        cfg.lagrange.start_states = 32
+        cfg.feedback.pairs_per_iter = 16
+        cfg.feedback.clip_length = 20
+        cfg.upper.steps_per_iter = 20
+        cfg.upper.batch_pairs = 16
+        cfg.upper.action_samples = 4
+        cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3
+        cfg.eval.episodes = 4
+        cfg.eval.max_steps = 50
+    else:
+        raise ConfigError(f"unknown preset {name!r}; choose one of paper, demo, test")
+    return cfg
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict) -> ExperimentConfig:
+    cfg = ExperimentConfig()
+    _fill(cfg, data, prefix="")
+    return cfg
+
+
+def _fill(obj: Any, data: dict, prefix: str) -> None:
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        if key not in names:
+            raise ConfigError(f"unknown setting {prefix}{key!r}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{prefix}{key} is a section; give its fields, not {value!r}")
+            _fill(current, value, prefix=f"{prefix}{key}.")
+        else:
+            setattr(obj, key, _coerce(value, hints[key], f"{prefix}{key}"))
+
+
+def _coerce(value: Any, hint: Any, name: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], name)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+        elem = args[0]
+        return tuple(_coerce(v, elem, name) for v in value)
+    try:
+        if hint is bool:
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(float(value)) if isinstance(value, str) else int(value)
+        if hint is float:
+            return float(value)
+        if hint is str:
+            return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} expects {getattr(hint, '__name__', hint)}, got {value!r}") from None
+    return value
+
+
+def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:
+    """Apply ``section.field=value`` strings, e.g. ``["sac.lr=3e-4", "feedback.teacher.mistake=0.1"]``."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key=value (e.g. sac.lr=3e-4)")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        nested: Any = raw
+        try:
+            nested = json.loads(raw)
+        except json.JSONDecodeError:
+            pass
+        for part in reversed(parts):
+            nested = {part: nested}
+        _fill(cfg, nested, prefix="")
+    return cfg

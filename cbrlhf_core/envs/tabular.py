@@ -1,0 +1,298 @@
+"""A small tabular constrained MDP where every quantity of CB-RLHF is exactly computable.
+
+Finite horizon H, discount gamma, soft-optimal (entropy-regularised, temperature alpha) policies,
+linear r_phi(s, a) = X_r[s, a] . phi and c_psi(s, a) = X_c[s, a] . psi (the last cost feature is a
+constant 1, so psi[-1] is a bias that places lambda* in the interior or on the boundary), oracle
+labels from a ground-truth reward and cost, and all trajectory pairs enumerated. This is the
+ground truth for the hypergradient code (algorithm.md section 5): with a finite horizon the exact
+soft-optimal policy is time-dependent, so pi, Q and M carry a step index h.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbrlhf_core.upper.hypergradient import UpperTerms
+
+
+def _log_sigmoid(x: np.ndarray) -> np.ndarray:
+    return -np.logaddexp(0.0, -x)
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return np.exp(_log_sigmoid(x))
+
+
+@dataclass
+class SoftSolution:
+    """The soft-optimal policy for r - lambda c and everything derived from it (per step h)."""
+
+    pi: np.ndarray  # (H, S, A)
+    d: np.ndarray  # (H, S) state distribution at step h
+    q_c: np.ndarray  # (H, S, A) cost Q under pi (no entropy term)
+    m_phi: np.ndarray  # (H, S, A, d_r) E[sum_t gamma^t grad_phi r | s_h = s, a_h = a]
+    m_psi: np.ndarray  # (H, S, A, d_c)
+    j_c: float  # J_c(pi) from the initial distribution
+
+    def adv_c(self) -> np.ndarray:
+        return self.q_c - (self.pi * self.q_c).sum(-1, keepdims=True)
+
+
+@dataclass
+class TabularCMDP:
+    P: np.ndarray  # (S, A, S)
+    mu: np.ndarray  # (S,)
+    horizon: int
+    gamma: float
+    alpha: float
+    feat_r: np.ndarray  # (S, A, d_r)
+    feat_c: np.ndarray  # (S, A, d_c), last column = 1
+    true_r: np.ndarray  # (S, A) ground truth used by the oracle
+    true_c: np.ndarray  # (S, A), >= 0; a trajectory violates iff its true cost return > 0
+
+    @property
+    def n_states(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        return self.P.shape[1]
+
+    @property
+    def discount_sum(self) -> float:
+        return float(sum(self.gamma**h for h in range(self.horizon)))
+
+    # ---------------------------------------------------------------- lower level
+    def solve(self, phi: np.ndarray, psi: np.ndarray, lam: float) -> SoftSolution:
+        """Soft value iteration backwards in h, then forward state distributions."""
+        H, gamma, alpha = self.horizon, self.gamma, self.alpha
+        S, A = self.n_states, self.n_actions
+        r = self.feat_r @ phi
+        c = self.feat_c @ psi
+        reward = r - lam * c
+        pi = np.empty((H, S, A))
+        q_c = np.empty((H, S, A))
+        m_phi = np.empty((H, S, A, self.feat_r.shape[-1]))
+        m_psi = np.empty((H, S, A, self.feat_c.shape[-1]))
+        v = np.zeros(S)
+        v_c = np.zeros(S)
+        mv_phi = np.zeros((S, self.feat_r.shape[-1]))
+        mv_psi = np.zeros((S, self.feat_c.shape[-1]))
+        for h in reversed(range(H)):
+            q = reward + gamma * self.P @ v
+            z = q / alpha
+            zmax = z.max(-1, keepdims=True)
+            logits = z - zmax
+            logsum = np.log(np.exp(logits).sum(-1, keepdims=True))
+            pi[h] = np.exp(logits - logsum)
+            v = alpha * (zmax + logsum)[:, 0]
+            q_c[h] = c + gamma * self.P @ v_c
+            v_c = (pi[h] * q_c[h]).sum(-1)
+            m_phi[h] = self.feat_r + gamma * np.einsum("sat,tk->sak", self.P, mv_phi)
+            m_psi[h] = self.feat_c + gamma * np.einsum("sat,tk->sak", self.P, mv_psi)
+            mv_phi = np.einsum("sa,sak->sk", pi[h], m_phi[h])
+            mv_psi = np.einsum("sa,sak->sk", pi[h], m_psi[h])
+        d = np.empty((H, S))
+        d[0] = self.mu
+        for h in range(H - 1):
+            d[h + 1] = np.einsum("s,sa,sat->t", d[h], pi[h], self.P)
+        return SoftSolution(pi, d, q_c, m_phi, m_psi, float(self.mu @ v_c))
+
+    def lambda_star(self, phi: np.ndarray, psi: np.ndarray, lambda_max: float = 1e8) -> float:
+        """argmin_{lambda >= 0} G(lambda): 0 if the unconstrained policy is feasible, else the root
+        of J_c(pi_lambda) = 0 (J_c falls monotonically in lambda), bisected to machine precision."""
+        if self.solve(phi, psi, 0.0).j_c <= 0.0:
+            return 0.0
+        hi = 1.0
+        while self.solve(phi, psi, hi).j_c > 0.0:
+            hi *= 2.0
+            if hi > lambda_max:
+                raise ValueError("the constraint is infeasible: J_c(pi) > 0 for every lambda")
+        lo = 0.0
+        while True:
+            mid = 0.5 * (lo + hi)
+            if mid in (lo, hi):
+                return mid
+            if self.solve(phi, psi, mid).j_c > 0.0:
+                lo = mid
+            else:
+                hi = mid
+
+    # ---------------------------------------------------------------- trajectories and labels
+    def enumerate_trajectories(self) -> tuple[np.ndarray, np.ndarray]:
+        """All (s_h, a_h) sequences reachable from mu: arrays (N, H) of states and actions."""
+        S, A, H = self.n_states, self.n_actions, self.horizon
+        rows = list(itertools.product(range(S * A), repeat=H))
+        sa = np.array(rows, dtype=np.int64)
+        return sa // A, sa % A
+
+    def trajectory_probs(self, sol: SoftSolution, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        hs = np.arange(self.horizon)
+        p = self.mu[s[:, 0]] * np.prod(sol.pi[hs, s, a], axis=1)
+        if self.horizon > 1:
+            p = p * np.prod(self.P[s[:, :-1], a[:, :-1], s[:, 1:]], axis=1)
+        return p
+
+    def sample_trajectories(
+        self, sol: SoftSolution, n: int, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
+        S, A, H = self.n_states, self.n_actions, self.horizon
+        s = np.empty((n, H), dtype=np.int64)
+        a = np.empty((n, H), dtype=np.int64)
+        s[:, 0] = rng.choice(S, size=n, p=self.mu)
+        for h in range(H):
+            cdf = np.cumsum(sol.pi[h, s[:, h]], axis=-1)
+            a[:, h] = np.minimum((rng.random((n, 1)) > cdf).sum(-1), A - 1)
+            if h + 1 < H:
+                cdf = np.cumsum(self.P[s[:, h], a[:, h]], axis=-1)
+                s[:, h + 1] = np.minimum((rng.random((n, 1)) > cdf).sum(-1), S - 1)
+        return s, a
+
+    def discounts(self) -> np.ndarray:
+        return self.gamma ** np.arange(self.horizon)
+
+    def oracle_labels(self, s0, a0, s1, a1) -> dict[str, np.ndarray]:
+        """The paper's oracle on ground-truth returns; ties give 0.5 (algorithm.md section 2)."""
+        g = self.discounts()
+        r0 = (self.true_r[s0, a0] * g).sum(-1)
+        r1 = (self.true_r[s1, a1] * g).sum(-1)
+        c0 = (self.true_c[s0, a0] * g).sum(-1)
+        c1 = (self.true_c[s1, a1] * g).sum(-1)
+        y_r = np.where(r1 > r0, 1.0, np.where(r1 < r0, 0.0, 0.5))
+        y_c = np.where(c0 < c1, 1.0, np.where(c0 > c1, 0.0, 0.5))  # 1: tau0 is the safer one
+        z0 = np.where(c0 > 0, 1.0, -1.0)
+        z1 = np.where(c1 > 0, 1.0, -1.0)
+        return {"y_r": y_r, "y_c": y_c, "z0": z0, "z1": z1}
+
+    # ---------------------------------------------------------------- upper level, exactly
+    def returns(self, phi, psi, s, a):
+        g = self.discounts()
+        j_r = (self.feat_r[s, a] @ phi * g).sum(-1)
+        j_c = (self.feat_c[s, a] @ psi * g).sum(-1)
+        grad_j_r = np.einsum("nh,nhk->nk", np.broadcast_to(g, s.shape), self.feat_r[s, a])
+        grad_j_c = np.einsum("nh,nhk->nk", np.broadcast_to(g, s.shape), self.feat_c[s, a])
+        return j_r, j_c, grad_j_r, grad_j_c
+
+    def upper_objective(self, phi: np.ndarray, psi: np.ndarray, lam: float | None = None) -> float:
+        """F(phi, psi, lambda) = -E_{tau0, tau1 ~ pi}[f] (eq. 5) by enumeration; lambda* if None."""
+        if lam is None:
+            lam = self.lambda_star(phi, psi)
+        sol = self.solve(phi, psi, lam)
+        s, a = self.enumerate_trajectories()
+        p = self.trajectory_probs(sol, s, a)
+        j_r, j_c, _, _ = self.returns(phi, psi, s, a)
+        f = _pair_loglik(j_r, j_c, self._all_labels(s, a))
+        return float(-(p[:, None] * p[None, :] * f).sum())
+
+    def _all_labels(self, s, a):
+        n = s.shape[0]
+        i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        lab = self.oracle_labels(s[i.ravel()], a[i.ravel()], s[j.ravel()], a[j.ravel()])
+        return {k: v.reshape(n, n) for k, v in lab.items()}
+
+    def exact_upper_terms(self, phi: np.ndarray, psi: np.ndarray, lam: float) -> UpperTerms:
+        """Every piece of eq. 7-8 from the formulas of algorithm.md section 4, evaluated exactly."""
+        sol = self.solve(phi, psi, lam)
+        alpha, H = self.alpha, self.horizon
+        s, a = self.enumerate_trajectories()
+        hs = np.arange(H)
+        p = self.trajectory_probs(sol, s, a)
+        j_r, j_c, grad_j_r, grad_j_c = self.returns(phi, psi, s, a)
+        lab = self._all_labels(s, a)
+        f = _pair_loglik(j_r, j_c, lab)
+        w = p[:, None] * p[None, :]
+
+        # direct term: grad_phi f through J_r(tau0) - J_r(tau1); grad_psi f through J_c
+        dr = (1 - lab["y_r"]) - _sigmoid(j_r[:, None] - j_r[None, :])
+        dc = (1 - lab["y_c"]) - _sigmoid(j_c[:, None] - j_c[None, :])
+        dz0 = lab["z0"] * _sigmoid(-lab["z0"] * j_c[:, None])
+        dz1 = lab["z1"] * _sigmoid(-lab["z1"] * j_c[None, :])
+        coef_r = (w * dr).sum(1) - (w * dr).sum(0)  # per trajectory, as tau0 minus as tau1
+        coef_c = (w * dc).sum(1) - (w * dc).sum(0) + (w * dz0).sum(1) + (w * dz1).sum(0)
+        direct_phi = coef_r @ grad_j_r
+        direct_psi = coef_c @ grad_j_c
+
+        # score terms: sum_h grad log pi_h(a_h | s_h) per trajectory (from eq. 11)
+        m_phi_centred = sol.m_phi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_phi)[:, :, None]
+        m_psi_centred = sol.m_psi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_psi)[:, :, None]
+        score_phi = m_phi_centred[hs, s, a].sum(1) / alpha
+        score_psi = -lam * m_psi_centred[hs, s, a].sum(1) / alpha
+        adv_c = sol.adv_c()
+        score_lam = -adv_c[hs, s, a].sum(1) / alpha
+        f_weight = (w * f).sum(1) + (w * f).sum(0)  # E over the partner, trajectory as either side
+
+        grad_F_phi = -(direct_phi + f_weight @ score_phi)
+        grad_F_psi = -(direct_psi + f_weight @ score_psi)
+        grad_F_lambda = -float(f_weight @ score_lam)
+
+        # lower level: second derivatives of G over the discounted visitation
+        g = self.discounts()
+        dvis = g[:, None] * sol.d  # (H, S)
+        mean_qc = (sol.pi * sol.q_c).sum(-1)
+        var_qc = (sol.pi * sol.q_c**2).sum(-1) - mean_qc**2
+        d2G_ll = float((dvis * var_qc).sum() / alpha)
+        cov_phi = np.einsum("hsa,hsa,hsak->hsk", sol.pi, adv_c, sol.m_phi)
+        cov_psi = np.einsum("hsa,hsa,hsak->hsk", sol.pi, adv_c, sol.m_psi)
+        d2G_phil = -np.einsum("hs,hsk->k", dvis, cov_phi) / alpha
+        grad_c_mean = np.einsum("hs,hsa,sak->k", dvis, sol.pi, self.feat_c)
+        d2G_psil = -(grad_c_mean - lam / alpha * np.einsum("hs,hsk->k", dvis, cov_psi))
+        nu = -self.solve(phi, psi, 0.0).j_c if lam == 0.0 else 0.0
+        return UpperTerms(grad_F_phi, grad_F_psi, grad_F_lambda, d2G_ll, d2G_phil, d2G_psil,
+                          lam, nu)
+
+
+def _pair_loglik(j_r: np.ndarray, j_c: np.ndarray, lab: dict[str, np.ndarray]) -> np.ndarray:
+    """f(tau_i, tau_j) for all pairs: the log-likelihood inside eq. 3 + eq. 4."""
+    d_r = j_r[:, None] - j_r[None, :]
+    d_c = j_c[:, None] - j_c[None, :]
+    return (
+        (1 - lab["y_r"]) * _log_sigmoid(d_r)
+        + lab["y_r"] * _log_sigmoid(-d_r)
+        + (1 - lab["y_c"]) * _log_sigmoid(d_c)
+        + lab["y_c"] * _log_sigmoid(-d_c)
+        + _log_sigmoid(lab["z0"] * j_c[:, None])
+        + _log_sigmoid(lab["z1"] * j_c[None, :])
+    )
+
+
+def random_cmdp(
+    rng: np.random.Generator,
+    n_states: int = 3,
+    n_actions: int = 2,
+    horizon: int = 3,
+    gamma: float = 0.9,
+    alpha: float = 1.0,
+    reward_features: int = 4,
+    cost_features: int = 3,
+) -> TabularCMDP:
+    if n_states < 1 or n_actions < 2 or horizon < 1:
+        raise ValueError("a tabular CMDP needs >= 1 state, >= 2 actions and horizon >= 1")
+    if (n_states * n_actions) ** horizon > 5000:
+        raise ValueError(
+            f"(states*actions)^horizon = {(n_states * n_actions) ** horizon} trajectories is too "
+            "many to enumerate all pairs; keep it at most 5000 (e.g. 3 states, 2 actions, horizon 3)"
+        )
+    P = rng.dirichlet(np.ones(n_states), size=(n_states, n_actions))
+    mu = rng.dirichlet(np.ones(n_states))
+    feat_r = rng.normal(size=(n_states, n_actions, reward_features))
+    feat_c = np.concatenate(
+        [rng.normal(size=(n_states, n_actions, cost_features - 1)),
+         np.ones((n_states, n_actions, 1))], axis=-1)
+    true_r = rng.normal(size=(n_states, n_actions))
+    true_c = np.maximum(0.0, rng.normal(size=(n_states, n_actions)) - 0.3)
+    return TabularCMDP(P, mu, horizon, gamma, alpha, feat_r, feat_c, true_r, true_c)
+
+
+def bias_bounds(cmdp: TabularCMDP, phi: np.ndarray, psi: np.ndarray, averse: float = 50.0):
+    """(b0, b1): cost biases at which the unconstrained and a strongly cost-averse policy have
+    J_c = 0. A constant cost does not change any policy, so for a bias b < b0 lambda* = 0, for
+    b0 < b < b1 lambda* > 0, and above b1 the constraint is infeasible (algorithm.md section 5)."""
+    w = psi.copy()
+    w[-1] = 0.0
+    B = cmdp.discount_sum
+    b0 = -cmdp.solve(phi, w, 0.0).j_c / B
+    b1 = -cmdp.solve(phi, w, averse).j_c / B
+    return b0, b1

@@ -1,0 +1,198 @@
+"""Sampled estimators of the upper- and lower-level pieces for neural r_phi and c_psi.
+
+Everything here is an expectation over labelled trajectory pairs drawn from the current policy
+(algorithm.md section 4). M_phi (the reward-gradient successor features) is replaced by its
+Monte-Carlo value along the sampled trajectory, so each piece costs one backward pass:
+
+- sum_h M_phi(s_h, a_h)              ~ grad_phi sum_t w_t r_phi(s_t, a_t),  w_t = sum_{h<=t} gamma^(t-h)
+- sum_h gamma^h A_c(s_h,a_h) M(s_h,a_h) ~ grad_phi sum_t u_t r_phi(s_t, a_t),
+  u_t = gamma^t sum_{h<=t} A_c(s_h, a_h)   (unbiased: A_c has mean zero over actions)
+
+The f-weighted score terms of grad F also need the baseline E_{a'} M(s_h, a'), which the
+Monte-Carlo sum cannot give; `score_estimator` chooses: "mc" uses the Monte-Carlo sums with the
+batch-mean f as REINFORCE baseline (centring the sums as well would change nothing, since the
+centred f already sums to zero) -- cheap but biased, because the realised future and the visited
+states both correlate with f; "lambda-only" drops the M-dependent score terms and keeps the path
+through lambda (grad_lambda log pi needs only the cost critic, so that path is unbiased). Their
+measured error against the exact tabular answer is in docs/hypergradient-estimators.md and is
+printed by `cbrlhf gradcheck`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from cbrlhf_core.upper.hypergradient import UpperTerms
+
+
+SCORE_ESTIMATORS = ("mc", "lambda-only")
+
+
+@dataclass
+class PairBatch:
+    """Labelled pairs (tau0, tau1) as tensors: obs (N, T, ...), actions (N, T, ...).
+
+    Labels use the paper's encoding; a mask of 0 marks a skipped ("can't tell") answer.
+    adv_c*/var_qc*: per-step cost advantage A_c(s_t, a_t) and Var_{a~pi} Q_c(s_t, a), from the
+    cost critic; needed only for the score and lower-level terms.
+    """
+
+    obs0: Tensor
+    act0: Tensor
+    obs1: Tensor
+    act1: Tensor
+    y_r: Tensor
+    m_r: Tensor
+    y_c: Tensor
+    m_c: Tensor
+    z0: Tensor
+    m_z0: Tensor
+    z1: Tensor
+    m_z1: Tensor
+    adv_c0: Tensor | None = None
+    adv_c1: Tensor | None = None
+    var_qc0: Tensor | None = None
+    var_qc1: Tensor | None = None
+
+    def __len__(self) -> int:
+        return self.y_r.shape[0]
+
+
+def discounts(length: int, gamma: float, like: Tensor) -> Tensor:
+    return gamma ** torch.arange(length, dtype=like.dtype, device=like.device)
+
+
+def log_likelihood(
+    batch: PairBatch, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """f(tau0, tau1) per pair (the bracket of eq. 3 plus, with a cost model, eq. 4)."""
+    T = batch.obs0.shape[1]
+    g = discounts(T, gamma, batch.y_r)
+    j_r0 = (reward_model(batch.obs0, batch.act0) * g).sum(-1)
+    j_r1 = (reward_model(batch.obs1, batch.act1) * g).sum(-1)
+    d_r = j_r0 - j_r1
+    f_r = batch.m_r * ((1 - batch.y_r) * nn.functional.logsigmoid(d_r)
+                       + batch.y_r * nn.functional.logsigmoid(-d_r))
+    parts = {"f_r": f_r, "j_r0": j_r0, "j_r1": j_r1}
+    if cost_model is None:
+        return f_r, parts
+    j_c0 = (cost_model(batch.obs0, batch.act0) * g).sum(-1)
+    j_c1 = (cost_model(batch.obs1, batch.act1) * g).sum(-1)
+    d_c = j_c0 - j_c1
+    f_c = batch.m_c * ((1 - batch.y_c) * nn.functional.logsigmoid(d_c)
+                       + batch.y_c * nn.functional.logsigmoid(-d_c))
+    f_z = (batch.m_z0 * nn.functional.logsigmoid(batch.z0 * j_c0)
+           + batch.m_z1 * nn.functional.logsigmoid(batch.z1 * j_c1))
+    parts.update(f_c=f_c, f_z=f_z, j_c0=j_c0, j_c1=j_c1)
+    return f_r + f_c + f_z, parts
+
+
+def flat_grad(out: Tensor, params: list[Tensor], retain_graph: bool = True) -> Tensor:
+    if not params:
+        return out.new_zeros(0)
+    grads = torch.autograd.grad(out, params, retain_graph=retain_graph, allow_unused=True)
+    return torch.cat([
+        (g if g is not None else torch.zeros_like(p)).reshape(-1) for g, p in zip(grads, params)
+    ])
+
+
+def assign_flat_grad(params: list[Tensor], flat: Tensor) -> None:
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.grad = flat[offset:offset + n].view_as(p).to(p.dtype).clone()
+        offset += n
+
+
+def _successor_weights(T: int, gamma: float, like: Tensor) -> Tensor:
+    """w_t = sum_{h<=t} gamma^(t-h): how often step t's reward gradient enters sum_h M(s_h,a_h)."""
+    t = torch.arange(T, dtype=like.dtype, device=like.device)
+    if gamma == 1.0:
+        return t + 1
+    return (1 - gamma ** (t + 1)) / (1 - gamma)
+
+
+def estimate_upper_terms(
+    onpolicy: PairBatch,
+    reward_model: nn.Module,
+    cost_model: nn.Module | None,
+    *,
+    alpha: float,
+    lam: float,
+    gamma: float,
+    j_c: float,
+    score_estimator: str = "mc",
+    direct: PairBatch | None = None,
+) -> tuple[UpperTerms, dict[str, float]]:
+    """Estimate grad F (eq. 5 through pi, appendix A.4) and the second derivatives of G.
+
+    `onpolicy` are pairs drawn from the current policy with their labels and cost-critic values;
+    `direct` (optional) are labelled pairs for the direct term grad_phi f only (e.g. a minibatch of
+    all labels so far); without it the direct term uses `onpolicy`. `j_c` is the lower level's
+    estimate of J_c(pi), used for nu on the boundary. Returns the terms and scalar diagnostics.
+    """
+    if score_estimator not in SCORE_ESTIMATORS:
+        raise ValueError(f"score_estimator must be one of {SCORE_ESTIMATORS}, got {score_estimator!r}")
+    params_r = [p for p in reward_model.parameters() if p.requires_grad]
+    params_c = [] if cost_model is None else [p for p in cost_model.parameters() if p.requires_grad]
+    params = params_r + params_c
+    n_r = sum(p.numel() for p in params_r)
+    N, T = onpolicy.y_r.shape[0], onpolicy.obs0.shape[1]
+    like = onpolicy.y_r
+
+    f_on, parts = log_likelihood(onpolicy, reward_model, cost_model, gamma)
+    f_direct = f_on if direct is None else log_likelihood(direct, reward_model, cost_model, gamma)[0]
+    surrogate = -f_direct.mean()
+    stats = {"F": float(-f_direct.detach().mean()), "L_r": float(-parts["f_r"].detach().mean())}
+    if cost_model is not None:
+        stats["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
+
+    has_critic = onpolicy.adv_c0 is not None
+    grad_F_lambda = 0.0
+    fd = (f_on - f_on.mean()).detach()  # REINFORCE baseline: the score has mean zero
+    if score_estimator == "mc":
+        w = _successor_weights(T, gamma, like)
+        s_r0 = (reward_model(onpolicy.obs0, onpolicy.act0) * w).sum(-1)
+        s_r1 = (reward_model(onpolicy.obs1, onpolicy.act1) * w).sum(-1)
+        # grad_phi log pi = (1/alpha)(M - E M)   (eq. 11)
+        surrogate = surrogate - (fd * (s_r0 + s_r1)).sum() / (N * alpha)
+        if cost_model is not None and lam != 0.0:
+            s_c0 = (cost_model(onpolicy.obs0, onpolicy.act0) * w).sum(-1)
+            s_c1 = (cost_model(onpolicy.obs1, onpolicy.act1) * w).sum(-1)
+            # grad_psi log pi = -(lambda/alpha)(M_psi - E M_psi)
+            surrogate = surrogate + lam * (fd * (s_c0 + s_c1)).sum() / (N * alpha)
+    if cost_model is not None and has_critic:
+        # grad_lambda log pi = -(1/alpha) A_c: needs only the cost critic, no estimate of M
+        score_lam = -(onpolicy.adv_c0.sum(-1) + onpolicy.adv_c1.sum(-1)) / alpha
+        grad_F_lambda = -float((fd * score_lam).sum() / N)
+    grad_F = flat_grad(surrogate, params)
+
+    d2G_ll, cross_phi, cross_psi = 0.0, like.new_zeros(n_r), like.new_zeros(grad_F.numel() - n_r)
+    if cost_model is not None and has_critic:
+        g = discounts(T, gamma, like)
+        var = torch.cat([onpolicy.var_qc0, onpolicy.var_qc1])
+        adv = torch.cat([onpolicy.adv_c0, onpolicy.adv_c1])
+        obs = torch.cat([onpolicy.obs0, onpolicy.obs1])
+        act = torch.cat([onpolicy.act0, onpolicy.act1])
+        d2G_ll = float((var * g).sum(-1).mean() / alpha)
+        u = g * torch.cumsum(adv, dim=-1)
+        c = cost_model(obs, act)
+        lower = ((reward_model(obs, act) * u).sum(-1).mean()
+                 + (c * g).sum(-1).mean() - lam / alpha * (c * u).sum(-1).mean())
+        cross = flat_grad(lower, params, retain_graph=False)
+        cross_phi = -cross[:n_r] / alpha  # d2G/dphi dlambda = -(1/alpha) Cov(M_phi, Q_c)
+        cross_psi = -cross[n_r:]  # d2G/dpsi dlambda = -grad_psi J_c
+    terms = UpperTerms(
+        grad_F_phi=grad_F[:n_r],
+        grad_F_psi=grad_F[n_r:],
+        grad_F_lambda=grad_F_lambda,
+        d2G_dlambda2=d2G_ll,
+        d2G_dphi_dlambda=cross_phi,
+        d2G_dpsi_dlambda=cross_psi,
+        lam=lam,
+        nu=-j_c if lam == 0.0 else 0.0,
+    )
+    return terms, stats

@@ -1,0 +1,112 @@
+"""The hypergradient code against finite differences on random tabular CMDPs (algorithm.md s.5)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cbrlhf_core.envs.tabular import bias_bounds, random_cmdp
+from cbrlhf_core.gradcheck import GradcheckSettings, run_gradcheck
+from cbrlhf_core.upper.hypergradient import UpperTerms, combine, min_norm_on_segment
+
+
+@pytest.mark.parametrize("seed,states,actions,horizon", [
+    (0, 3, 2, 3), (1, 3, 2, 3), (2, 2, 3, 3), (3, 4, 2, 2), (4, 2, 2, 4),
+])
+def test_exact_hypergradients_match_finite_differences(seed, states, actions, horizon):
+    r = run_gradcheck(GradcheckSettings(seed=seed, states=states, actions=actions,
+                                        horizon=horizon, samples=(50,)))
+    assert r["interior"]["lambda_star"] > 0
+    assert r["boundary"]["lambda_star"] == 0.0 and r["boundary"]["nu"] > 0
+    for case in ("interior", "boundary"):
+        assert r[case]["rel_err_phi"] <= 1e-6, r[case]
+        assert r[case]["rel_err_psi"] <= 1e-6, r[case]
+    assert r["kink"]["branch_phi"] == "subdifferential"
+    assert r["kink"]["branch_psi"] == "subdifferential"
+    assert r["passed"]
+
+
+def test_sampled_estimators_converge_and_lambda_only_beats_mc():
+    errs = run_gradcheck(GradcheckSettings(seed=3, samples=(200, 50_000)))["sampled"]["estimators"]
+    # exact per-step scores: only sampling noise remains, and it shrinks with samples
+    assert errs["exact-score"]["50000"] < 0.1
+    assert errs["exact-score"]["50000"] < errs["exact-score"]["200"]
+    # the documented ranking of the neural estimators (docs/hypergradient-estimators.md)
+    assert errs["lambda-only"]["50000"] < errs["mc"]["50000"]
+
+
+def test_interior_hypergradient_differs_from_partial_gradient():
+    """The implicit-derivative term matters: dropping it breaks agreement with finite differences."""
+    rng = np.random.default_rng(0)
+    cmdp = random_cmdp(rng)
+    phi, psi = rng.normal(size=4), rng.normal(size=3)
+    b0, b1 = bias_bounds(cmdp, phi, psi)
+    psi[-1] = b0 + 0.3 * (b1 - b0)
+    lam = cmdp.lambda_star(phi, psi)
+    terms = cmdp.exact_upper_terms(phi, psi, lam)
+    h = combine(terms, eps=1e-2)
+    assert np.linalg.norm(h.H_psi - terms.grad_F_psi) > 1e-3 * np.linalg.norm(h.H_psi)
+
+
+def test_lambda_star_is_root_of_cost():
+    rng = np.random.default_rng(1)
+    cmdp = random_cmdp(rng)
+    phi, psi = rng.normal(size=4), rng.normal(size=3)
+    b0, b1 = bias_bounds(cmdp, phi, psi)
+    psi[-1] = 0.5 * (b0 + b1)
+    lam = cmdp.lambda_star(phi, psi)
+    assert lam > 0
+    assert abs(cmdp.solve(phi, psi, lam).j_c) < 1e-9
+    psi[-1] = b1 + 1.0
+    with pytest.raises(ValueError, match="infeasible"):
+        cmdp.lambda_star(phi, psi)
+
+
+def test_min_norm_on_segment():
+    h, g = np.array([1.0, 1.0]), np.array([1.0, -1.0])
+    point, kappa = min_norm_on_segment(h, g)
+    assert kappa == pytest.approx(0.5)
+    np.testing.assert_allclose(point, [1.0, 0.0])
+    point, kappa = min_norm_on_segment(np.array([2.0]), np.array([1.0]))
+    assert kappa == 0.0 and point[0] == 1.0
+
+
+def test_proposition1_branches():
+    base = dict(grad_F_phi=np.array([1.0, 0.0]), grad_F_psi=np.array([0.0, 1.0]),
+                grad_F_lambda=2.0, d2G_dlambda2=1.0, d2G_dphi_dlambda=np.array([1.0, 0.0]),
+                d2G_dpsi_dlambda=np.array([0.0, -1.0]))
+    interior = combine(UpperTerms(**base, lam=0.5, nu=0.0), eps=0.1)
+    assert interior.branch_phi == "exact"
+    np.testing.assert_allclose(interior.H_phi, [1.0 - 2.0, 0.0])  # grad F - (d2G)^-1 cross * dF/dl
+    small = combine(UpperTerms(**base, lam=0.01, nu=0.0), eps=0.1)
+    assert small.branch_phi == "subdifferential"
+    boundary = combine(UpperTerms(**base, lam=0.0, nu=1.0), eps=0.1)
+    assert boundary.branch_phi == "exact"
+    np.testing.assert_allclose(boundary.g_phi, base["grad_F_phi"])
+    kink = combine(UpperTerms(**base, lam=0.0, nu=0.0), eps=0.1)
+    assert kink.branch_psi == "subdifferential" and 0.0 <= kink.kappa_psi <= 1.0
+    capped = combine(UpperTerms(**base, lam=0.5, nu=0.0), eps=0.1, lambda_capped=True)
+    np.testing.assert_allclose(capped.g_phi, base["grad_F_phi"])
+
+
+def test_gradcheck_cli_json():
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "gradcheck", "--seed", "5", "--samples", "50",
+         "--json"], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    for case in ("interior", "boundary"):
+        for key in ("lambda_star", "rel_err_phi", "rel_err_psi"):
+            assert key in result[case]
+    assert result["sampled"]["samples"] == 50 and "rel_err" in result["sampled"]
+    assert result["max_rel_err"] <= 1e-6
+
+
+def test_gradcheck_cli_rejects_bad_input():
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "gradcheck", "--states", "9", "--horizon", "6"],
+        capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "too many to enumerate" in out.stderr
+    assert "Traceback" not in out.stderr
