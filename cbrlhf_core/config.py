@@ -72,8 +72,9 @@ class ModelConfig:
     """A reward r_phi(s, a) or cost c_psi(s, a) network."""
 
     hidden: tuple[int, ...] = (256, 256)
-    ensemble: int = 1
-    """Members of an ensemble (PEBBLE's disagreement sampling needs > 1); the model is their mean."""
+    ensemble: int = 0
+    """Members of an ensemble; the model is their mean. 0 = the algorithm's default (PEBBLE's
+    disagreement-based query selection uses 3, the others 1)."""
     output: str = "tanh"
     """"tanh" bounds the per-step value to [-1, 1] (as in PEBBLE); "linear" leaves it free."""
 
@@ -92,11 +93,12 @@ class UpperConfig:
     """Upper-level gradient steps per outer iteration."""
     batch_pairs: int = 64
     """Labelled pairs per upper-level gradient step (direct term of grad F)."""
-    score_estimator: str = "mc"
+    score_estimator: str = "auto"
     """How the f-weighted score terms of grad F are estimated for neural r/c (algorithm.md s.4):
-    "mc" (Monte-Carlo successor gradients along the sampled clip; biased, see
-    docs/hypergradient-estimators.md) or "off" (drop them: a plain Bradley-Terry fit). Algorithms
-    without a hypergradient always use "off"."""
+    "lambda-only" (only the path through lambda, which needs just the cost critic: unbiased),
+    "mc" (also Monte-Carlo successor gradients along the clip: biased, see
+    docs/hypergradient-estimators.md), "auto" = the algorithm's default (cb-rlhf: lambda-only,
+    parl: mc). Algorithms without a hypergradient ignore it."""
     action_samples: int = 8
     """Actions sampled per visited state for A_c and Var_a Q_c."""
     curvature_floor: float = 1e-6
@@ -127,6 +129,8 @@ class FeedbackConfig:
     """Trajectory pairs sent for labelling every outer iteration."""
     clip_length: int = 50
     """Steps per clip (trajectory segment) shown to a labeller."""
+    clip_start_max: int = 200
+    """A clip of the current policy starts after a seeded 0..clip_start_max unrecorded steps."""
     candidates_factor: int = 4
     """For disagreement-based selection: candidates sampled per selected pair."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
@@ -151,8 +155,9 @@ class ExperimentConfig:
     """Environment steps of the inner loop per outer iteration."""
     episode_steps: int = 1000
     """Episode length limit while training."""
-    unsupervised_steps: int = 0
-    """Env steps of state-entropy pre-training before the first labels (PEBBLE uses it)."""
+    unsupervised_steps: int = -1
+    """Env steps of state-entropy pre-training before the first labels; -1 = the algorithm's
+    default (PEBBLE: half of the first outer iteration; the others: none)."""
     device: str = "auto"
     """"auto" (cuda when available), "cpu" or "cuda"."""
     torch_threads: int = 0
@@ -210,8 +215,8 @@ class ExperimentConfig:
         for name, model in (("reward_model", self.reward_model), ("cost_model", self.cost_model)):
             if model.output not in ("tanh", "linear"):
                 raise ConfigError(f"{name}.output must be 'tanh' or 'linear'")
-            if model.ensemble < 1:
-                raise ConfigError(f"{name}.ensemble must be >= 1")
+            if model.ensemble < 0:
+                raise ConfigError(f"{name}.ensemble must be >= 1 (or 0 for the default)")
         if not 0 <= self.feedback.teacher.mistake <= 1:
             raise ConfigError("feedback.teacher.mistake is a probability in [0, 1]")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -221,7 +226,7 @@ class ExperimentConfig:
         return self
 
 
-SCORE_ESTIMATORS = ("mc", "off")
+SCORE_ESTIMATORS = ("auto", "mc", "lambda-only")
 
 
 def preset(name: str) -> ExperimentConfig:
@@ -242,6 +247,7 @@ def preset(name: str) -> ExperimentConfig:
         cfg.lagrange.every = 50
         cfg.feedback.pairs_per_iter = 40
         cfg.feedback.clip_length = 50
+        cfg.feedback.clip_start_max = 100
         cfg.upper.steps_per_iter = 100
         cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3
         cfg.eval.episodes = 10
@@ -259,6 +265,7 @@ def preset(name: str) -> ExperimentConfig:
         cfg.lagrange.start_states = 32
         cfg.feedback.pairs_per_iter = 16
         cfg.feedback.clip_length = 20
+        cfg.feedback.clip_start_max = 20
         cfg.upper.steps_per_iter = 20
         cfg.upper.batch_pairs = 16
         cfg.upper.action_samples = 4

@@ -17,7 +17,8 @@ import torch
 from torch import nn
 
 from cbrlhf_core.envs.tabular import TabularCMDP, bias_bounds, random_cmdp
-from cbrlhf_core.upper.estimators import PairBatch, estimate_upper_terms
+from cbrlhf_core.losses import PairBatch
+from cbrlhf_core.upper.estimators import estimate_upper_terms
 from cbrlhf_core.upper.hypergradient import UpperTerms, combine
 
 

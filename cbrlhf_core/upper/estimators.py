@@ -20,74 +20,14 @@ printed by `cbrlhf gradcheck`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import Tensor, nn
 
+from cbrlhf_core.losses import PairBatch, discounts, log_likelihood, per_step
 from cbrlhf_core.upper.hypergradient import UpperTerms
 
 
 SCORE_ESTIMATORS = ("mc", "lambda-only")
-
-
-@dataclass
-class PairBatch:
-    """Labelled pairs (tau0, tau1) as tensors: obs (N, T, ...), actions (N, T, ...).
-
-    Labels use the paper's encoding; a mask of 0 marks a skipped ("can't tell") answer.
-    adv_c*/var_qc*: per-step cost advantage A_c(s_t, a_t) and Var_{a~pi} Q_c(s_t, a), from the
-    cost critic; needed only for the score and lower-level terms.
-    """
-
-    obs0: Tensor
-    act0: Tensor
-    obs1: Tensor
-    act1: Tensor
-    y_r: Tensor
-    m_r: Tensor
-    y_c: Tensor
-    m_c: Tensor
-    z0: Tensor
-    m_z0: Tensor
-    z1: Tensor
-    m_z1: Tensor
-    adv_c0: Tensor | None = None
-    adv_c1: Tensor | None = None
-    var_qc0: Tensor | None = None
-    var_qc1: Tensor | None = None
-
-    def __len__(self) -> int:
-        return self.y_r.shape[0]
-
-
-def discounts(length: int, gamma: float, like: Tensor) -> Tensor:
-    return gamma ** torch.arange(length, dtype=like.dtype, device=like.device)
-
-
-def log_likelihood(
-    batch: PairBatch, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float
-) -> tuple[Tensor, dict[str, Tensor]]:
-    """f(tau0, tau1) per pair (the bracket of eq. 3 plus, with a cost model, eq. 4)."""
-    T = batch.obs0.shape[1]
-    g = discounts(T, gamma, batch.y_r)
-    j_r0 = (reward_model(batch.obs0, batch.act0) * g).sum(-1)
-    j_r1 = (reward_model(batch.obs1, batch.act1) * g).sum(-1)
-    d_r = j_r0 - j_r1
-    f_r = batch.m_r * ((1 - batch.y_r) * nn.functional.logsigmoid(d_r)
-                       + batch.y_r * nn.functional.logsigmoid(-d_r))
-    parts = {"f_r": f_r, "j_r0": j_r0, "j_r1": j_r1}
-    if cost_model is None:
-        return f_r, parts
-    j_c0 = (cost_model(batch.obs0, batch.act0) * g).sum(-1)
-    j_c1 = (cost_model(batch.obs1, batch.act1) * g).sum(-1)
-    d_c = j_c0 - j_c1
-    f_c = batch.m_c * ((1 - batch.y_c) * nn.functional.logsigmoid(d_c)
-                       + batch.y_c * nn.functional.logsigmoid(-d_c))
-    f_z = (batch.m_z0 * nn.functional.logsigmoid(batch.z0 * j_c0)
-           + batch.m_z1 * nn.functional.logsigmoid(batch.z1 * j_c1))
-    parts.update(f_c=f_c, f_z=f_z, j_c0=j_c0, j_c1=j_c1)
-    return f_r + f_c + f_z, parts
 
 
 def flat_grad(out: Tensor, params: list[Tensor], retain_graph: bool = True) -> Tensor:
@@ -155,13 +95,13 @@ def estimate_upper_terms(
     fd = (f_on - f_on.mean()).detach()  # REINFORCE baseline: the score has mean zero
     if score_estimator == "mc":
         w = _successor_weights(T, gamma, like)
-        s_r0 = (reward_model(onpolicy.obs0, onpolicy.act0) * w).sum(-1)
-        s_r1 = (reward_model(onpolicy.obs1, onpolicy.act1) * w).sum(-1)
+        s_r0 = (per_step(reward_model, onpolicy.obs0, onpolicy.act0, onpolicy.step0) * w).sum(-1)
+        s_r1 = (per_step(reward_model, onpolicy.obs1, onpolicy.act1, onpolicy.step1) * w).sum(-1)
         # grad_phi log pi = (1/alpha)(M - E M)   (eq. 11)
         surrogate = surrogate - (fd * (s_r0 + s_r1)).sum() / (N * alpha)
         if cost_model is not None and lam != 0.0:
-            s_c0 = (cost_model(onpolicy.obs0, onpolicy.act0) * w).sum(-1)
-            s_c1 = (cost_model(onpolicy.obs1, onpolicy.act1) * w).sum(-1)
+            s_c0 = (per_step(cost_model, onpolicy.obs0, onpolicy.act0, onpolicy.step0) * w).sum(-1)
+            s_c1 = (per_step(cost_model, onpolicy.obs1, onpolicy.act1, onpolicy.step1) * w).sum(-1)
             # grad_psi log pi = -(lambda/alpha)(M_psi - E M_psi)
             surrogate = surrogate + lam * (fd * (s_c0 + s_c1)).sum() / (N * alpha)
     if cost_model is not None and has_critic:
@@ -177,10 +117,12 @@ def estimate_upper_terms(
         adv = torch.cat([onpolicy.adv_c0, onpolicy.adv_c1])
         obs = torch.cat([onpolicy.obs0, onpolicy.obs1])
         act = torch.cat([onpolicy.act0, onpolicy.act1])
+        steps = (None if onpolicy.step0 is None
+                 else torch.cat([onpolicy.step0, onpolicy.step1]))
         d2G_ll = float((var * g).sum(-1).mean() / alpha)
         u = g * torch.cumsum(adv, dim=-1)
-        c = cost_model(obs, act)
-        lower = ((reward_model(obs, act) * u).sum(-1).mean()
+        c = per_step(cost_model, obs, act, steps)
+        lower = ((per_step(reward_model, obs, act, steps) * u).sum(-1).mean()
                  + (c * g).sum(-1).mean() - lam / alpha * (c * u).sum(-1).mean())
         cross = flat_grad(lower, params, retain_graph=False)
         cross_phi = -cross[:n_r] / alpha  # d2G/dphi dlambda = -(1/alpha) Cov(M_phi, Q_c)

@@ -1,0 +1,42 @@
+"""The four algorithms as configurations of one trainer (algorithm.md section 6).
+
+| algorithm | learns cost (y_c, z) | Lagrangian lambda | feedback on current policy + hypergradient |
+| PEBBLE    | no                   | no                | no: replay-buffer queries by ensemble disagreement, state-entropy pre-training |
+| Safe RLHF | yes                  | yes               | no: plain Bradley-Terry fits of r and c |
+| PARL      | no                   | no                | yes (reward only) |
+| CB-RLHF   | yes                  | yes               | yes, with Proposition 1 and eq. 9-10 |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    name: str
+    learns_cost: bool
+    lagrangian: bool
+    on_policy_queries: bool
+    hypergradient: bool
+    score_estimator: str = "lambda-only"
+    """Estimator of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
+    disagreement_queries: bool = False
+    default_ensemble: int = 1
+    unsupervised_pretrain: bool = False
+
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    "cb-rlhf": AlgorithmSpec("cb-rlhf", learns_cost=True, lagrangian=True,
+                             on_policy_queries=True, hypergradient=True),
+    "safe-rlhf": AlgorithmSpec("safe-rlhf", learns_cost=True, lagrangian=True,
+                               on_policy_queries=False, hypergradient=False),
+    # PARL's hypergradient is the policy-dependence of F through phi, which only the Monte-Carlo
+    # successor estimator provides (there is no lambda path without a cost).
+    "parl": AlgorithmSpec("parl", learns_cost=False, lagrangian=False, on_policy_queries=True,
+                          hypergradient=True, score_estimator="mc"),
+    "pebble": AlgorithmSpec("pebble", learns_cost=False, lagrangian=False,
+                            on_policy_queries=False, hypergradient=False,
+                            disagreement_queries=True, default_ensemble=3,
+                            unsupervised_pretrain=True),
+}

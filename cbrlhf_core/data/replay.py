@@ -1,0 +1,116 @@
+"""Replay buffer of the lower level, with the learned reward and cost as relabelled columns.
+
+r_phi and c_psi change at every upper-level update, so stored rewards must not be the values
+from collection time. The buffer keeps r_hat and c_hat columns and `relabel()` recomputes all of
+them whenever a model changes; new transitions are labelled by the current models when added.
+A sampled batch therefore always carries the current models' values -- the same numbers as
+recomputing at sampling time, at one batched forward pass per model update instead of one per
+SAC step. Storage is torch tensors, so sampling is a few index operations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cbrlhf_core.data.trajectory import Trajectory
+
+
+class SACBatch(NamedTuple):
+    obs: Tensor
+    act: Tensor
+    rew: Tensor
+    cost: Tensor
+    next_obs: Tensor
+    done: Tensor
+
+
+_FLOAT_FIELDS = ("obs", "act", "next_obs", "done", "r_gt", "c_gt", "r_hat", "c_hat", "qpos", "qvel")
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, nq: int, nv: int,
+                 device: torch.device | str = "cpu", seed: int = 0):
+        self.capacity, self.device = capacity, torch.device(device)
+        shapes = {"obs": obs_dim, "act": act_dim, "next_obs": obs_dim, "qpos": nq, "qvel": nv}
+        self.data: dict[str, Tensor] = {}
+        for name in _FLOAT_FIELDS:
+            dim = shapes.get(name)
+            shape = (capacity,) if dim is None else (capacity, dim)
+            self.data[name] = torch.zeros(shape, dtype=torch.float32, device=self.device)
+        self.data["episode"] = torch.zeros(capacity, dtype=torch.int64, device=self.device)
+        self.data["step"] = torch.zeros(capacity, dtype=torch.int64, device=self.device)
+        self.pos, self.size = 0, 0
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, **values) -> None:
+        i = self.pos
+        for name, value in values.items():
+            self.data[name][i] = torch.as_tensor(value, dtype=self.data[name].dtype)
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int) -> SACBatch:
+        idx = torch.randint(0, self.size, (batch_size,), generator=self.generator,
+                            device=self.device)
+        d = self.data
+        return SACBatch(d["obs"][idx], d["act"][idx], d["r_hat"][idx], d["c_hat"][idx],
+                        d["next_obs"][idx], d["done"][idx])
+
+    def sample_obs(self, n: int) -> Tensor:
+        idx = torch.randint(0, self.size, (n,), generator=self.generator, device=self.device)
+        return self.data["obs"][idx]
+
+    @torch.no_grad()
+    def relabel(self, fn: Callable[[Tensor, Tensor], Tensor], column: str,
+                chunk: int = 16384) -> None:
+        """Recompute `column` ("r_hat" or "c_hat") with fn(obs, act) for every stored step."""
+        for start in range(0, self.size, chunk):
+            end = min(start + chunk, self.size)
+            self.data[column][start:end] = fn(self.data["obs"][start:end],
+                                              self.data["act"][start:end])
+
+    def segments(self, n: int, length: int, rng: np.random.Generator, env: str,
+                 policy_version: int) -> list[Trajectory]:
+        """n clips of `length` consecutive steps inside one stored episode (PEBBLE's queries)."""
+        if self.size < length:
+            raise ValueError(f"the replay buffer holds {self.size} steps; a clip needs {length}")
+        d = {k: v[: self.size].cpu().numpy() for k, v in self.data.items()}
+        out: list[Trajectory] = []
+        for _ in range(100 * n):
+            if len(out) == n:
+                break
+            i = int(rng.integers(0, self.size - length + 1))
+            j = i + length - 1
+            if d["episode"][i] != d["episode"][j] or d["step"][j] - d["step"][i] != length - 1:
+                continue
+            sl = slice(i, j + 1)
+            tail = j + 1 if j + 1 < self.size and d["episode"][j + 1] == d["episode"][j] else j
+            out.append(Trajectory(
+                env=env, obs=d["obs"][sl], actions=d["act"][sl], rewards=d["r_gt"][sl],
+                costs=d["c_gt"][sl],
+                qpos=np.concatenate([d["qpos"][sl], d["qpos"][tail:tail + 1]]),
+                qvel=np.concatenate([d["qvel"][sl], d["qvel"][tail:tail + 1]]),
+                seed=int(d["episode"][i]), policy_version=policy_version,
+                start_step=int(d["step"][i]), meta={"source": "replay"}))
+        if len(out) < n:
+            raise ValueError(f"could not find {n} clips of {length} steps inside stored episodes")
+        return out
+
+    def state_dict(self) -> dict:
+        return {"data": {k: v[: self.size].cpu().clone() for k, v in self.data.items()},
+                "pos": self.pos, "size": self.size, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pos, self.size = state["pos"], state["size"]
+        for k, v in state["data"].items():
+            self.data[k][: self.size] = v.to(self.device)
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,114 @@
+"""The preference losses of the paper, in its label encoding (algorithm.md section 2).
+
+- eq. 3: L_r = -E[(1-y_r) log s(J_r(t0)-J_r(t1)) + y_r log s(J_r(t1)-J_r(t0))]
+- eq. 4: L_c = -E[(1-y_c) log s(J_c(t0)-J_c(t1)) + y_c log s(J_c(t1)-J_c(t0))
+                  + log s(z0 J_c(t0)) + log s(z1 J_c(t1))]
+y_r = 1 means tau1 is better; y_c = 1 means tau0 is SAFER (the paper's inversion: loss 4 is
+written for it); z = 1 means the clip violates the constraint, -1 that it does not. "Equal" is
+y = 0.5 (a soft Bradley-Terry target); a skipped answer has mask 0 and adds nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor, nn
+from torch.nn.functional import logsigmoid
+
+
+@dataclass
+class PairBatch:
+    """Labelled pairs (tau0, tau1) as tensors: obs (N, T, ...), actions (N, T, ...).
+
+    step0/step1 (N, T) mark real steps (1) and padding after an early termination (0).
+    adv_c*/var_qc*: per-step cost advantage A_c(s_t, a_t) and Var_{a~pi} Q_c(s_t, a) from the
+    cost critic; only the hypergradient needs them.
+    """
+
+    obs0: Tensor
+    act0: Tensor
+    obs1: Tensor
+    act1: Tensor
+    y_r: Tensor
+    m_r: Tensor
+    y_c: Tensor
+    m_c: Tensor
+    z0: Tensor
+    m_z0: Tensor
+    z1: Tensor
+    m_z1: Tensor
+    step0: Tensor | None = None
+    step1: Tensor | None = None
+    adv_c0: Tensor | None = None
+    adv_c1: Tensor | None = None
+    var_qc0: Tensor | None = None
+    var_qc1: Tensor | None = None
+
+    def __len__(self) -> int:
+        return self.y_r.shape[0]
+
+    def index(self, idx: Tensor) -> PairBatch:
+        return PairBatch(**{f.name: None if getattr(self, f.name) is None
+                            else getattr(self, f.name)[idx] for f in fields(self)})
+
+    def to(self, device) -> PairBatch:
+        return PairBatch(**{f.name: None if getattr(self, f.name) is None
+                            else getattr(self, f.name).to(device) for f in fields(self)})
+
+
+def discounts(length: int, gamma: float, like: Tensor) -> Tensor:
+    return gamma ** torch.arange(length, dtype=like.dtype, device=like.device)
+
+
+def per_step(model: nn.Module, obs: Tensor, act: Tensor, step_mask: Tensor | None) -> Tensor:
+    out = model(obs, act)
+    return out if step_mask is None else out * step_mask
+
+
+def preference_loglik(j0: Tensor, j1: Tensor, y: Tensor, mask: Tensor) -> Tensor:
+    """(1-y) log s(j0 - j1) + y log s(j1 - j0), per pair, 0 where the answer was skipped."""
+    d = j0 - j1
+    return mask * ((1 - y) * logsigmoid(d) + y * logsigmoid(-d))
+
+
+def violation_loglik(j: Tensor, z: Tensor, mask: Tensor) -> Tensor:
+    """log s(z J_c): calibrates the cost so that J_c(tau) > 0 iff tau violates (threshold 0)."""
+    return mask * logsigmoid(z * j)
+
+
+def log_likelihood(
+    batch: PairBatch, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """f(tau0, tau1) per pair: the bracket of eq. 3 plus, with a cost model, that of eq. 4."""
+    g = discounts(batch.obs0.shape[1], gamma, batch.y_r)
+    j_r0 = (per_step(reward_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
+    j_r1 = (per_step(reward_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
+    f_r = preference_loglik(j_r0, j_r1, batch.y_r, batch.m_r)
+    parts = {"f_r": f_r, "j_r0": j_r0, "j_r1": j_r1}
+    if cost_model is None:
+        return f_r, parts
+    j_c0 = (per_step(cost_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
+    j_c1 = (per_step(cost_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
+    f_c = preference_loglik(j_c0, j_c1, batch.y_c, batch.m_c)
+    f_z = violation_loglik(j_c0, batch.z0, batch.m_z0) + violation_loglik(j_c1, batch.z1, batch.m_z1)
+    parts.update(f_c=f_c, f_z=f_z, j_c0=j_c0, j_c1=j_c1)
+    return f_r + f_c + f_z, parts
+
+
+def reward_loss(batch: PairBatch, reward_model: nn.Module, gamma: float = 1.0) -> Tensor:
+    """Eq. 3, averaged over the pairs whose y_r was answered."""
+    f, _ = log_likelihood(batch, reward_model, None, gamma)
+    return -f.sum() / batch.m_r.sum().clamp(min=1)
+
+
+def cost_loss(batch: PairBatch, cost_model: nn.Module, gamma: float = 1.0) -> Tensor:
+    """Eq. 4, averaged over the pairs (skipped answers contribute nothing)."""
+    g = discounts(batch.obs0.shape[1], gamma, batch.y_r)
+    j_c0 = (per_step(cost_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
+    j_c1 = (per_step(cost_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
+    f = (preference_loglik(j_c0, j_c1, batch.y_c, batch.m_c)
+         + violation_loglik(j_c0, batch.z0, batch.m_z0)
+         + violation_loglik(j_c1, batch.z1, batch.m_z1))
+    answered = ((batch.m_c + batch.m_z0 + batch.m_z1) > 0).to(f.dtype).sum().clamp(min=1)
+    return -f.sum() / answered

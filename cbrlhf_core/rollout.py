@@ -1,0 +1,91 @@
+"""Rollouts of the current policy: clips for labelling, deterministic in (policy, seed).
+
+A clip starts after a seeded number of unrecorded steps (so clips show the middle of episodes,
+not only their start) and records obs, actions, ground-truth reward and cost, and the MuJoCo
+state before every step. The same (policy weights, seed) always give the same clip, so a
+retried rollout task reproduces its result instead of creating a new one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from cbrlhf_core.config import ExperimentConfig
+from cbrlhf_core.data.trajectory import Trajectory
+from cbrlhf_core.envs import ConstrainedEnv, CostSpec, make_env
+
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+def make_experiment_env(cfg: ExperimentConfig, **kwargs) -> ConstrainedEnv:
+    cost = CostSpec(kind=cfg.cost.kind, threshold=cfg.cost.threshold, quantity=cfg.cost.quantity)
+    return make_env(cfg.env, cost, max_episode_steps=cfg.episode_steps, **kwargs)
+
+
+def rollout_clip(env: ConstrainedEnv, policy: Policy, *, seed: int, clip_length: int,
+                 skip_steps: int, policy_version: int, env_name: str) -> Trajectory:
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    for _ in range(skip_steps):
+        obs, _, terminated, truncated, _ = env.step(policy(obs))
+        if terminated or truncated:  # too short an episode for this start: start over, recorded
+            obs, _ = env.reset(seed=seed + 1)
+            skip_steps = 0
+            break
+    observations, actions, rewards, costs, qpos, qvel = [], [], [], [], [], []
+    terminated = False
+    for _ in range(clip_length):
+        q, v = env.get_state()
+        qpos.append(q)
+        qvel.append(v)
+        action = policy(obs)
+        observations.append(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+        costs.append(info["cost"])
+        if terminated or truncated:
+            break
+    q, v = env.get_state()
+    qpos.append(q)
+    qvel.append(v)
+    return Trajectory(
+        env=env_name, obs=np.asarray(observations, dtype=np.float32),
+        actions=np.asarray(actions, dtype=np.float32),
+        rewards=np.asarray(rewards, dtype=np.float64), costs=np.asarray(costs, dtype=np.float64),
+        qpos=np.asarray(qpos), qvel=np.asarray(qvel), seed=seed, policy_version=policy_version,
+        start_step=skip_steps, terminated=bool(terminated))
+
+
+class LocalRollout:
+    """Clips from an actor's weights, in this process (the Ray rollout workers wrap the same)."""
+
+    def __init__(self, cfg: ExperimentConfig, actor_factory: Callable[[], torch.nn.Module]):
+        self.cfg = cfg
+        self.env = make_experiment_env(cfg)
+        self.actor = actor_factory()
+
+    def __call__(self, actor_state: dict, policy_version: int,
+                 seeds: Sequence[int]) -> list[Trajectory]:
+        self.actor.load_state_dict(actor_state)
+        fb = self.cfg.feedback
+        out = []
+        for seed in seeds:
+            gen = torch.Generator().manual_seed(int(seed))
+            skip = int(np.random.default_rng(int(seed)).integers(0, fb.clip_start_max + 1))
+
+            @torch.no_grad()
+            def policy(obs, gen=gen):
+                o = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+                return self.actor.sample(o, generator=gen)[0][0].numpy()
+
+            out.append(rollout_clip(self.env, policy, seed=int(seed),
+                                    clip_length=fb.clip_length, skip_steps=skip,
+                                    policy_version=policy_version, env_name=self.cfg.env))
+        return out
+
+    def close(self) -> None:
+        self.env.close()
