@@ -22,6 +22,7 @@ test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
 demo: install
+	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf train --env Swimmer --algo cb-rlhf --preset demo --out runs/demo
 
 bench: install

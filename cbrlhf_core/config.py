@@ -97,8 +97,8 @@ class UpperConfig:
     """How the f-weighted score terms of grad F are estimated for neural r/c (algorithm.md s.4):
     "lambda-only" (only the path through lambda, which needs just the cost critic: unbiased),
     "mc" (also Monte-Carlo successor gradients along the clip: biased, see
-    docs/hypergradient-estimators.md), "auto" = the algorithm's default (cb-rlhf: lambda-only,
-    parl: mc). Algorithms without a hypergradient ignore it."""
+    docs/hypergradient-estimators.md), "auto" = the algorithm's default (lambda-only).
+    Algorithms without a hypergradient ignore it."""
     action_samples: int = 8
     """Actions sampled per visited state for A_c and Var_a Q_c."""
     curvature_floor: float = 1e-6

@@ -42,7 +42,7 @@ def _richardson_gradient(fun, x: np.ndarray, h: float) -> np.ndarray:
     lambda*(psi) can be strongly curved, so plain central differences are the weak link."""
     grad = np.empty_like(x)
     for i in range(x.size):
-        def central(step: float) -> float:
+        def central(step: float, i: int = i) -> float:
             e = np.zeros_like(x)
             e[i] = step
             return (fun(x + e) - fun(x - e)) / (2 * step)

@@ -100,6 +100,92 @@ def envs(
     console.print(table)
 
 
+@app.command()
+def train(
+    env: Annotated[str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")] = (
+        "Swimmer"),
+    algo: Annotated[str, typer.Option(help="cb-rlhf, safe-rlhf, parl or pebble.")] = "cb-rlhf",
+    preset_name: Annotated[str, typer.Option(
+        "--preset", help="Starting configuration: paper, demo or test.")] = "paper",
+    steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
+    steps_per_iter: Annotated[int | None, typer.Option(
+        help="Environment steps per outer iteration.")] = None,
+    labels_per_iter: Annotated[int | None, typer.Option(
+        help="Trajectory pairs labelled per outer iteration.")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    overrides: Annotated[list[str] | None, typer.Option(
+        "--set", help="Any setting as key=value, e.g. --set sac.lr=3e-4 (repeatable).")] = None,
+    out: Annotated[str | None, typer.Option(help="Run directory (metrics, checkpoint, plots).")] = (
+        None),
+    resume: Annotated[bool, typer.Option(
+        help="Continue the run in --out from its checkpoint.")] = False,
+) -> None:
+    """Run one experiment in this process with the synthetic oracle (no Ray, no HTTP)."""
+    from pathlib import Path
+
+    from cbrlhf_core.config import ConfigError, apply_overrides, preset
+    from cbrlhf_core.envs import get_task
+    from cbrlhf_core.feedback import SyntheticOracle
+    from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
+    from cbrlhf_core.trainer import Trainer
+
+    try:
+        cfg = preset(preset_name)
+        cfg.env, cfg.algo, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
+        if steps is not None:
+            cfg.total_steps = steps
+        if steps_per_iter is not None:
+            cfg.steps_per_iter = steps_per_iter
+        if labels_per_iter is not None:
+            cfg.feedback.pairs_per_iter = labels_per_iter
+        apply_overrides(cfg, overrides or [])
+        cfg.validate()
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+    out_dir = Path(out) if out else Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}"
+    checkpoint = out_dir / "checkpoint.pt"
+    if resume and not checkpoint.is_file():
+        _fail(f"--resume: there is no checkpoint at {checkpoint}")
+    if not resume and (out_dir / "metrics.jsonl").exists():
+        _fail(f"{out_dir} already holds a run; pass --resume to continue it or choose another --out")
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    oracle = SyntheticOracle(cfg.feedback.teacher, seed=cfg.seed)
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+
+    def on_iteration(m: dict) -> None:
+        status = (f"steps {m['env_steps']}  labels {m['labels/used']}  "
+                  f"return {m.get('eval/return', float('nan')):.1f}  "
+                  f"viol {m.get('eval/violation_rate', float('nan')):.2f}  "
+                  f"lambda {m.get('lagrange/lambda', 0.0):.3f}")
+        progress.update(task, completed=m["iteration"], status=status)
+
+    if resume:
+        trainer = Trainer.resume(checkpoint, oracle, out_dir=out_dir, on_iteration=on_iteration)
+    else:
+        trainer = Trainer(cfg, oracle, out_dir=out_dir, on_iteration=on_iteration)
+    console.print(f"{cfg.algo} on {cfg.env}: {cfg.iterations} outer iterations of "
+                  f"{cfg.steps_per_iter} env steps, {cfg.feedback.pairs_per_iter} pairs each; "
+                  f"device {trainer.device}; run directory {out_dir}")
+    with progress:
+        task = progress.add_task("outer iterations", total=cfg.iterations,
+                                 completed=trainer.iteration, status="")
+        history = trainer.run()
+    trainer.close()
+    table = Table(title=f"{cfg.algo} on {cfg.env} (seed {cfg.seed})")
+    for _, name, _ in SUMMARY_COLUMNS:
+        table.add_column(name, justify="right")
+    for row in summary_rows(history):
+        table.add_row(*row)
+    console.print(table)
+    plot = write_plots(history, out_dir, title=f"{cfg.algo} on {cfg.env}")
+    console.print(f"metrics: {out_dir / 'metrics.jsonl'}  checkpoint: {checkpoint}"
+                  + (f"  plots: {plot}" if plot else ""))
+
+
 def main() -> None:  # pragma: no cover
     app()
 

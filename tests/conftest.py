@@ -1,10 +1,8 @@
-import os
 
 import numpy as np
 import pytest
 import torch
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")
 torch.set_num_threads(1)
 
 

@@ -31,10 +31,14 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                              on_policy_queries=True, hypergradient=True),
     "safe-rlhf": AlgorithmSpec("safe-rlhf", learns_cost=True, lagrangian=True,
                                on_policy_queries=False, hypergradient=False),
-    # PARL's hypergradient is the policy-dependence of F through phi, which only the Monte-Carlo
-    # successor estimator provides (there is no lambda path without a cost).
+    # PARL's hypergradient is the policy-dependence of F through phi. With a neural reward only
+    # the Monte-Carlo successor estimator ("mc") provides it, and on the tabular check that
+    # estimate is further from the exact hypergradient than leaving it out (relative error 1-3
+    # vs 0.2-0.6, docs/hypergradient-estimators.md); on HalfCheetah it also stops the reward
+    # from learning. So PARL drops it by default and keeps its other trait, labels on the
+    # current policy; --set upper.score_estimator=mc restores it.
     "parl": AlgorithmSpec("parl", learns_cost=False, lagrangian=False, on_policy_queries=True,
-                          hypergradient=True, score_estimator="mc"),
+                          hypergradient=True),
     "pebble": AlgorithmSpec("pebble", learns_cost=False, lagrangian=False,
                             on_policy_queries=False, hypergradient=False,
                             disagreement_queries=True, default_ensemble=3,

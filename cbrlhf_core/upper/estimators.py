@@ -26,7 +26,6 @@ from torch import Tensor, nn
 from cbrlhf_core.losses import PairBatch, discounts, log_likelihood, per_step
 from cbrlhf_core.upper.hypergradient import UpperTerms
 
-
 SCORE_ESTIMATORS = ("mc", "lambda-only")
 
 

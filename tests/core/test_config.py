@@ -1,0 +1,37 @@
+import pytest
+
+from cbrlhf_core.config import ConfigError, apply_overrides, from_dict, preset, to_dict
+
+
+def test_overrides_reach_nested_fields_with_types():
+    cfg = apply_overrides(preset("test"), ["sac.lr=3e-4", "feedback.teacher.mistake=0.1",
+                                           "sac.hidden=64,64", "algo=parl",
+                                           "cost.threshold=none", "sac.learn_temperature=false"])
+    assert cfg.sac.lr == 3e-4 and cfg.feedback.teacher.mistake == 0.1
+    assert cfg.sac.hidden == (64, 64) and cfg.algo == "parl"
+    assert cfg.cost.threshold is None and cfg.sac.learn_temperature is False
+
+
+def test_round_trip():
+    cfg = preset("demo")
+    assert to_dict(from_dict(to_dict(cfg))) == to_dict(cfg)
+
+
+@pytest.mark.parametrize("override,message", [
+    ("sac.lr", "key=value"), ("sac.batch_size=1.5", "expects int"),
+    ("upper.nothing=1", "unknown setting"), ("sac=3", "is a section"),
+])
+def test_bad_overrides(override, message):
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(preset("test"), [override])
+
+
+def test_validation_messages():
+    cfg = preset("test")
+    cfg.steps_per_iter = cfg.total_steps + 1
+    with pytest.raises(ConfigError, match="no complete outer iteration"):
+        cfg.validate()
+    cfg = preset("test")
+    cfg.upper.score_estimator = "magic"
+    with pytest.raises(ConfigError, match="score_estimator"):
+        cfg.validate()

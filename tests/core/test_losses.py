@@ -1,0 +1,78 @@
+"""Eq. 3 and eq. 4 against hand calculations, in the paper's label encoding."""
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from cbrlhf_core.losses import PairBatch, cost_loss, log_likelihood, reward_loss
+
+
+class PerStepSum(nn.Module):
+    """r(s, a) = s[0]: returns are set by hand through the observations."""
+
+    def forward(self, obs, act):
+        return obs[..., 0]
+
+
+def ls(x):  # log sigmoid
+    return -math.log1p(math.exp(-x))
+
+
+def make_batch(j0, j1, y_r=None, y_c=None, z0=None, z1=None):
+    n = len(j0)
+    obs0 = torch.tensor(j0, dtype=torch.float64).view(n, 1, 1)
+    obs1 = torch.tensor(j1, dtype=torch.float64).view(n, 1, 1)
+    act = torch.zeros(n, 1, 1, dtype=torch.float64)
+
+    def enc(vals):
+        vals = vals or [None] * n
+        y = torch.tensor([0.0 if v is None else v for v in vals], dtype=torch.float64)
+        m = torch.tensor([0.0 if v is None else 1.0 for v in vals], dtype=torch.float64)
+        return y, m
+
+    (yr, mr), (yc, mc), (a0, m0), (a1, m1) = enc(y_r), enc(y_c), enc(z0), enc(z1)
+    return PairBatch(obs0, act, obs1, act, yr, mr, yc, mc, a0, m0, a1, m1)
+
+
+def test_reward_loss_eq3_by_hand():
+    # J_r(t0) = 2, J_r(t1) = 0.5; y_r = 0 (t0 better), y_r = 1 (t1 better), y_r = 0.5 (equal)
+    b = make_batch([2.0, 2.0, 2.0], [0.5, 0.5, 0.5], y_r=[0, 1, 0.5])
+    expected = -(ls(1.5) + ls(-1.5) + 0.5 * ls(1.5) + 0.5 * ls(-1.5)) / 3
+    assert reward_loss(b, PerStepSum()).item() == pytest.approx(expected, rel=1e-12)
+
+
+def test_reward_loss_skips_unanswered_pairs():
+    b = make_batch([2.0, 7.0], [0.5, -3.0], y_r=[0, None])
+    assert reward_loss(b, PerStepSum()).item() == pytest.approx(-ls(1.5), rel=1e-12)
+
+
+def test_cost_loss_eq4_by_hand_with_the_yc_inversion():
+    # J_c(t0) = -1 (safe), J_c(t1) = 2 (violating); y_c = 1 says t0 is SAFER
+    b = make_batch([-1.0], [2.0], y_c=[1], z0=[-1], z1=[1])
+    # (1 - y_c) log s(J0 - J1) + y_c log s(J1 - J0) + log s(z0 J0) + log s(z1 J1)
+    expected = -(ls(3.0) + ls(1.0) + ls(2.0))
+    assert cost_loss(b, PerStepSum()).item() == pytest.approx(expected, rel=1e-12)
+    # the same clips with the opposite answer cost more: the encoding is not symmetric
+    flipped = make_batch([-1.0], [2.0], y_c=[0], z0=[-1], z1=[1])
+    assert cost_loss(flipped, PerStepSum()).item() > cost_loss(b, PerStepSum()).item()
+
+
+def test_cost_loss_equal_and_skip():
+    b = make_batch([0.5, 1.0], [0.5, 4.0], y_c=[0.5, None], z0=[1, None], z1=[None, -1])
+    expected = -((0.5 * ls(0.0) + 0.5 * ls(0.0) + ls(0.5)) + ls(-4.0)) / 2
+    assert cost_loss(b, PerStepSum()).item() == pytest.approx(expected, rel=1e-12)
+
+
+def test_log_likelihood_sums_eq3_and_eq4_with_discount():
+    obs0 = torch.tensor([[[1.0], [2.0]]], dtype=torch.float64)
+    obs1 = torch.tensor([[[0.0], [1.0]]], dtype=torch.float64)
+    act = torch.zeros(1, 2, 1, dtype=torch.float64)
+    one = torch.ones(1, dtype=torch.float64)
+    b = PairBatch(obs0, act, obs1, act, one * 0, one, one, one, one, one, -one, one)
+    f, parts = log_likelihood(b, PerStepSum(), PerStepSum(), gamma=0.5)
+    j0, j1 = 1.0 + 0.5 * 2.0, 0.0 + 0.5 * 1.0
+    expected = ls(j0 - j1) + ls(j1 - j0) + ls(j0) + ls(-j1)
+    assert f.item() == pytest.approx(expected, rel=1e-12)
+    assert parts["j_r0"].item() == pytest.approx(j0)

@@ -1,0 +1,131 @@
+"""The trainer loop: exact resume from a checkpoint, and short learning smoke tests."""
+
+import numpy as np
+import pytest
+import torch
+
+from cbrlhf_core.algorithms import ALGORITHMS
+from cbrlhf_core.config import preset
+from cbrlhf_core.data.trajectory import TrajectoryPair
+from cbrlhf_core.feedback import SyntheticOracle
+from cbrlhf_core.lower.sac import COST
+from cbrlhf_core.rollout import rollout_clip
+from cbrlhf_core.trainer import Trainer
+
+
+def tiny(algo: str, env: str = "Swimmer"):
+    cfg = preset("test")
+    cfg.algo, cfg.env = algo, env
+    return cfg
+
+
+def drop_times(history):
+    return [{k: v for k, v in m.items() if not k.startswith("time/")} for m in history]
+
+
+def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
+    cfg = tiny("cb-rlhf")
+    full = Trainer(cfg, SyntheticOracle(seed=0))
+    reference = drop_times(full.run())
+    full.close()
+
+    first = Trainer(tiny("cb-rlhf"), SyntheticOracle(seed=0), out_dir=tmp_path)
+    first.outer_iteration(1)
+    first.outer_iteration(2)
+    first.close()
+    resumed = Trainer.resume(tmp_path / "checkpoint.pt", SyntheticOracle(seed=0))
+    assert resumed.iteration == 2
+    history = drop_times(resumed.run())
+    resumed.close()
+    assert len(history) == len(reference) == 3
+    assert history == reference
+
+
+def test_dual_step_moves_lambda_with_the_sign_of_the_cost():
+    cfg = tiny("cb-rlhf")
+    trainer = Trainer(cfg, SyntheticOracle())
+    sac = trainer.sac
+    start = torch.zeros(8, 8)
+    with torch.no_grad():
+        sac.critic.layers[-1].bias[COST].fill_(5.0)  # Q_c > 0: the constraint is violated
+        sac.critic.layers[-1].weight[COST].zero_()
+    sac.lam = 0.0
+    assert sac.dual_step(start) == pytest.approx(5.0)
+    assert sac.lam == pytest.approx(cfg.lagrange.lr * 5.0)
+    with torch.no_grad():
+        sac.critic.layers[-1].bias[COST].fill_(-100.0)  # strictly feasible: lambda goes to 0
+    sac.dual_step(start)
+    assert sac.lam == 0.0
+    with torch.no_grad():
+        sac.critic.layers[-1].bias[COST].fill_(1e9)
+    sac.dual_step(start)
+    assert sac.lam == cfg.lagrange.lambda_max and sac.lambda_capped
+    trainer.close()
+
+
+def held_out_ranking_accuracy(trainer: Trainer, n_pairs: int = 60) -> float:
+    """Share of oracle-labelled held-out pairs (random-policy clips) the learned reward orders
+    the same way as the ground truth (ties in the ground truth are left out)."""
+    env = trainer.env
+    rng = np.random.default_rng(123)
+
+    def policy(_obs):
+        return rng.uniform(-1, 1, size=env.action_space.shape)
+
+    clips = [rollout_clip(env, policy, seed=50_000 + i, clip_length=trainer.cfg.feedback.clip_length,
+                          skip_steps=0, policy_version=0, env_name=trainer.cfg.env)
+             for i in range(2 * n_pairs)]
+    labels = SyntheticOracle().label(
+        [TrajectoryPair(clips[2 * i], clips[2 * i + 1], 0, str(i)) for i in range(n_pairs)], 0)
+    hits, total = 0, 0
+    with torch.no_grad():
+        for i, lab in enumerate(labels):
+            if lab.y_r not in (0, 1):
+                continue
+            j = [float(trainer.reward_model(torch.as_tensor(c.obs), torch.as_tensor(c.actions))
+                       .sum()) for c in (clips[2 * i], clips[2 * i + 1])]
+            hits += int((j[1] > j[0]) == (lab.y_r == 1))
+            total += 1
+    return hits / total
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["cb-rlhf", "safe-rlhf", "parl", "pebble"])
+def test_learning_smoke(algo):
+    cfg = tiny(algo, "HalfCheetah")
+    cfg.total_steps, cfg.steps_per_iter = 1200, 300
+    cfg.feedback.pairs_per_iter = 24
+    cfg.upper.steps_per_iter = 60
+    trainer = Trainer(cfg, SyntheticOracle(seed=1))
+    history = trainer.run()
+    accuracy = held_out_ranking_accuracy(trainer)
+    trainer.close()
+    assert len(history) == cfg.iterations
+    last = history[-1]
+    assert np.isfinite(last["eval/return"]) and 0 <= last["eval/violation_rate"] <= 1
+    assert last["labels/used"] == cfg.iterations * cfg.feedback.pairs_per_iter
+    # the learned reward ranks held-out oracle pairs better than chance (0.5)
+    assert accuracy > 0.6
+    if ALGORITHMS[algo].lagrangian:
+        assert "lagrange/j_c_hat" in last
+    else:
+        assert last["lagrange/lambda"] == 0.0
+    if algo == "cb-rlhf":
+        assert "upper/subdifferential_phi" in last and "upper/norm_H_phi" in last
+    if algo == "pebble":
+        assert history[0]["train/unsupervised_updates"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["cb-rlhf", "safe-rlhf"])
+def test_lambda_rises_when_the_constraint_is_violated(algo):
+    # Swimmer's random and early policies exceed the hinge-velocity limit almost always: the
+    # learned cost, fitted to z = 1 labels, makes J_c_hat > 0 and lambda must go up from 0.
+    cfg = tiny(algo, "Swimmer")
+    trainer = Trainer(cfg, SyntheticOracle(seed=0))
+    history = trainer.run()
+    trainer.close()
+    assert history[0]["eval/violation_rate"] > 0.5
+    assert cfg.lagrange.init == 0.0
+    assert history[-1]["lagrange/j_c_hat"] > 0
+    assert history[-1]["lagrange/lambda"] > 0
