@@ -36,6 +36,7 @@ def write_plots(history: list[dict], out_dir: str | Path, title: str = "") -> Pa
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     panels = [(k, label) for k, label in PLOTS if any(k in m for m in history)]
     if not panels:
@@ -48,6 +49,7 @@ def write_plots(history: list[dict], out_dir: str | Path, title: str = "") -> Pa
         ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3)
         ax.set_title(label, fontsize=10)
         ax.set_xlabel("outer iteration")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")

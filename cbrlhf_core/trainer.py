@@ -271,6 +271,7 @@ class Trainer:
         params_c = list(self.cost_model.parameters()) if self.cost_model is not None else []
         n_sub = {"phi": 0, "psi": 0}
         last: dict = {}
+        sums: dict[str, float] = {}
         for _ in range(cfg.steps_per_iter):
             idx = torch.randint(0, len(window), (min(cfg.batch_pairs, len(window)),))
             direct = window.index(idx)
@@ -311,7 +312,10 @@ class Trainer:
             self.reward_opt.step()
             if self.cost_opt is not None:
                 self.cost_opt.step()
-        out = {f"upper/{name}": v for name, v in stats.items()}
+            for name, v in stats.items():
+                sums[name] = sums.get(name, 0.0) + v
+        # losses averaged over the iteration's steps; norms and branch data from the last step
+        out = {f"upper/{name}": v / cfg.steps_per_iter for name, v in sums.items()}
         out.update(last)
         out["upper/eps_k"] = eps_k
         if use_hyper and self.cost_model is not None:

@@ -1,0 +1,33 @@
+"""Clips of the current policy: MuJoCo states recorded, deterministic in (weights, seed)."""
+
+import numpy as np
+import torch
+
+from cbrlhf_core.config import preset
+from cbrlhf_core.lower.sac import Actor
+from cbrlhf_core.rollout import LocalRollout
+
+
+def test_clips_record_states_and_are_deterministic():
+    cfg = preset("test")
+    cfg.env = "Hopper"
+    cfg.feedback.clip_length = 15
+
+    def actor():
+        torch.manual_seed(0)
+        return Actor(11, 3, (16, 16), -np.ones(3), np.ones(3))
+
+    weights = actor().state_dict()
+    rollout = LocalRollout(cfg, actor)
+    a, b = rollout(weights, 7, [11, 12])
+    again = rollout(weights, 7, [11])[0]
+    rollout.close()
+    assert len(a) <= 15 and a.qpos.shape == (len(a) + 1, 6) and a.qvel.shape == (len(a) + 1, 6)
+    assert a.policy_version == 7 and a.seed == 11 and a.env == "Hopper"
+    np.testing.assert_array_equal(a.actions, again.actions)
+    np.testing.assert_array_equal(a.qpos, again.qpos)
+    assert a.rewards.shape == a.costs.shape == (len(a),)
+    assert not np.array_equal(a.actions[:5], b.actions[:5])  # another seed, another clip
+    # the cost of the paper for Hopper reads the actions: it matches the recorded ones
+    expected = np.maximum(0.0, np.abs(a.actions) - 0.75).sum(-1)
+    np.testing.assert_allclose(a.costs, expected, rtol=1e-6)
