@@ -171,7 +171,7 @@ class Trainer:
         # a function of the checkpointed state alone, which makes resuming exact.
         obs, _ = self.env.reset(seed=int(np.random.SeedSequence([cfg.seed, k]).generate_state(1)[0]))
         self.env.action_space.seed(cfg.seed * 1000 + k)
-        self.start_obs.append(obs)
+        self.start_obs = [*self.start_obs, obs][-cfg.lagrange.start_states:]
         ep_step, dual_jc, capped, pretraining = 0, [], 0, 0
         for _ in range(cfg.steps_per_iter):
             if self.env_steps < cfg.sac.learning_starts:

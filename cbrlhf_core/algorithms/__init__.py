@@ -1,7 +1,8 @@
 """The four algorithms as configurations of one trainer (algorithm.md section 6).
 
 | algorithm | learns cost (y_c, z) | Lagrangian lambda | feedback on current policy + hypergradient |
-| PEBBLE    | no                   | no                | no: replay-buffer queries by ensemble disagreement, state-entropy pre-training |
+| PEBBLE    | no                   | no                | no: replay queries by ensemble disagreement,
+|           |                      |                   |     state-entropy pre-training |
 | Safe RLHF | yes                  | yes               | no: plain Bradley-Terry fits of r and c |
 | PARL      | no                   | no                | yes (reward only) |
 | CB-RLHF   | yes                  | yes               | yes, with Proposition 1 and eq. 9-10 |
