@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cbrlhf_core.envs.tabular import TabularCMDP, bias_bounds, random_cmdp
+from cbrlhf_core.envs.tabular import TabularCMDP, bias_bounds, pair_loglik, random_cmdp
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.upper.estimators import estimate_upper_terms
 from cbrlhf_core.upper.hypergradient import UpperTerms, combine
@@ -127,7 +127,7 @@ def _sampled_terms(cmdp, phi, psi, lam, n_pairs, rng, estimator) -> UpperTerms:
     if estimator == "exact-score":
         j_r0, j_c0, _, _ = cmdp.returns(phi, psi, s0, a0)
         j_r1, j_c1, _, _ = cmdp.returns(phi, psi, s1, a1)
-        f = _pair_loglik_diag(j_r0, j_c0, j_r1, j_c1, lab)
+        f = pair_loglik(j_r0, j_c0, j_r1, j_c1, lab)
         fd = f - f.mean()
         m_phi = sol.m_phi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_phi)[:, :, None]
         m_psi = sol.m_psi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_psi)[:, :, None]
@@ -138,16 +138,6 @@ def _sampled_terms(cmdp, phi, psi, lam, n_pairs, rng, estimator) -> UpperTerms:
         out.grad_F_psi = out.grad_F_psi - fd @ score_psi / n_pairs
         out.grad_F_lambda = -float(fd @ score_lam / n_pairs)
     return out
-
-
-def _pair_loglik_diag(j_r0, j_c0, j_r1, j_c1, lab) -> np.ndarray:
-    def log_sigmoid(x):
-        return -np.logaddexp(0.0, -x)
-
-    d_r, d_c = j_r0 - j_r1, j_c0 - j_c1
-    return ((1 - lab["y_r"]) * log_sigmoid(d_r) + lab["y_r"] * log_sigmoid(-d_r)
-            + (1 - lab["y_c"]) * log_sigmoid(d_c) + lab["y_c"] * log_sigmoid(-d_c)
-            + log_sigmoid(lab["z0"] * j_c0) + log_sigmoid(lab["z1"] * j_c1))
 
 
 def run_gradcheck(settings: GradcheckSettings) -> dict:

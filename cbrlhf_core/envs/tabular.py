@@ -244,18 +244,22 @@ class TabularCMDP:
                           lam, nu)
 
 
-def _pair_loglik(j_r: np.ndarray, j_c: np.ndarray, lab: dict[str, np.ndarray]) -> np.ndarray:
-    """f(tau_i, tau_j) for all pairs: the log-likelihood inside eq. 3 + eq. 4."""
-    d_r = j_r[:, None] - j_r[None, :]
-    d_c = j_c[:, None] - j_c[None, :]
+def pair_loglik(j_r0, j_c0, j_r1, j_c1, lab: dict[str, np.ndarray]) -> np.ndarray:
+    """f(tau0, tau1), the log-likelihood inside eq. 3 + eq. 4, elementwise (broadcasts)."""
+    d_r, d_c = j_r0 - j_r1, j_c0 - j_c1
     return (
         (1 - lab["y_r"]) * _log_sigmoid(d_r)
         + lab["y_r"] * _log_sigmoid(-d_r)
         + (1 - lab["y_c"]) * _log_sigmoid(d_c)
         + lab["y_c"] * _log_sigmoid(-d_c)
-        + _log_sigmoid(lab["z0"] * j_c[:, None])
-        + _log_sigmoid(lab["z1"] * j_c[None, :])
+        + _log_sigmoid(lab["z0"] * j_c0)
+        + _log_sigmoid(lab["z1"] * j_c1)
     )
+
+
+def _pair_loglik(j_r: np.ndarray, j_c: np.ndarray, lab: dict[str, np.ndarray]) -> np.ndarray:
+    """f(tau_i, tau_j) for all pairs (i, j)."""
+    return pair_loglik(j_r[:, None], j_c[:, None], j_r[None, :], j_c[None, :], lab)
 
 
 def random_cmdp(
