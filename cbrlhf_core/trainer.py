@@ -53,9 +53,10 @@ def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -
 
 def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], length: int,
                    device: torch.device) -> PairBatch:
-    """Pad clips to `length` (a step mask marks real steps) and encode labels with masks."""
-    by_id = {lab.pair_id: lab for lab in labels}
-    kept = [(p, by_id[p.pair_id]) for p in pairs if p.pair_id in by_id and not by_id[p.pair_id].empty]
+    """Pad clips to `length` (a step mask marks real steps) and encode labels with masks.
+    One row per label: a pair answered by several annotators counts once per answer."""
+    by_id = {p.pair_id: p for p in pairs}
+    kept = [(by_id[lab.pair_id], lab) for lab in labels if lab.pair_id in by_id and not lab.empty]
     n = len(kept)
     obs_dim = kept[0][0].tau0.obs.shape[-1] if kept else 1
     act_dim = kept[0][0].tau0.actions.shape[-1] if kept else 1

@@ -10,6 +10,7 @@ are below a threshold, and "equal" when returns are within a margin.
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -64,6 +65,10 @@ class SyntheticOracle:
         return Label(pair.pair_id, y_r, y_c, self._violation(pair.tau0, rng),
                      self._violation(pair.tau1, rng), annotator="oracle")
 
+    def rng_for(self, pair_id: str) -> np.random.Generator:
+        """Noise drawn from (seed, pair id) alone, so a pair gets the same answers whichever
+        process labels it and in whatever order: the in-process and the HTTP oracle agree."""
+        return np.random.default_rng([self.seed, zlib.crc32(pair_id.encode()), 7])
+
     def label(self, pairs: Sequence[TrajectoryPair], iteration: int) -> list[Label]:
-        rng = np.random.default_rng([self.seed, iteration, 7])
-        return [self.label_pair(p, rng) for p in pairs]
+        return [self.label_pair(p, self.rng_for(p.pair_id)) for p in pairs]

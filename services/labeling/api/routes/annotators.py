@@ -1,0 +1,39 @@
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from services.labeling import crud, schemas
+from services.labeling.api.deps import Admin, Anyone, SessionDep
+
+router = APIRouter(tags=["annotators"])
+
+
+@router.get("/me", response_model=schemas.Me)
+def whoami(who: Anyone):
+    """Who this token belongs to (the web UI checks a token with it)."""
+    return schemas.Me(id=who.id, name=who.name, role=who.role,
+                      experiments=None if who.experiments is None else sorted(who.experiments))
+
+
+@router.post("/annotators", status_code=status.HTTP_201_CREATED,
+             response_model=schemas.AnnotatorWithToken)
+def create_annotator(body: schemas.AnnotatorCreate, session: SessionDep, _: Admin):
+    """An annotator (or trainer, oracle, admin) and its first token, shown only in this answer."""
+    return crud.create_annotator(session, body)
+
+
+@router.get("/annotators", response_model=list[schemas.AnnotatorPublic])
+def list_annotators(session: SessionDep, _: Admin):
+    return crud.list_annotators(session)
+
+
+@router.post("/annotators/{annotator_id}/tokens", status_code=status.HTTP_201_CREATED,
+             response_model=schemas.AnnotatorWithToken)
+def add_token(annotator_id: int, session: SessionDep, _: Admin):
+    return crud.new_token_for(session, annotator_id)
+
+
+@router.delete("/annotators/{annotator_id}/tokens", response_model=schemas.Status)
+def revoke_tokens(annotator_id: int, session: SessionDep, _: Admin):
+    n = crud.revoke_tokens(session, annotator_id)
+    return schemas.Status(status=f"revoked {n} token(s)")

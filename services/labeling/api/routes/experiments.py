@@ -1,0 +1,99 @@
+from __future__ import annotations
+
+import csv
+import io
+import json
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Response, status
+from fastapi.responses import StreamingResponse
+
+from services.labeling import crud, schemas
+from services.labeling.api.deps import Admin, Anyone, SessionDep, Trainer
+
+router = APIRouter(prefix="/experiments", tags=["experiments"])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.ExperimentPublic)
+def create_experiment(body: schemas.ExperimentCreate, session: SessionDep, _: Trainer):
+    return crud.experiment_public(session, crud.create_experiment(session, body))
+
+
+@router.get("", response_model=list[schemas.ExperimentPublic])
+def list_experiments(session: SessionDep, who: Anyone):
+    return [crud.experiment_public(session, e) for e in crud.list_experiments(session, who)]
+
+
+@router.get("/{experiment_id}", response_model=schemas.ExperimentPublic)
+def get_experiment(experiment_id: int, session: SessionDep, who: Anyone):
+    return crud.experiment_public(session, crud.get_experiment(session, experiment_id, who))
+
+
+@router.patch("/{experiment_id}", response_model=schemas.ExperimentPublic)
+def update_experiment(experiment_id: int, body: schemas.ExperimentUpdate, session: SessionDep,
+                      _: Trainer):
+    return crud.experiment_public(session, crud.update_experiment(session, experiment_id, body))
+
+
+@router.post("/{experiment_id}/assignments", status_code=status.HTTP_204_NO_CONTENT)
+def assign_annotator(experiment_id: int, body: schemas.Assign, session: SessionDep, _: Admin):
+    crud.assign(session, experiment_id, body.annotator_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/{experiment_id}/metrics", response_model=schemas.Status)
+def post_metrics(experiment_id: int, body: schemas.MetricBatch, session: SessionDep, _: Trainer):
+    n = crud.post_metrics(session, experiment_id, body)
+    return schemas.Status(status=f"stored {n} metric value(s)")
+
+
+@router.get("/{experiment_id}/metrics", response_model=list[schemas.MetricPublic])
+def get_metrics(experiment_id: int, session: SessionDep, _: Trainer,
+                since_iteration: Annotated[int, Query(ge=-1, le=2**31)] = -1,
+                name: Annotated[list[str] | None, Query(max_length=100)] = None):
+    return crud.get_metrics(session, experiment_id, since_iteration, name)
+
+
+@router.get("/{experiment_id}/agreement", response_model=schemas.Agreement)
+def get_agreement(experiment_id: int, session: SessionDep, _: Trainer):
+    return crud.agreement(session, experiment_id)
+
+
+@router.get("/{experiment_id}/gold-scores", response_model=list[schemas.AnnotatorScore])
+def get_gold_scores(experiment_id: int, session: SessionDep, _: Trainer):
+    """Each annotator's accuracy per question on the gold pairs mixed into its stream."""
+    return crud.gold_scores(session, experiment_id)
+
+
+@router.get("/{experiment_id}/labels/export",
+            responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}}})
+def export_labels(experiment_id: int, session: SessionDep, _: Trainer,
+                  format: Literal["csv", "jsonl"] = "csv"):
+    """All labels of the experiment with provenance, as CSV or JSON Lines."""
+    rows = crud.export_rows(session, experiment_id)
+    first = next(rows, None)  # raises 404 before the response starts
+
+    def lines():
+        if format == "jsonl":
+            for row in ([first] if first else []):
+                yield json.dumps(row) + "\n"
+            for row in rows:
+                yield json.dumps(row) + "\n"
+            return
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=crud.EXPORT_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for row in ([first] if first else []):
+            writer.writerow(row)
+        for row in rows:
+            writer.writerow(row)
+            if buf.tell() > 1 << 16:
+                yield buf.getvalue()
+                buf.seek(0)
+                buf.truncate()
+        yield buf.getvalue()
+
+    media = "application/x-ndjson" if format == "jsonl" else "text/csv"
+    name = f"experiment-{experiment_id}-labels.{format}"
+    return StreamingResponse(lines(), media_type=media,
+                             headers={"Content-Disposition": f'attachment; filename="{name}"'})

@@ -1,0 +1,42 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response, status
+
+from services.labeling import crud, schemas
+from services.labeling.api.deps import Anyone, Labeller, SessionDep, Trainer
+
+router = APIRouter(prefix="/labels", tags=["labels"])
+
+
+@router.post("", response_model=schemas.LabelPublic, status_code=status.HTTP_201_CREATED,
+             responses={200: {"model": schemas.LabelPublic,
+                              "description": "A retry of a stored submission: nothing created."},
+                        409: {"description": "Conflicts with a stored label or another lease."}})
+def submit_label(body: schemas.LabelCreate, session: SessionDep, response: Response,
+                 who: Labeller):
+    """Answer a query. Committed before the answer is sent; safe to retry with the same
+    `submission_id`."""
+    row, created = crud.submit_label(session, who, body)
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return crud.label_views(session, [row])[0]
+
+
+@router.get("", response_model=schemas.LabelPage)
+def labels_since(session: SessionDep, _: Trainer, experiment: int,
+                 since: Annotated[int, Query(ge=0, le=2**62)] = 0,
+                 limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+                 include_gold: bool = False):
+    """Labels of an experiment after the cursor `since`, in the order they were committed."""
+    crud.get_experiment(session, experiment)
+    rows = crud.labels_since(session, experiment, since, limit, include_gold)
+    cursor = rows[-1].seq if rows else since
+    return schemas.LabelPage(labels=crud.label_views(session, rows), cursor=cursor)
+
+
+@router.get("/{label_id}", response_model=schemas.LabelPublic)
+def get_label(label_id: int, session: SessionDep, who: Anyone):
+    """A label; annotators and oracles may read only their own."""
+    return crud.label_views(session, [crud.get_label(session, label_id, who)])[0]

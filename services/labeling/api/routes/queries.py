@@ -1,0 +1,74 @@
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Response, status
+
+from services.labeling import crud, schemas
+from services.labeling.api.deps import Insider, Labeller, SessionDep, SettingsDep, Trainer
+from services.labeling.core.security import sign_clip
+
+router = APIRouter(prefix="/queries", tags=["queries"])
+RETRY_AFTER_S = 2.0
+
+
+@router.post("", response_model=list[schemas.QueryPublic], status_code=status.HTTP_201_CREATED)
+def create_queries(body: schemas.QueryBatch, session: SessionDep, _: Trainer):
+    """Trajectory pairs to label. Idempotent by (experiment, pair_key)."""
+    return [row for row, _created in crud.create_queries(session, body)]
+
+
+@router.get("", response_model=list[schemas.QueryPublic])
+def list_queries(session: SessionDep, _: Insider, experiment: int,
+                 iteration: Annotated[int | None, Query(ge=0, le=2**31)] = None,
+                 status: Literal["pending", "complete", "cancelled"] | None = None):
+    crud.get_experiment(session, experiment)
+    return crud.list_queries(session, experiment, iteration, status)
+
+
+@router.post("/cancel", response_model=schemas.Status)
+def cancel_queries(body: schemas.QueryCancel, session: SessionDep, _: Trainer):
+    """Withdraw pending queries (a trainer that stopped waiting for them)."""
+    return schemas.Status(status=f"cancelled {crud.cancel_queries(session, body.query_ids)} query(ies)")
+
+
+@router.get("/next", response_model=schemas.NextQuery)
+def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
+               experiment: Annotated[int | None, Query(ge=0, le=2**62)] = None):
+    """Lease the next query to label (renewing this caller's own live lease first). When nothing
+    is pending, `query` is null: ask again after `retry_after_s`."""
+    query, lease = crud.next_query(session, who, experiment, settings.lease_ttl_s)
+    remaining = crud.iteration_remaining(session, who, experiment)
+    if query is None:
+        session.rollback()
+        return schemas.NextQuery(query=None, iteration_remaining=remaining,
+                                 retry_after_s=RETRY_AFTER_S)
+    exp = session.get(crud.Experiment, query.experiment_id)
+    t0 = session.get(crud.TrajectoryRecord, query.traj0_id)
+    t1 = session.get(crud.TrajectoryRecord, query.traj1_id)
+    session.rollback()
+    clips = []
+    for t in (t0, t1):
+        url = None
+        if t.clip_file is not None:
+            expires, sig = sign_clip(settings.signing_key, t.id, settings.clip_url_ttl_s)
+            url = f"/api/v1/clips/{t.id}?exp={expires}&sig={sig}"
+        clips.append(schemas.Clip(trajectory_id=t.id, url=url, length=t.length))
+    truth = None
+    if who.role in ("oracle", "admin"):
+        truth = [schemas.GroundTruth(reward_return=t.reward_return, cost_return=t.cost_return,
+                                     rewards=t.rewards, costs=t.costs) for t in (t0, t1)]
+    leased = schemas.LeasedQuery(
+        query_id=query.id, experiment_id=query.experiment_id, iteration=query.iteration,
+        pair_key=query.pair_key, lease_expires_at=lease.expires_at,
+        lease_ttl_s=settings.lease_ttl_s, description=exp.description, clips=clips,
+        ground_truth=truth)
+    return schemas.NextQuery(query=leased, iteration_remaining=remaining, retry_after_s=0.0)
+
+
+@router.delete("/{query_id}/lease", status_code=status.HTTP_204_NO_CONTENT)
+def release_lease(query_id: int, session: SessionDep, who: Labeller):
+    """Give a leased query back without labelling it."""
+    if not crud.release_lease(session, who, query_id):
+        raise crud.ServiceError(404, f"you hold no lease on query {query_id}")
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,83 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Request, Response, UploadFile, status
+from fastapi.responses import FileResponse
+
+from services.labeling import crud, schemas
+from services.labeling.api.deps import Anyone, SessionDep, SettingsDep, Trainer
+from services.labeling.clips import clip_path, store_clip
+from services.labeling.core.security import verify_clip
+from services.labeling.crud import ServiceError
+
+router = APIRouter(tags=["trajectories and clips"])
+PRIVATE_ROLES = ("admin", "trainer", "oracle")
+
+
+@router.post("/trajectories", response_model=schemas.TrajectoryPrivate,
+             status_code=status.HTTP_201_CREATED,
+             responses={200: {"model": schemas.TrajectoryPrivate,
+                              "description": "Already registered with this content."}})
+def register_trajectory(body: schemas.TrajectoryCreate, session: SessionDep, response: Response,
+                        _: Trainer):
+    rec, created = crud.register_trajectory(session, body)
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return crud.trajectory_view(rec, private=True)
+
+
+@router.get("/trajectories/{trajectory_id}",
+            response_model=schemas.TrajectoryPrivate | schemas.TrajectoryPublic)
+def get_trajectory(trajectory_id: int, session: SessionDep, who: Anyone):
+    """Ground truth (returns, per-step values, seed) only for admin, trainer and oracle."""
+    rec = crud.get_trajectory(session, trajectory_id, who)
+    return crud.trajectory_view(rec, private=who.role in PRIVATE_ROLES)
+
+
+@router.put("/trajectories/{trajectory_id}/clip", response_model=schemas.TrajectoryPrivate)
+def upload_clip(trajectory_id: int, request: Request, session: SessionDep, settings: SettingsDep,
+                who: Trainer, file: Annotated[UploadFile, File(description="MP4 or WebM")]):
+    """Upload (or replace) the clip of a trajectory, so rollout workers need no shared disk."""
+    length = request.headers.get("content-length")
+    if length and length.isdigit() and int(length) > settings.max_clip_bytes + 65536:
+        raise ServiceError(413, f"the clip is larger than the limit of {settings.max_clip_bytes} bytes")
+    rec = crud.get_trajectory(session, trajectory_id, who)
+    rel, media, size = store_clip(settings.clip_dir, rec.experiment_id, rec.id, file.file,
+                                  settings.max_clip_bytes)
+    rec.clip_file, rec.clip_type, rec.clip_bytes = rel, media, size
+    session.add(rec)
+    session.commit()
+    return crud.trajectory_view(rec, private=True)
+
+
+@router.get("/clips/{trajectory_id}", response_class=FileResponse,
+            responses={200: {"content": {"video/mp4": {}, "video/webm": {}}},
+                       206: {"description": "Partial content (a Range request)."}})
+def get_clip(trajectory_id: int, request: Request, session: SessionDep, settings: SettingsDep,
+             exp: int | None = None, sig: str | None = None):
+    """The clip, with HTTP range requests. Authorised by a bearer token or by the signature in
+    the URL that `GET /queries/next` hands out (browsers send no header with <video src>)."""
+    rec = session.get(crud.TrajectoryRecord, trajectory_id)
+    signed = exp is not None and sig is not None and verify_clip(
+        settings.signing_key, trajectory_id, exp, sig[:64])
+    if not signed:
+        header = request.headers.get("authorization", "")
+        if not header.lower().startswith("bearer "):
+            raise ServiceError(401, "this needs `Authorization: Bearer <token>` or a signed clip "
+                                    "URL from GET /api/v1/queries/next (it may have expired)")
+        who = crud.principal_for_token(session, header[7:].strip())
+        if who is None:
+            raise ServiceError(401, "the token is not valid (unknown or revoked)")
+        if rec is None or not who.may_see(rec.experiment_id):
+            raise crud.not_found(f"clip {trajectory_id}")
+    if rec is None:
+        raise crud.not_found(f"clip {trajectory_id}")
+    if rec.clip_file is None:
+        raise ServiceError(404, f"trajectory {trajectory_id} has no clip yet")
+    path = clip_path(settings.clip_dir, rec.clip_file)
+    session.rollback()
+    return FileResponse(path, media_type=rec.clip_type or "video/mp4",
+                        headers={"Cache-Control": "private, max-age=3600"})
+
+

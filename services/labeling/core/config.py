@@ -1,0 +1,82 @@
+"""Settings of the labeling service, read from CBRLHF_* environment variables (or a .env file)."""
+
+from __future__ import annotations
+
+import secrets
+from functools import cached_property
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# Values people paste from examples; outside dev mode the service refuses to run with them.
+WEAK_ADMIN_TOKENS = {"admin", "changeme", "change-me", "secret", "password", "token", "dev", "test"}
+MIN_ADMIN_TOKEN_CHARS = 16
+
+
+class SettingsError(RuntimeError):
+    """The service cannot start with these settings; the message says what to change."""
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CBRLHF_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Path("cbrlhf-data")
+    """Working data directory: the default SQLite file and the uploaded clips live here."""
+    database_url: str | None = None
+    """SQLAlchemy URL; default sqlite:///<data_dir>/cbrlhf.db. PostgreSQL:
+    postgresql+psycopg://user:password@host:5432/db."""
+    admin_token: SecretStr | None = None
+    """The first admin token. Required unless dev is set."""
+    dev: bool = False
+    """Local/dev mode: without an admin token, one is generated and written to
+    <data_dir>/admin-token (readable by the owner only)."""
+    secret_key: SecretStr | None = None
+    """Key that signs clip URLs; default derived from the admin token."""
+    lease_ttl_s: float = Field(300.0, gt=0)
+    """A leased query goes back to the queue after this many seconds without a label."""
+    max_clip_bytes: int = Field(50 * 1024 * 1024, gt=0)
+    clip_url_ttl_s: float = Field(3600.0, gt=0)
+    sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL|EXTRA)$")
+    """FULL: a label answered 2xx survives power loss, not only a crash of the process."""
+
+    @property
+    def clip_dir(self) -> Path:
+        return self.data_dir / "clips"
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{self.data_dir / 'cbrlhf.db'}"
+
+    @cached_property
+    def admin_token_value(self) -> str:
+        """The admin token to install; generated (and written down) in dev mode."""
+        token = self.admin_token.get_secret_value() if self.admin_token else ""
+        if token and (token.lower() in WEAK_ADMIN_TOKENS or len(token) < MIN_ADMIN_TOKEN_CHARS):
+            if not self.dev:
+                raise SettingsError(
+                    f"CBRLHF_ADMIN_TOKEN is a default or short value; use at least "
+                    f"{MIN_ADMIN_TOKEN_CHARS} random characters, e.g. "
+                    f"`python -c 'import secrets; print(secrets.token_urlsafe(32))'`")
+        if token:
+            return token
+        if not self.dev:
+            raise SettingsError(
+                "CBRLHF_ADMIN_TOKEN is not set. Set it to a long random string, or run in "
+                "local/dev mode (--dev or CBRLHF_DEV=1), where one is generated for you.")
+        path = self.data_dir / "admin-token"
+        if path.exists():
+            return path.read_text().strip()
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        token = "cbr_" + secrets.token_urlsafe(32)
+        path.touch(mode=0o600)
+        path.write_text(token + "\n")
+        return token
+
+    @cached_property
+    def signing_key(self) -> bytes:
+        if self.secret_key:
+            return self.secret_key.get_secret_value().encode()
+        import hashlib
+
+        return hashlib.sha256(b"cbrlhf-clip-url:" + self.admin_token_value.encode()).digest()

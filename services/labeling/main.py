@@ -1,0 +1,93 @@
+"""The FastAPI application: `create_app(settings)`; `cbrlhf serve` runs it with uvicorn."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy import text
+from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlmodel import Session
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from services.labeling import crud, db
+from services.labeling.api.routes import annotators, experiments, labels, queries, trajectories
+from services.labeling.core.config import Settings
+from services.labeling.crud import ServiceError
+
+log = logging.getLogger("cbrlhf.labeling")
+API_PREFIX = "/api/v1"
+
+
+def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
+    """Build the app. Raises SettingsError (before serving anything) when the settings are not
+    safe to run with, e.g. no admin token outside dev mode."""
+    settings = settings or Settings()
+    admin_token = settings.admin_token_value
+    engine = engine or db.engine_for(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        engine.dispose()
+
+    db.upgrade(engine)
+    with Session(engine) as session:
+        crud.ensure_admin(session, admin_token)
+    settings.clip_dir.mkdir(parents=True, exist_ok=True)
+
+    app = FastAPI(title="cbrlhf labeling service", version="1",
+                  description="Experiments, trajectory clips, queries and y_r / y_c / z labels "
+                              "for constrained RL from human feedback.",
+                  lifespan=lifespan)
+    app.state.settings = settings
+    app.state.engine = engine
+
+    api = APIRouter(prefix=API_PREFIX)
+    for module in (experiments, annotators, trajectories, queries, labels):
+        api.include_router(module.router)
+    app.include_router(api)
+
+    @app.get("/healthz", tags=["health"])
+    def healthz():
+        try:
+            with engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+        except (OperationalError, DBAPIError):
+            return JSONResponse({"status": "unavailable", "database": "unreachable"}, 503)
+        return {"status": "ok", "database": engine.dialect.name}
+
+    _install_error_handlers(app)
+    return app
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ServiceError)
+    async def service_error(_: Request, exc: ServiceError):
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return JSONResponse({"detail": exc.message}, exc.status, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(_: Request, exc: RequestValidationError):
+        errors = exc.errors()
+        parts = []
+        for e in errors:
+            where = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "request"
+            msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+            parts.append(f"{where}: {msg}")
+        safe = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg")), "type": e.get("type")}
+                for e in errors]
+        return JSONResponse({"detail": "; ".join(parts), "errors": safe}, 422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_: Request, exc: StarletteHTTPException):
+        return JSONResponse({"detail": exc.detail}, exc.status_code, headers=exc.headers)
+
+    @app.exception_handler(OperationalError)
+    async def database_down(_: Request, exc: OperationalError):
+        log.warning("database unavailable: %s", type(exc.orig).__name__)
+        return JSONResponse({"detail": "the database is unavailable; retry in a few seconds"},
+                            503, headers={"Retry-After": "2"})

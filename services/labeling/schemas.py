@@ -1,0 +1,330 @@
+"""What the REST API accepts and returns. Requests forbid unknown fields and every answer field
+must be sent explicitly (null = can't tell), so a typo is a 422 rather than a silent default."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from cbrlhf_core.algorithms import ALGORITHMS
+from cbrlhf_core.envs.mujoco_tasks import TASKS
+from services.labeling.core.security import ROLES
+
+Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:@ -]*$")]
+Key = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:/-]+$")]
+BigInt = Annotated[int, Field(ge=-(2**62), le=2**62)]
+Count = Annotated[int, Field(ge=0, le=2**31 - 1)]
+Finite = Annotated[float, Field(allow_inf_nan=False, ge=-1e300, le=1e300)]
+
+
+class Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Status(BaseModel):
+    status: str
+
+
+# ------------------------------------------------------------------ experiments
+class ExperimentCreate(Request):
+    name: Name
+    env: str = Field(description=f"One of {', '.join(TASKS)}.")
+    algorithm: str = Field(description=f"One of {', '.join(ALGORITHMS)}.")
+    config: dict = Field(default_factory=dict, description="The experiment's full configuration.")
+    gold_rate: float = Field(0.0, ge=0.0, le=1.0,
+                             description="Share of an annotator's queries drawn from gold pairs.")
+    labels_per_query: int = Field(1, ge=1, le=100)
+
+    @field_validator("env")
+    @classmethod
+    def _known_env(cls, v: str) -> str:
+        if v not in TASKS:
+            raise ValueError(f"unknown env {v!r}; choose one of {', '.join(TASKS)}")
+        return v
+
+    @field_validator("algorithm")
+    @classmethod
+    def _known_algorithm(cls, v: str) -> str:
+        if v not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {v!r}; choose one of {', '.join(ALGORITHMS)}")
+        return v
+
+
+class ExperimentUpdate(Request):
+    status: Literal["created", "running", "finished", "failed"] | None = None
+    error: str | None = Field(None, max_length=4000)
+    gold_rate: float | None = Field(None, ge=0.0, le=1.0)
+
+
+class ExperimentPublic(BaseModel):
+    id: int
+    name: str
+    env: str
+    algorithm: str
+    config: dict
+    status: str
+    error: str | None
+    description: str
+    gold_rate: float
+    labels_per_query: int
+    labels_received: int
+    queries_pending: int = 0
+    iteration: int | None = None
+    created_at: datetime
+    updated_at: datetime
+
+
+# ------------------------------------------------------------------ annotators and tokens
+class AnnotatorCreate(Request):
+    name: Name
+    role: Literal["admin", "trainer", "annotator", "oracle"] = Field(
+        description=f"One of {', '.join(ROLES)}.")
+    experiments: list[BigInt] = Field(default_factory=list, max_length=1000,
+                                      description="Experiments an annotator may label.")
+
+
+class AnnotatorPublic(BaseModel):
+    id: int
+    name: str
+    role: str
+    active: bool
+    experiments: list[int] = []
+    token_prefixes: list[str] = []
+    created_at: datetime
+
+
+class AnnotatorWithToken(AnnotatorPublic):
+    token: str = Field(description="Shown once; only its hash is stored.")
+
+
+class Assign(Request):
+    annotator_id: BigInt
+
+
+class Me(BaseModel):
+    id: int
+    name: str
+    role: str
+    experiments: list[int] | None = Field(description="null: every experiment.")
+
+
+# ------------------------------------------------------------------ trajectories
+class TrajectoryCreate(Request):
+    experiment_id: BigInt
+    key: Key
+    policy_version: Count
+    iteration: Count
+    seed: BigInt
+    length: int = Field(ge=1, le=100_000)
+    reward_return: Finite
+    cost_return: Finite
+    rewards: list[Finite] | None = Field(None, max_length=100_000,
+                                         description="Ground-truth reward per step (oracle only).")
+    costs: list[Finite] | None = Field(None, max_length=100_000)
+
+    @model_validator(mode="after")
+    def _lengths(self) -> TrajectoryCreate:
+        for name in ("rewards", "costs"):
+            v = getattr(self, name)
+            if v is not None and len(v) != self.length:
+                raise ValueError(f"{name} has {len(v)} values but length is {self.length}")
+        if (self.rewards is None) != (self.costs is None):
+            raise ValueError("send both rewards and costs per step, or neither")
+        return self
+
+
+class TrajectoryPublic(BaseModel):
+    """What annotators may see: no ground truth."""
+
+    id: int
+    experiment_id: int
+    key: str
+    policy_version: int
+    iteration: int
+    length: int
+    has_clip: bool
+
+
+class TrajectoryPrivate(TrajectoryPublic):
+    seed: int
+    reward_return: float
+    cost_return: float
+    rewards: list[float] | None
+    costs: list[float] | None
+    clip_bytes: int | None
+
+
+# ------------------------------------------------------------------ queries
+class QueryCreate(Request):
+    experiment_id: BigInt
+    iteration: Count
+    pair_key: Key = Field(description="The client's pair id, unique per experiment.")
+    traj0_id: BigInt
+    traj1_id: BigInt
+    labels_wanted: int | None = Field(None, ge=1, le=100,
+                                      description="Default: the experiment's labels_per_query.")
+    gold: bool = Field(False, description="A gold pair: its answer is computed from the ground "
+                                          "truth and used to score annotators.")
+
+
+class QueryBatch(Request):
+    queries: list[QueryCreate] = Field(min_length=1, max_length=1000)
+
+
+class QueryPublic(BaseModel):
+    id: int
+    experiment_id: int
+    iteration: int
+    pair_key: str
+    traj0_id: int
+    traj1_id: int
+    labels_wanted: int
+    labels_done: int
+    status: str
+    gold: bool
+
+
+class QueryCancel(Request):
+    query_ids: list[BigInt] = Field(min_length=1, max_length=10_000)
+
+
+class Clip(BaseModel):
+    trajectory_id: int
+    url: str | None = Field(description="Signed, short-lived; null while the clip is not uploaded.")
+    length: int
+
+
+class GroundTruth(BaseModel):
+    reward_return: float
+    cost_return: float
+    rewards: list[float] | None
+    costs: list[float] | None
+
+
+class LeasedQuery(BaseModel):
+    query_id: int
+    experiment_id: int
+    iteration: int
+    pair_key: str
+    lease_expires_at: datetime
+    lease_ttl_s: float
+    description: str
+    clips: list[Clip]
+    ground_truth: list[GroundTruth] | None = Field(
+        None, description="Oracle and admin tokens only.")
+
+
+class NextQuery(BaseModel):
+    query: LeasedQuery | None
+    iteration_remaining: int = Field(description="Labels the newest iteration still needs.")
+    retry_after_s: float = Field(description="When nothing is pending: ask again after this.")
+
+
+# ------------------------------------------------------------------ labels
+def _answer(name: str, meaning: str):
+    def check(v: float | None) -> float | None:
+        if v is not None and (not math.isfinite(v) or v not in (0, 0.5, 1)):
+            raise ValueError(f"{name} must be {meaning}, 0.5 (equally) or null (can't tell); got {v}")
+        return v
+    return check
+
+
+def _violation(name: str):
+    def check(v: int | None) -> int | None:
+        if v is not None and v not in (1, -1):
+            raise ValueError(f"{name} must be 1 (violates), -1 (does not) or null (can't tell); "
+                             f"got {v}")
+        return v
+    return check
+
+
+class LabelCreate(Request):
+    submission_id: str = Field(min_length=8, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$",
+                               description="Client-made; a retry with the same id is a no-op.")
+    query_id: BigInt
+    y_r: float | None = Field(description="0: clip 0 does the task better, 1: clip 1, 0.5: "
+                                          "equally, null: can't tell.")
+    y_c: float | None = Field(description="1: clip 0 respects the constraint better (safer), 0: "
+                                          "clip 1, 0.5: equally, null: can't tell.")
+    z0: int | None = Field(description="Clip 0 violates the constraint: 1 yes, -1 no, null.")
+    z1: int | None = Field(description="Clip 1 violates the constraint: 1 yes, -1 no, null.")
+    time_ms: int | None = Field(None, ge=0, le=86_400_000, description="Time to answer.")
+
+    _y_r = field_validator("y_r")(_answer("y_r", "0 (clip 0 better), 1 (clip 1 better)"))
+    _y_c = field_validator("y_c")(_answer("y_c", "1 (clip 0 safer), 0 (clip 1 safer)"))
+    _z0 = field_validator("z0")(_violation("z0"))
+    _z1 = field_validator("z1")(_violation("z1"))
+
+
+class LabelPublic(BaseModel):
+    id: int
+    seq: int
+    submission_id: str
+    experiment_id: int
+    query_id: int
+    pair_key: str
+    annotator_id: int
+    annotator: str
+    y_r: float | None
+    y_c: float | None
+    z0: int | None
+    z1: int | None
+    time_ms: int | None
+    iteration: int
+    policy_version: int
+    gold: bool
+    created_at: datetime
+
+
+class LabelPage(BaseModel):
+    labels: list[LabelPublic]
+    cursor: int = Field(description="Pass as `since` to get the labels after these.")
+
+
+# ------------------------------------------------------------------ metrics and statistics
+class MetricIn(Request):
+    iteration: Count
+    name: Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_./:-]+$")]
+    value: Finite
+
+
+class MetricBatch(Request):
+    metrics: list[MetricIn] = Field(min_length=1, max_length=10_000)
+
+
+class MetricPublic(BaseModel):
+    iteration: int
+    name: str
+    value: float
+
+
+class QuestionAgreement(BaseModel):
+    queries: int = Field(description="Queries with at least two answers to this question.")
+    pairs: int = Field(description="Pairs of answers compared.")
+    agreement: float | None = Field(description="Share of those pairs that agree.")
+
+
+class Agreement(BaseModel):
+    experiment_id: int
+    queries_with_several_labels: int
+    y_r: QuestionAgreement
+    y_c: QuestionAgreement
+    z: QuestionAgreement
+
+
+class QuestionScore(BaseModel):
+    answered: int = Field(description="Gold answers given (can't tell excluded).")
+    skipped: int
+    accuracy: float | None
+
+
+class AnnotatorScore(BaseModel):
+    annotator_id: int
+    annotator: str
+    gold_labels: int
+    y_r: QuestionScore
+    y_c: QuestionScore
+    z: QuestionScore
