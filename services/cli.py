@@ -186,6 +186,172 @@ def train(
                   + (f"  plots: {plot}" if plot else ""))
 
 
+# ------------------------------------------------------------------ the labeling service
+def _settings(database_url: str | None, data_dir: str | None, dev: bool):
+    from pydantic import ValidationError
+
+    from services.labeling.core.config import Settings
+
+    kwargs: dict = {}
+    if database_url:
+        kwargs["database_url"] = database_url
+    if data_dir:
+        kwargs["data_dir"] = data_dir
+    if dev:
+        kwargs["dev"] = True
+    try:
+        return Settings(**kwargs)
+    except ValidationError as exc:
+        _fail("bad setting: " + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
+                                          for e in exc.errors()))
+
+
+DatabaseUrl = Annotated[str | None, typer.Option(
+    help="SQLAlchemy URL (also CBRLHF_DATABASE_URL); default: SQLite in the data directory.")]
+DataDir = Annotated[str | None, typer.Option(
+    help="Data directory for the SQLite file and the clips (also CBRLHF_DATA_DIR).")]
+
+
+@app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
+    database_url: DatabaseUrl = None,
+    data_dir: DataDir = None,
+    dev: Annotated[bool, typer.Option(
+        "--dev", help="Local/dev mode: generate an admin token if CBRLHF_ADMIN_TOKEN is unset.")] = False,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
+) -> None:
+    """Run the labeling service (REST API under /api/v1, docs at /docs). Migrations run first."""
+    import uvicorn
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from services.labeling.core.config import SettingsError
+    from services.labeling.main import create_app
+
+    settings = _settings(database_url, data_dir, dev)
+    try:
+        application = create_app(settings)
+    except SettingsError as exc:
+        _fail(str(exc))
+    except SQLAlchemyError as exc:
+        _fail(f"cannot open the database {_redact(settings.resolved_database_url)}: "
+              f"{type(exc.orig or exc).__name__}: {str(exc.orig or exc).strip().splitlines()[0]}")
+    if settings.dev and not settings.admin_token:
+        console.print(f"dev mode: the admin token is in {settings.data_dir / 'admin-token'}")
+    console.print(f"labeling service on http://{host}:{port} (API docs: /docs), database "
+                  f"{_redact(settings.resolved_database_url)}")
+    uvicorn.run(application, host=host, port=port, log_level=log_level)
+
+
+def _redact(url: str) -> str:
+    """A database URL without its password, for messages and logs."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # noqa: BLE001 - an unparseable URL is shown as a placeholder
+        return "<database url>"
+
+
+db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+
+@db_app.command("upgrade")
+def db_upgrade(database_url: DatabaseUrl = None, data_dir: DataDir = None,
+               revision: Annotated[str, typer.Option(help="Target revision.")] = "head") -> None:
+    """Apply the migrations up to REVISION (the service also does this when it starts)."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from services.labeling import db
+
+    settings = _settings(database_url, data_dir, dev=True)
+    engine = db.engine_for(settings)
+    try:
+        before = db.current_revision(engine)
+        db.upgrade(engine, revision)
+        after = db.current_revision(engine)
+    except SQLAlchemyError as exc:
+        _fail(f"cannot migrate {_redact(settings.resolved_database_url)}: {exc.orig or exc}")
+    console.print(f"{_redact(settings.resolved_database_url)}: schema {before or 'empty'} -> {after}")
+
+
+ApiUrl = Annotated[str, typer.Option("--api", help="URL of the labeling service.",
+                                     envvar="CBRLHF_API")]
+Token = Annotated[str, typer.Option(help="Bearer token (or CBRLHF_TOKEN).", envvar="CBRLHF_TOKEN")]
+
+
+@app.command()
+def token(
+    name: Annotated[str, typer.Argument(help="Who the token is for (unique).")],
+    role: Annotated[str, typer.Option(help="annotator, trainer, oracle or admin.")] = "annotator",
+    experiment: Annotated[list[int] | None, typer.Option(
+        help="Experiment an annotator may label (repeatable).")] = None,
+    api: ApiUrl = "http://127.0.0.1:8000",
+    admin_token: Annotated[str, typer.Option(help="An admin token (or CBRLHF_ADMIN_TOKEN).",
+                                             envvar="CBRLHF_ADMIN_TOKEN")] = "",
+) -> None:
+    """Create an annotator (or trainer, oracle, admin) and print its token once."""
+    from services.labeling.client import ApiError, LabelingClient
+
+    if not admin_token:
+        _fail("--admin-token (or CBRLHF_ADMIN_TOKEN) is needed to create tokens")
+    with LabelingClient(api, admin_token, retry_s=5) as client:
+        try:
+            made = client.create_annotator(name, role, experiment or [])
+        except ApiError as exc:
+            _fail(exc.message)
+    console.print(f"{made['role']} {made['name']} (id {made['id']}); token, shown only now:")
+    print(made["token"])
+
+
+@app.command()
+def oracle(
+    api: ApiUrl = "http://127.0.0.1:8000",
+    token: Token = "",
+    teacher: Annotated[list[str] | None, typer.Option(
+        help="rational, stochastic, mistake, myopic, skip or equal (repeatable; combined).")] = None,
+    beta: Annotated[float | None, typer.Option(help="Bradley-Terry rationality (stochastic).")] = None,
+    mistake: Annotated[float | None, typer.Option(help="Probability of flipping an answer.")] = None,
+    gamma: Annotated[float | None, typer.Option(help="Myopic discount.")] = None,
+    skip_threshold: Annotated[float | None, typer.Option(help="Skip below this return.")] = None,
+    equal_threshold: Annotated[float | None, typer.Option(help="Equal within this margin.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the teachers' noise.")] = 0,
+    experiment: Annotated[int | None, typer.Option(help="Only this experiment.")] = None,
+    max_labels: Annotated[int | None, typer.Option(help="Stop after this many labels.")] = None,
+    idle_exit: Annotated[float | None, typer.Option(
+        help="Stop after this many seconds with nothing to label.")] = None,
+) -> None:
+    """Label pending queries over HTTP with the synthetic oracle (a token with role oracle)."""
+    from cbrlhf_core.feedback.oracle import teacher_from_names
+    from services.labeling.client import ApiError, LabelingClient
+    from services.oracle import run_oracle
+
+    if not token:
+        _fail("--token (or CBRLHF_TOKEN) is needed: a token with role oracle")
+    try:
+        cfg = teacher_from_names(teacher or ["rational"], beta=beta, mistake=mistake, gamma=gamma,
+                                 skip_threshold=skip_threshold, equal_threshold=equal_threshold)
+    except (TypeError, ValueError) as exc:
+        _fail(str(exc))
+    with LabelingClient(api, token) as client:
+        try:
+            me = client.me()
+            if me["role"] != "oracle":
+                _fail(f"the token belongs to {me['name']}, role {me['role']}; the oracle needs "
+                      f"role oracle")
+            console.print(f"oracle {me['name']} labelling at {api} ({cfg})")
+            n = run_oracle(client, cfg, seed=seed, experiment=experiment, max_labels=max_labels,
+                           idle_exit_s=idle_exit)
+        except ApiError as exc:
+            _fail(str(exc))
+        except KeyboardInterrupt:
+            n = None
+    if n is not None:
+        console.print(f"gave {n} label(s)")
+
+
 def main() -> None:  # pragma: no cover
     app()
 

@@ -72,3 +72,36 @@ class SyntheticOracle:
 
     def label(self, pairs: Sequence[TrajectoryPair], iteration: int) -> list[Label]:
         return [self.label_pair(p, self.rng_for(p.pair_id)) for p in pairs]
+
+
+# Named teachers for the command line (B-Pref's defaults where it has them; thresholds are
+# absolute, in return units of a 50-step clip).
+TEACHERS: dict[str, dict] = {
+    "rational": {},
+    "stochastic": {"beta": 1.0},
+    "mistake": {"mistake": 0.1},
+    "myopic": {"gamma": 0.9},
+    "skip": {"skip_threshold": 0.5},
+    "equal": {"equal_threshold": 0.1},
+}
+
+
+def teacher_from_names(names: Sequence[str], **overrides: float | None) -> TeacherConfig:
+    """Combine named teachers (e.g. ["stochastic", "myopic"]), then explicit overrides."""
+    fields: dict[str, float] = {}
+    for name in names:
+        if name not in TEACHERS:
+            raise ValueError(f"unknown teacher {name!r}; choose from {', '.join(TEACHERS)}")
+        fields.update(TEACHERS[name])
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    return TeacherConfig(**fields)
+
+
+def trajectory_from_returns(rewards: Sequence[float], costs: Sequence[float],
+                            policy_version: int = 0) -> Trajectory:
+    """A trajectory holding only what the oracle reads: the per-step ground truth."""
+    r, c = np.asarray(rewards, float), np.asarray(costs, float)
+    n = len(r)
+    return Trajectory(env="", obs=np.zeros((n, 0)), actions=np.zeros((n, 0)), rewards=r, costs=c,
+                      qpos=np.zeros((n + 1, 0)), qvel=np.zeros((n + 1, 0)), seed=0,
+                      policy_version=policy_version)

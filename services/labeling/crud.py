@@ -12,9 +12,13 @@ from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
+import numpy as np
+
 from cbrlhf_core.config import TeacherConfig
+from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.envs.mujoco_tasks import CostSpec
 from cbrlhf_core.feedback import SyntheticOracle
+from cbrlhf_core.feedback.oracle import trajectory_from_returns
 from services.labeling import schemas
 from services.labeling.core.security import hash_token, new_token
 from services.labeling.models import (
@@ -263,16 +267,9 @@ def trajectory_view(rec: TrajectoryRecord, private: bool):
 # ------------------------------------------------------------------ queries and leases
 def gold_answer(t0: TrajectoryRecord, t1: TrajectoryRecord) -> tuple:
     """The rational oracle's answer from the stored ground truth (per-step values if present)."""
-    from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
-    import numpy as np
-
-    def as_traj(t: TrajectoryRecord) -> Trajectory:
-        rewards = np.asarray(t.rewards if t.rewards is not None else [t.reward_return], float)
-        costs = np.asarray(t.costs if t.costs is not None else [t.cost_return], float)
-        n = len(rewards)
-        return Trajectory(env="", obs=np.zeros((n, 1)), actions=np.zeros((n, 1)), rewards=rewards,
-                          costs=costs, qpos=np.zeros((n + 1, 1)), qvel=np.zeros((n + 1, 1)),
-                          seed=t.seed, policy_version=t.policy_version)
+    def as_traj(t: TrajectoryRecord):
+        return trajectory_from_returns(t.rewards if t.rewards is not None else [t.reward_return],
+                                       t.costs if t.costs is not None else [t.cost_return])
 
     pair = TrajectoryPair(as_traj(t0), as_traj(t1), t0.iteration, "gold")
     lab = SyntheticOracle(TeacherConfig()).label_pair(pair, np.random.default_rng(0))

@@ -1,0 +1,60 @@
+"""The synthetic oracle as an HTTP client: it leases queries like any annotator (role oracle),
+reads the ground truth the service shows to oracles only, and answers with the core oracle's
+teachers. Its answers for a pair depend only on (seed, pair key), so they equal what the
+in-process oracle gives for the same pairs."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from cbrlhf_core.config import TeacherConfig
+from cbrlhf_core.data.trajectory import TrajectoryPair
+from cbrlhf_core.feedback import SyntheticOracle
+from cbrlhf_core.feedback.oracle import trajectory_from_returns
+from services.labeling.client import ApiError, LabelingClient, new_submission_id
+
+
+def answer(oracle: SyntheticOracle, leased: dict):
+    truth = leased["ground_truth"]
+    if truth is None:
+        raise ApiError(403, "the service shows no ground truth to this token: the oracle needs a "
+                            "token with role oracle")
+    trajs = [trajectory_from_returns(t["rewards"] if t["rewards"] is not None else [t["reward_return"]],
+                                     t["costs"] if t["costs"] is not None else [t["cost_return"]])
+             for t in truth]
+    pair = TrajectoryPair(trajs[0], trajs[1], leased["iteration"], leased["pair_key"])
+    return oracle.label_pair(pair, oracle.rng_for(leased["pair_key"]))
+
+
+def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
+               experiment: int | None = None, max_labels: int | None = None,
+               idle_exit_s: float | None = None, poll_s: float | None = None,
+               on_label: Callable[[dict], None] | None = None,
+               should_stop: Callable[[], bool] = lambda: False) -> int:
+    """Label pending queries until `max_labels` are given, nothing was pending for `idle_exit_s`
+    seconds, or `should_stop()`; returns the number of labels given."""
+    oracle = SyntheticOracle(teacher, seed=seed)
+    given = 0
+    idle_since = time.monotonic()
+    while not should_stop() and (max_labels is None or given < max_labels):
+        nxt = client.next_query(experiment)
+        leased = nxt["query"]
+        if leased is None:
+            if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
+                break
+            time.sleep(poll_s if poll_s is not None else nxt["retry_after_s"])
+            continue
+        lab = answer(oracle, leased)
+        try:
+            stored = client.submit_label(leased["query_id"], lab.y_r, lab.y_c, lab.z0, lab.z1,
+                                         submission_id=new_submission_id())
+        except ApiError as exc:
+            if exc.status != 409:  # 409: the query was withdrawn or filled meanwhile
+                raise
+            continue
+        given += 1
+        idle_since = time.monotonic()
+        if on_label is not None:
+            on_label(stored)
+    return given
