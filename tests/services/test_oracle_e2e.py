@@ -1,0 +1,169 @@
+"""End to end over loopback: `cbrlhf serve` (uvicorn), the HTTP oracle (`cbrlhf oracle` and
+in-process clients) and the trainer-side HTTP feedback source, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from cbrlhf_core.config import preset
+from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
+from cbrlhf_core.feedback import SyntheticOracle
+from cbrlhf_core.feedback.oracle import teacher_from_names
+from cbrlhf_core.trainer import Trainer
+from services.labeling.client import LabelingClient
+from services.oracle import run_oracle
+from services.trainer.feedback import HttpFeedbackSource
+from tests.pg import free_port
+from tests.services.conftest import ADMIN_TOKEN
+
+CBRLHF = str(Path(sys.executable).with_name("cbrlhf"))
+
+
+@pytest.fixture
+def server(database_url, tmp_path):
+    """A real `cbrlhf serve` process on a free loopback port."""
+    port = free_port()
+    env = {**os.environ, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_DATABASE_URL": database_url}
+    log = open(tmp_path / "serve.log", "w")
+    proc = subprocess.Popen([CBRLHF, "serve", "--port", str(port), "--data-dir",
+                             str(tmp_path / "data"), "--log-level", "warning"],
+                            env=env, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(url + "/healthz").status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError("cbrlhf serve did not start: " + (tmp_path / "serve.log").read_text())
+        time.sleep(0.2)
+    yield url
+    proc.terminate()
+    proc.wait(10)
+    log.close()
+
+
+def random_pairs(n: int, iteration: int, rng: np.random.Generator) -> list[TrajectoryPair]:
+    def clip(seed: int) -> Trajectory:
+        t = 5
+        costs = np.where(rng.random(t) < 0.4, rng.random(t), 0.0) * (rng.random() < 0.6)
+        return Trajectory(env="Swimmer", obs=np.zeros((t, 8), np.float32),
+                          actions=np.zeros((t, 2), np.float32),
+                          rewards=rng.normal(size=t).astype(np.float32),
+                          costs=costs.astype(np.float32), qpos=np.zeros((t + 1, 5)),
+                          qvel=np.zeros((t + 1, 5)), seed=seed, policy_version=iteration)
+    return [TrajectoryPair(clip(2 * i), clip(2 * i + 1), iteration, f"{iteration}-{i}")
+            for i in range(n)]
+
+
+def test_http_oracle_gives_the_core_oracles_labels(server):
+    admin = LabelingClient(server, ADMIN_TOKEN)
+    exp = admin.create_experiment("e2e", "Swimmer", "cb-rlhf")["id"]
+    trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
+    oracle_token = admin.create_annotator("oracle", "oracle")["token"]
+    pairs = random_pairs(40, 1, np.random.default_rng(0))
+
+    # the oracle command, with noisy teachers, labels as the queries appear
+    oracle = subprocess.Popen([CBRLHF, "oracle", "--api", server, "--token", oracle_token,
+                               "--teacher", "stochastic", "--teacher", "mistake", "--seed", "3",
+                               "--max-labels", "40"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    source = HttpFeedbackSource(trainer, exp, timeout_s=120, poll_s=0.1)
+    got = source.label(pairs, 1)
+    out, _ = oracle.communicate(timeout=60)
+    assert oracle.returncode == 0, out.decode()
+    assert b"gave 40 label(s)" in out
+
+    teacher = teacher_from_names(["stochastic", "mistake"])
+    expected = SyntheticOracle(teacher, seed=3).label(pairs, 1)
+    strip = [(lab.pair_id, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in got]
+    assert strip == [(lab.pair_id, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in expected]
+    assert len({(lab.y_r, lab.y_c) for lab in got}) > 1 and {-1, 1} <= {lab.z0 for lab in got}
+    assert source.last_round == {"wanted": 40, "received": 40, "timed_out": False}
+    # the cursor moved past them: nothing is read twice
+    assert trainer.labels_since(exp, source.cursor)["labels"] == []
+    rows = admin.queries(exp)
+    assert len(rows) == 40 and {q["status"] for q in rows} == {"complete"}
+
+
+def test_trainer_over_http_matches_the_in_process_run(server):
+    """The core trainer with the HTTP feedback source and oracle follows exactly the run with
+    the in-process oracle: same labels, same updates, same metrics."""
+    cfg = preset("test")
+    cfg.total_steps = 2 * cfg.steps_per_iter
+    reference = Trainer(cfg, SyntheticOracle(cfg.feedback.teacher, seed=cfg.seed))
+    expected = reference.run()
+    reference.close()
+
+    admin = LabelingClient(server, ADMIN_TOKEN)
+    exp = admin.create_experiment("trainer-e2e", cfg.env, cfg.algo)["id"]
+    trainer_client = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
+    oracle_client = LabelingClient(server, admin.create_annotator("oracle", "oracle")["token"])
+    stop = threading.Event()
+    worker = threading.Thread(target=run_oracle, daemon=True, kwargs=dict(
+        client=oracle_client, teacher=cfg.feedback.teacher, seed=cfg.seed, poll_s=0.05,
+        should_stop=stop.is_set))
+    worker.start()
+    source = HttpFeedbackSource(trainer_client, exp, timeout_s=120, poll_s=0.05)
+    trainer = Trainer(cfg, source, on_iteration=lambda m: source.post_metrics(m["iteration"], m))
+    history = trainer.run()
+    trainer.close()
+    stop.set()
+    worker.join(10)
+
+    def same(m):
+        return {k: v for k, v in m.items() if not k.startswith("time/")}
+    assert [same(m) for m in history] == [same(m) for m in expected]
+    labels = trainer_client.labels_since(exp, 0)["labels"]
+    assert len(labels) == 2 * cfg.feedback.pairs_per_iter
+    assert len({lab["query_id"] for lab in labels}) == len(labels)  # one label per query
+    stored = {(m["iteration"], m["name"]): m["value"] for m in admin.metrics(exp)}
+    assert stored[(2, "lagrange/lambda")] == pytest.approx(history[-1]["lagrange/lambda"])
+
+
+def test_concurrent_annotators_never_share_a_query(server):
+    admin = LabelingClient(server, ADMIN_TOKEN)
+    exp = admin.create_experiment("crowd", "Swimmer", "parl")["id"]
+    trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
+    pairs = random_pairs(60, 1, np.random.default_rng(1))
+    queries = []
+    for p in pairs:
+        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_id}/0"))["id"]
+        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_id}/1"))["id"]
+        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_id,
+                        "traj0_id": t0, "traj1_id": t1})
+    trainer.create_queries(queries)
+    clients = [LabelingClient(server, admin.create_annotator(f"o{i}", "oracle")["token"])
+               for i in range(8)]
+    counts = [0] * len(clients)
+
+    def work(i):
+        counts[i] = run_oracle(clients[i], teacher_from_names(["rational"]), idle_exit_s=0.5,
+                               poll_s=0.05)
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(clients))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    labels = trainer.labels_since(exp, 0, limit=1000)["labels"]
+    assert sum(counts) == len(labels) == 60  # every 2xx answer stored, once
+    assert sorted(lab["seq"] for lab in labels) == list(range(1, 61))
+    assert len({lab["query_id"] for lab in labels}) == 60
+    assert sum(c > 0 for c in counts) >= 2  # the work was shared
+
+
+def _traj(exp: int, tau: Trajectory, key: str) -> dict:
+    return dict(experiment_id=exp, key=key, policy_version=0, iteration=1, seed=tau.seed,
+                length=len(tau), reward_return=float(tau.rewards.sum()),
+                cost_return=float(tau.costs.sum()), rewards=[float(x) for x in tau.rewards],
+                costs=[float(x) for x in tau.costs])
