@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-fast demo bench lint clean
+.PHONY: install system test test-fast demo bench bench-sac bench-api lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,7 +15,11 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-test: install
+# apt packages (PostgreSQL) where apt exists; see scripts/system-packages.sh
+system:
+	scripts/system-packages.sh
+
+test: install system
 	$(PY) -m pytest -q
 
 test-fast: install
@@ -25,9 +29,16 @@ demo: install
 	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf train --env Swimmer --algo cb-rlhf --preset demo --out runs/demo
 
-bench: install
+bench: bench-sac bench-api
+
+bench-sac: install
 	$(PY) -m pip install -q -e '.[dev,bench]'
 	$(PY) bench/sac_speed.py
+
+# Labeling API under load: needs wrk (apt) and PostgreSQL
+bench-api: install system
+	command -v wrk >/dev/null || (apt-get install -y -qq wrk || sudo apt-get install -y -qq wrk)
+	$(PY) bench/labels_api.py
 
 lint: install
 	$(VENV)/bin/ruff check cbrlhf_core services tests bench

@@ -8,11 +8,10 @@ import random
 from dataclasses import dataclass
 from datetime import timedelta
 
+import numpy as np
 from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
-
-import numpy as np
 
 from cbrlhf_core.config import TeacherConfig
 from cbrlhf_core.data.trajectory import TrajectoryPair

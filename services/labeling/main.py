@@ -51,8 +51,14 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
         api.include_router(module.router)
     app.include_router(api)
 
+    @app.get("/livez", tags=["health"])
+    async def livez():
+        """The process answers (no database work): a liveness probe."""
+        return {"status": "ok"}
+
     @app.get("/healthz", tags=["health"])
     def healthz():
+        """Ready to serve: the database answers too (503 when it does not)."""
         try:
             with engine.connect() as conn:
                 conn.execute(text("SELECT 1"))

@@ -244,8 +244,7 @@ def test_bad_labels_get_a_message(service: Service):
     missing = {k: v for k, v in good.items() if k != "y_r"}
     r = service.http.post("/api/v1/labels", headers=who, json=missing)
     assert r.status_code == 422 and "y_r: Field required" in r.json()["detail"]  # no default
-    r = service.http.post("/api/v1/labels", headers=who, content=b"{not json",
-                          )
+    r = service.http.post("/api/v1/labels", headers=who, content=b"{not json")
     assert r.status_code == 422
     r = service.http.post("/api/v1/labels", headers=who, json={**good, "query_id": 999})
     assert r.status_code == 404 and "query 999 not found" in r.json()["detail"]
@@ -376,9 +375,8 @@ def test_metrics_are_upserted_and_must_be_finite(service: Service):
     assert {(m["iteration"], m["name"], m["value"]) for m in got} == {
         (1, "eval/return", 2.0), (1, "lagrange/lambda", 0.1)}
     for bad in ("NaN", "Infinity", "1e999"):
-        r = service.http.post("/api/v1" + post, headers=trainer, content=(
-            '{"metrics": [{"iteration": 1, "name": "x", "value": %s}]}' % bad).encode(),
-            )
+        body = '{"metrics": [{"iteration": 1, "name": "x", "value": ' + bad + "}]}"
+        r = service.http.post("/api/v1" + post, headers=trainer, content=body.encode())
         assert r.status_code == 422, (bad, r.text)
     r = service.http.post("/api/v1" + post, headers=trainer,
                           json={"metrics": [{"iteration": 2**40, "name": "x", "value": 1}]})

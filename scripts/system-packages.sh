@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# System packages the tests and services use, installed with apt where it exists:
+#   postgresql  the service tests run on PostgreSQL as well as SQLite
+# Packages already present are left alone; without apt, say what to install and go on.
+set -euo pipefail
+PACKAGES=(postgresql)
+missing=()
+for p in "${PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+[ ${#missing[@]} -eq 0 ] && exit 0
+if ! command -v apt-get >/dev/null; then
+    echo "note: install ${missing[*]} with your package manager; the tests that need them are skipped" >&2
+    exit 0
+fi
+SUDO=""
+[ "$(id -u)" -eq 0 ] || SUDO="sudo"
+export DEBIAN_FRONTEND=noninteractive
+echo "installing system packages: ${missing[*]}"
+if ! $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null; then
+    $SUDO apt-get update -qq
+    $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
