@@ -322,6 +322,8 @@ def oracle(
     max_labels: Annotated[int | None, typer.Option(help="Stop after this many labels.")] = None,
     idle_exit: Annotated[float | None, typer.Option(
         help="Stop after this many seconds with nothing to label.")] = None,
+    retry: Annotated[float, typer.Option(
+        help="Seconds to keep retrying while the service is unreachable.")] = 60.0,
 ) -> None:
     """Label pending queries over HTTP with the synthetic oracle (a token with role oracle)."""
     from cbrlhf_core.feedback.oracle import teacher_from_names
@@ -335,7 +337,7 @@ def oracle(
                                  skip_threshold=skip_threshold, equal_threshold=equal_threshold)
     except (TypeError, ValueError) as exc:
         _fail(str(exc))
-    with LabelingClient(api, token) as client:
+    with LabelingClient(api, token, retry_s=retry) as client:
         try:
             me = client.me()
             if me["role"] != "oracle":
