@@ -303,7 +303,7 @@ def create_queries(session: Session, batch: schemas.QueryBatch) -> list[tuple[Qu
             if q.gold else {}
         row = Query(experiment_id=q.experiment_id, iteration=q.iteration, pair_key=q.pair_key,
                     traj0_id=q.traj0_id, traj1_id=q.traj1_id, labels_wanted=wanted,
-                    gold=q.gold, **gold)
+                    policy_version=t0.policy_version, gold=q.gold, **gold)
         session.add(row)
         session.flush()
         out.append((row, True))
@@ -376,11 +376,23 @@ def next_query(session: Session, who: Principal, experiment_id: int | None,
             query = session.execute(in_scope(select(Query).where(
                 Query.gold, Query.status == "pending", ~answered)).order_by(Query.id)
                 .limit(1).with_for_update(skip_locked=True)).scalars().first()
-    if query is None:
-        query = session.execute(in_scope(select(Query).where(
+    tried: list[int] = []
+    while query is None and len(tried) < 50:
+        candidate = session.execute(in_scope(select(Query).where(
             Query.gold.is_(False), Query.status == "pending", ~answered,
-            Query.labels_done + _live_leases(Query.id, now) < Query.labels_wanted))
+            Query.labels_done + _live_leases(Query.id, now) < Query.labels_wanted,
+            Query.id.not_in(tried)))
             .order_by(Query.id).limit(1).with_for_update(skip_locked=True)).scalars().first()
+        if candidate is None:
+            break
+        # On PostgreSQL the scan's snapshot may predate a lease committed just before the row
+        # lock was granted; counted again now, under the lock, the count is current.
+        live = session.execute(select(func.count()).where(
+            Lease.query_id == candidate.id, Lease.active, Lease.expires_at > now)).scalar_one()
+        if candidate.labels_done + live < candidate.labels_wanted:
+            query = candidate
+        else:
+            tried.append(candidate.id)
     if query is None:
         session.rollback()
         return None, None
@@ -433,61 +445,75 @@ def _replay(session: Session, body: schemas.LabelCreate, who: Principal) -> Labe
     return old
 
 
-def submit_label(session: Session, who: Principal, body: schemas.LabelCreate) -> tuple[LabelRecord, bool]:
-    """(label, created). Commits before returning: an acknowledged label is durable."""
-    old = _replay(session, body, who)
-    if old is not None:
-        session.rollback()
-        return old, False
-    query = session.get(Query, body.query_id)
+def submit_label(session: Session, who: Principal,
+                 body: schemas.LabelCreate) -> tuple[schemas.LabelPublic, bool]:
+    """(label, created). Commits before returning: an acknowledged label is durable.
+
+    The common case costs five statements: the query, its live leases, the sequence number,
+    the insert and the updates. Retries and conflicts are told apart only on the way out
+    (the unique submission id and (query, annotator) constraints decide)."""
+    # The row lock (PostgreSQL; SQLite's BEGIN IMMEDIATE already serialises) makes the lease
+    # check and the label count below current, and concurrent labels of one query queue here.
+    query = session.get(Query, body.query_id, with_for_update=True)
     if query is None or not who.may_see(query.experiment_id):
+        session.rollback()
         raise not_found(f"query {body.query_id}")
-    if session.execute(select(LabelRecord.id).where(LabelRecord.query_id == query.id,
-                                                 LabelRecord.annotator_id == who.id)).first():
-        raise ServiceError(409, f"you have already labelled query {query.id}")
-    if query.status == "cancelled":
-        raise ServiceError(409, f"query {query.id} was withdrawn by its trainer")
-    if query.status == "complete":
-        raise ServiceError(409, f"query {query.id} already has the {query.labels_wanted} "
-                                f"label(s) it asked for")
     now = utcnow()
-    mine = session.execute(select(Lease).where(Lease.query_id == query.id,
-                                            Lease.annotator_id == who.id, Lease.active)
-                        .order_by(Lease.id.desc())).scalars().first()
-    if not query.gold and not (mine is not None and mine.expires_at > now):
-        others = session.execute(select(func.count()).where(
-            Lease.query_id == query.id, Lease.active, Lease.expires_at > now,
-            Lease.annotator_id != who.id)).one()[0]
+    leases = session.execute(select(Lease).where(Lease.query_id == query.id, Lease.active)
+                             .order_by(Lease.id.desc())).scalars().all()
+    mine = next((lease for lease in leases if lease.annotator_id == who.id), None)
+    problem = None
+    if query.status == "cancelled":
+        problem = f"query {query.id} was withdrawn by its trainer"
+    elif query.status == "complete":
+        problem = f"query {query.id} already has the {query.labels_wanted} label(s) it asked for"
+    elif not query.gold and not (mine is not None and mine.expires_at > now):
+        others = sum(1 for lease in leases if lease.annotator_id != who.id and lease.expires_at > now)
         if query.labels_done + others >= query.labels_wanted:
             why = "your lease expired and " if mine is not None else ""
-            raise ServiceError(409, f"query {query.id} is leased to another annotator "
-                                    f"({why}it has no room for another label)")
+            problem = (f"query {query.id} is leased to another annotator ({why}it has no room "
+                       f"for another label)")
+    if problem is not None:
+        return label_view(_settle(session, body, who, query, problem), query, who.name), False
     # Taking the experiment's next sequence number locks its row until commit, so labels of
     # one experiment commit in sequence order and a trainer's cursor never skips one.
     seq = session.execute(update(Experiment).where(Experiment.id == query.experiment_id)
                           .values(label_seq=Experiment.label_seq + 1)
                           .returning(Experiment.label_seq)).scalar_one()
-    t0 = session.get(TrajectoryRecord, query.traj0_id)
     row = LabelRecord(seq=seq, experiment_id=query.experiment_id, annotator_id=who.id,
-                      iteration=query.iteration, policy_version=t0.policy_version,
+                      iteration=query.iteration, policy_version=query.policy_version,
                       **body.model_dump())
     session.add(row)
     query.labels_done += 1
     if not query.gold and query.labels_done >= query.labels_wanted:
         query.status = "complete"
-    session.add(query)
     if mine is not None:
         mine.active = False
-        session.add(mine)
     try:
         session.commit()
-    except IntegrityError:  # the same submission (or this annotator's label) arrived meanwhile
+    except IntegrityError:  # a retry of a stored submission, or a second label of this annotator
         session.rollback()
-        old = _replay(session, body, who)
-        if old is not None:
-            return old, False
-        raise ServiceError(409, f"you have already labelled query {query.id}") from None
-    return row, True
+        old = _settle(session, body, who, query, f"you have already labelled query {query.id}")
+        return label_view(old, query, who.name), False
+    return label_view(row, query, who.name), True
+
+
+def _settle(session: Session, body: schemas.LabelCreate, who: Principal, query: Query,
+            problem: str) -> LabelRecord:
+    """A label that cannot be inserted: the stored one if this is a retry, else a 409."""
+    session.rollback()
+    old = _replay(session, body, who)
+    if old is not None:
+        return old
+    mine = session.execute(select(LabelRecord.id).where(LabelRecord.query_id == query.id,
+                                                        LabelRecord.annotator_id == who.id)).first()
+    session.rollback()
+    raise ServiceError(409, f"you have already labelled query {query.id}" if mine else problem)
+
+
+def label_view(row: LabelRecord, query: Query, annotator: str) -> schemas.LabelPublic:
+    return schemas.LabelPublic(**row.model_dump(), pair_key=query.pair_key, annotator=annotator,
+                               gold=query.gold)
 
 
 def label_views(session: Session, rows: list[LabelRecord]) -> list[schemas.LabelPublic]:

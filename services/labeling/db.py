@@ -7,6 +7,7 @@ PostgreSQL: pre-ping pooled connections, so a restarted server is picked up by i
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -38,9 +39,36 @@ def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
 
+        # Threads of this process queue for the write lock on a mutex (first come, first
+        # served) rather than in SQLite's busy handler, which sleeps up to 100 ms per retry
+        # and lets latecomers overtake: same throughput, a far shorter tail.
+        writer = threading.Lock()
+
         @event.listens_for(engine, "begin")
         def _begin_immediate(conn):
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+            writer.acquire()
+            conn.info["holds_writer"] = True
+            try:
+                conn.exec_driver_sql("BEGIN IMMEDIATE")
+            except BaseException:
+                _release(conn.info)
+                raise
+
+        def _release(info):
+            if info.pop("holds_writer", False):
+                writer.release()
+
+        @event.listens_for(engine, "commit")
+        def _after_commit(conn):
+            _release(conn.info)
+
+        @event.listens_for(engine, "rollback")
+        def _after_rollback(conn):
+            _release(conn.info)
+
+        @event.listens_for(engine, "checkin")
+        def _checkin(_dbapi_conn, record):  # a connection returned mid-transaction
+            _release(record.info)
 
         return engine
     return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=10)

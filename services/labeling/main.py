@@ -14,6 +14,7 @@ from sqlmodel import Session
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.labeling import crud, db
+from services.labeling.api.deps import PrincipalCache
 from services.labeling.api.routes import annotators, experiments, labels, queries, trajectories
 from services.labeling.core.config import Settings
 from services.labeling.crud import ServiceError
@@ -45,6 +46,7 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
                   lifespan=lifespan)
     app.state.settings = settings
     app.state.engine = engine
+    app.state.principals = PrincipalCache()
 
     api = APIRouter(prefix=API_PREFIX)
     for module in (experiments, annotators, trajectories, queries, labels):

@@ -93,6 +93,8 @@ class Query(SQLModel, table=True):
     pair_key: str = Field(max_length=200)
     traj0_id: int = Field(foreign_key="trajectory.id")
     traj1_id: int = Field(foreign_key="trajectory.id")
+    policy_version: int
+    """The policy that produced the pair (copied onto each label as provenance)."""
     labels_wanted: int
     labels_done: int = 0
     status: str = Field(default="pending", max_length=20)

@@ -135,7 +135,8 @@ def test_concurrent_annotators_never_share_a_query(server):
     admin = LabelingClient(server, ADMIN_TOKEN)
     exp = admin.create_experiment("crowd", "Swimmer", "parl")["id"]
     trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
-    pairs = random_pairs(60, 1, np.random.default_rng(1))
+    n = 80
+    pairs = random_pairs(n, 1, np.random.default_rng(1))
     queries = []
     for p in pairs:
         t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_id}/0"))["id"]
@@ -144,7 +145,7 @@ def test_concurrent_annotators_never_share_a_query(server):
                         "traj0_id": t0, "traj1_id": t1})
     trainer.create_queries(queries)
     clients = [LabelingClient(server, admin.create_annotator(f"o{i}", "oracle")["token"])
-               for i in range(8)]
+               for i in range(12)]
     counts = [0] * len(clients)
 
     def work(i):
@@ -156,9 +157,9 @@ def test_concurrent_annotators_never_share_a_query(server):
     for t in threads:
         t.join(120)
     labels = trainer.labels_since(exp, 0, limit=1000)["labels"]
-    assert sum(counts) == len(labels) == 60  # every 2xx answer stored, once
-    assert sorted(lab["seq"] for lab in labels) == list(range(1, 61))
-    assert len({lab["query_id"] for lab in labels}) == 60
+    assert len({lab["query_id"] for lab in labels}) == len(labels)  # no query labelled twice
+    assert len(labels) == n and sum(counts) == n  # every 2xx answer stored, once
+    assert sorted(lab["seq"] for lab in labels) == list(range(1, n + 1))
     assert sum(c > 0 for c in counts) >= 2  # the work was shared
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 from typing import Annotated
 
@@ -11,6 +12,7 @@ from sqlmodel import Session
 
 from services.labeling import crud
 from services.labeling.core.config import Settings
+from services.labeling.core.security import hash_token
 from services.labeling.crud import Principal, ServiceError
 
 bearer = HTTPBearer(auto_error=False, description="A token made by an admin (POST /api/v1/annotators).")
@@ -29,15 +31,42 @@ SessionDep = Annotated[Session, Depends(get_session)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def optional_principal(session: SessionDep, credentials: Annotated[
+class PrincipalCache:
+    """Who a token belongs to, remembered for `ttl_s` so a busy annotator's requests skip the
+    lookup. This process forgets everything when an admin changes tokens or assignments;
+    other processes of the same service see such a change within `ttl_s`."""
+
+    def __init__(self, ttl_s: float = 2.0):
+        self.ttl_s = ttl_s
+        self._entries: dict[str, tuple[Principal, float]] = {}
+
+    def get(self, session: Session, token: str) -> Principal | None:
+        key = hash_token(token)
+        hit = self._entries.get(key)
+        now = time.monotonic()
+        if hit is not None and hit[1] > now:
+            return hit[0]
+        who = crud.principal_for_token(session, token)
+        session.rollback()  # end the read transaction before the route's own work
+        if who is not None:
+            if len(self._entries) > 10_000:
+                self._entries.clear()
+            self._entries[key] = (who, now + self.ttl_s)
+        return who
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+
+def optional_principal(request: Request, session: SessionDep, credentials: Annotated[
         HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal | None:
     if credentials is None:
         return None
-    who = crud.principal_for_token(session, credentials.credentials)
-    session.rollback()  # end the read transaction before the route's own work
+    who = request.app.state.principals.get(session, credentials.credentials)
     if who is None:
         raise ServiceError(401, "the token is not valid (unknown or revoked)")
     return who
+
 
 
 def current_principal(who: Annotated[Principal | None, Depends(optional_principal)]) -> Principal:

@@ -111,6 +111,7 @@ def upgrade() -> None:
     sa.Column('pair_key', sqlmodel.sql.sqltypes.AutoString(length=200), nullable=False),
     sa.Column('traj0_id', sa.Integer(), nullable=False),
     sa.Column('traj1_id', sa.Integer(), nullable=False),
+    sa.Column('policy_version', sa.Integer(), nullable=False),
     sa.Column('labels_wanted', sa.Integer(), nullable=False),
     sa.Column('labels_done', sa.Integer(), nullable=False),
     sa.Column('status', sqlmodel.sql.sqltypes.AutoString(length=20), nullable=False),

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Request, status
 
 from services.labeling import crud, schemas
 from services.labeling.api.deps import Admin, Anyone, SessionDep
@@ -34,6 +34,7 @@ def add_token(annotator_id: int, session: SessionDep, _: Admin):
 
 
 @router.delete("/annotators/{annotator_id}/tokens", response_model=schemas.Status)
-def revoke_tokens(annotator_id: int, session: SessionDep, _: Admin):
+def revoke_tokens(annotator_id: int, request: Request, session: SessionDep, _: Admin):
     n = crud.revoke_tokens(session, annotator_id)
+    request.app.state.principals.clear()
     return schemas.Status(status=f"revoked {n} token(s)")

@@ -5,7 +5,7 @@ import io
 import json
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 
 from services.labeling import crud, schemas
@@ -36,8 +36,10 @@ def update_experiment(experiment_id: int, body: schemas.ExperimentUpdate, sessio
 
 
 @router.post("/{experiment_id}/assignments", status_code=status.HTTP_204_NO_CONTENT)
-def assign_annotator(experiment_id: int, body: schemas.Assign, session: SessionDep, _: Admin):
+def assign_annotator(experiment_id: int, body: schemas.Assign, request: Request,
+                     session: SessionDep, _: Admin):
     crud.assign(session, experiment_id, body.annotator_id)
+    request.app.state.principals.clear()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

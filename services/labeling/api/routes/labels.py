@@ -18,10 +18,10 @@ def submit_label(body: schemas.LabelCreate, session: SessionDep, response: Respo
                  who: Labeller):
     """Answer a query. Committed before the answer is sent; safe to retry with the same
     `submission_id`."""
-    row, created = crud.submit_label(session, who, body)
+    label, created = crud.submit_label(session, who, body)
     if not created:
         response.status_code = status.HTTP_200_OK
-    return crud.label_views(session, [row])[0]
+    return label
 
 
 @router.get("", response_model=schemas.LabelPage)
