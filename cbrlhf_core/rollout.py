@@ -63,10 +63,18 @@ def rollout_clip(env: ConstrainedEnv, policy: Policy, *, seed: int, clip_length:
 class LocalRollout:
     """Clips from an actor's weights, in this process (the Ray rollout workers wrap the same)."""
 
-    def __init__(self, cfg: ExperimentConfig, actor_factory: Callable[[], torch.nn.Module]):
+    def __init__(self, cfg: ExperimentConfig,
+                 actor_factory: Callable[[], torch.nn.Module] | None = None):
         self.cfg = cfg
         self.env = make_experiment_env(cfg)
-        self.actor = actor_factory()
+        if actor_factory is None:  # the Lagrangian SAC actor of the experiment's task
+            from cbrlhf_core.lower.sac import Actor
+
+            space = self.env.action_space
+            self.actor = Actor(self.env.observation_space.shape[0], space.shape[0],
+                               cfg.sac.hidden, space.low, space.high)
+        else:
+            self.actor = actor_factory()
 
     def __call__(self, actor_state: dict, policy_version: int,
                  seeds: Sequence[int]) -> list[Trajectory]:

@@ -389,6 +389,10 @@ class Trainer:
             "label_iteration": self.label_iteration,
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "python": random.getstate(), "np_global": np.random.get_state()},
+            # e.g. the HTTP source's label cursor: saved with the models it produced, so a
+            # resumed iteration reads exactly the labels the interrupted one did
+            "feedback": (self.feedback.state_dict() if hasattr(self.feedback, "state_dict")
+                         else None),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -412,6 +416,8 @@ class Trainer:
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])
         np.random.set_state(state["rng"]["np_global"])
+        if state.get("feedback") is not None and hasattr(self.feedback, "load_state_dict"):
+            self.feedback.load_state_dict(state["feedback"])
 
     @classmethod
     def resume(cls, path: str | Path, feedback: FeedbackSource, rollout: RolloutFn | None = None,
@@ -419,4 +425,7 @@ class Trainer:
         state = load_checkpoint(path)
         trainer = cls(from_dict(state["config"]), feedback, rollout, out_dir, **kwargs)
         trainer.load_state_dict(state)
+        if trainer.out_dir is not None:  # drop lines of an iteration that did not checkpoint
+            with open(trainer.out_dir / "metrics.jsonl", "w") as f:
+                f.writelines(json.dumps(m) + "\n" for m in trainer.history)
         return trainer

@@ -354,6 +354,132 @@ def oracle(
         console.print(f"gave {n} label(s)")
 
 
+# ------------------------------------------------------------------ the pipeline on Ray
+def _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
+                       device, overrides):
+    from cbrlhf_core.config import ConfigError, apply_overrides, preset
+    from cbrlhf_core.envs import get_task
+
+    try:
+        cfg = preset(preset_name)
+        cfg.env, cfg.algo, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
+        if steps is not None:
+            cfg.total_steps = steps
+        if steps_per_iter is not None:
+            cfg.steps_per_iter = steps_per_iter
+        if labels_per_iter is not None:
+            cfg.feedback.pairs_per_iter = labels_per_iter
+        apply_overrides(cfg, overrides or [])
+        cfg.validate()
+    except (ConfigError, ValueError) as exc:
+        _fail(str(exc))
+    return cfg
+
+
+@app.command()
+def run(
+    env: Annotated[str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")] = (
+        "Swimmer"),
+    algo: Annotated[str, typer.Option(help="cb-rlhf, safe-rlhf, parl or pebble.")] = "cb-rlhf",
+    oracle: Annotated[bool, typer.Option(
+        "--oracle/--human", help="Labels from the synthetic oracle, or from people in the "
+                                 "browser.")] = True,
+    preset_name: Annotated[str, typer.Option("--preset", help="paper, demo or test.")] = "demo",
+    steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
+    steps_per_iter: Annotated[int | None, typer.Option(help="Env steps per outer iteration.")] = None,
+    labels_per_iter: Annotated[int | None, typer.Option(help="Pairs labelled per iteration.")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    overrides: Annotated[list[str] | None, typer.Option(
+        "--set", help="Any setting as key=value (repeatable).")] = None,
+    ray_address: Annotated[str | None, typer.Option(
+        help="Join this Ray cluster (default: start a local one).")] = None,
+    api: Annotated[str | None, typer.Option(
+        help="Use this labeling service (default: run one in this process on SQLite).")] = None,
+    token: Annotated[str | None, typer.Option(
+        help="With --api: a trainer or admin token.", envvar="CBRLHF_TOKEN")] = None,
+    out: Annotated[str | None, typer.Option(help="Run directory.")] = None,
+    workers: Annotated[int, typer.Option(help="Rollout workers.")] = 2,
+    cpus_per_worker: Annotated[float, typer.Option(help="Ray CPUs per rollout worker.")] = 0.5,
+    label_timeout: Annotated[float, typer.Option(
+        help="Seconds an iteration waits for its labels, then goes on with what it has.")] = 600.0,
+    clip_size: Annotated[int, typer.Option(help="Clip width and height in pixels.")] = 256,
+    gl: Annotated[str, typer.Option(help="Off-screen GL: auto, egl or osmesa.")] = "auto",
+    no_clips: Annotated[bool, typer.Option("--no-clips", help="Do not render clips.")] = False,
+) -> None:
+    """Run one experiment on Ray: rollout workers render clips, the labeling service collects
+    labels (oracle or people), the trainer actor runs Algorithm 1."""
+    from services.rollout.gl import choose_backend, configure_gl
+
+    try:
+        backend = configure_gl(gl)
+    except ValueError as exc:
+        _fail(str(exc))
+    cfg = _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
+                             device, overrides)
+    if api is not None and not token:
+        _fail("--api needs --token (a trainer or admin token of that service)")
+    if workers < 1:
+        _fail("--workers must be at least 1")
+    if not no_clips and backend is None and choose_backend() is None:
+        _fail("no off-screen OpenGL found for the clips: install libosmesa6 (CPU) or libegl1 "
+              "(GPU), or pass --no-clips")
+    from pathlib import Path
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
+    from services.labeling.client import ApiError
+    from services.pipeline import RunTarget, run_experiment
+    from services.rollout.render import RenderError, RenderSettings
+    from services.trainer.actor import PipelineSettings
+
+    out_dir = Path(out) if out else Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}"
+    try:
+        render = None if no_clips else RenderSettings(width=clip_size, height=clip_size)
+    except ValueError as exc:
+        _fail(str(exc))
+    settings = PipelineSettings(workers=workers, cpus_per_worker=cpus_per_worker, render=render,
+                                gl=gl, label_timeout_s=label_timeout)
+    target = RunTarget(ray_address=ray_address, api=api, token=token, human=not oracle,
+                       teacher=cfg.feedback.teacher)
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+    task = progress.add_task("outer iterations", total=cfg.iterations, status="starting")
+
+    def on_start(h) -> None:
+        console.print(f"{cfg.algo} on {cfg.env}: {cfg.iterations} outer iterations, "
+                      f"{cfg.feedback.pairs_per_iter} pairs each; labeling service {h.url} "
+                      f"(experiment {h.experiment_id}); run directory {out_dir}")
+        if h.annotator_token:
+            console.print(f"label in the browser: {h.url}/  token: {h.annotator_token}")
+
+    def on_progress(p: dict) -> None:
+        last = p.get("last") or {}
+        status = (f"steps {p['env_steps']}  labels {p['labels_received']}/{p['labels_wanted']}  "
+                  f"return {last.get('eval/return', float('nan')):.1f}  "
+                  f"viol {last.get('eval/violation_rate', float('nan')):.2f}")
+        progress.update(task, completed=p["iteration"], status=status)
+
+    try:
+        with progress:
+            history = run_experiment(cfg, out_dir, target, settings, on_start, on_progress)
+    except (ApiError, RenderError) as exc:
+        _fail(str(exc))
+    except Exception as exc:  # noqa: BLE001 - a failed run says why, in one line
+        cause = exc.__cause__ or exc
+        _fail(f"the run failed: {type(cause).__name__}: {str(cause).strip().splitlines()[-1]}")
+    table = Table(title=f"{cfg.algo} on {cfg.env} (seed {cfg.seed})")
+    for _, name, _ in SUMMARY_COLUMNS:
+        table.add_column(name, justify="right")
+    for row in summary_rows(history):
+        table.add_row(*row)
+    console.print(table)
+    plot = write_plots(history, out_dir, title=f"{cfg.algo} on {cfg.env}")
+    console.print(f"metrics: {out_dir / 'metrics.jsonl'}  tensorboard: {out_dir / 'tensorboard'}"
+                  + (f"  plots: {plot}" if plot else ""))
+
+
 def main() -> None:  # pragma: no cover
     app()
 

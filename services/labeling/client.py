@@ -106,8 +106,13 @@ class LabelingClient:
     def register_trajectory(self, **fields) -> dict:
         return self._json("POST", "/trajectories", json=fields)
 
-    def upload_clip(self, trajectory_id: int, path: str | Path) -> dict:
-        path = Path(path)
+    def upload_clip(self, trajectory_id: int, clip: str | Path | bytes, name: str = "clip.mp4") -> dict:
+        """Upload a clip given as a file path or as the bytes of an MP4/WebM file."""
+        if isinstance(clip, bytes):
+            media = "video/webm" if name.endswith(".webm") else "video/mp4"
+            return self._json("PUT", f"/trajectories/{trajectory_id}/clip",
+                              files={"file": (name, clip, media)})
+        path = Path(clip)
         with path.open("rb") as f:
             media = "video/webm" if path.suffix == ".webm" else "video/mp4"
             return self._json("PUT", f"/trajectories/{trajectory_id}/clip",

@@ -7,18 +7,17 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
 from cbrlhf_core.feedback import Label
 from services.labeling.client import LabelingClient
 
 log = logging.getLogger("cbrlhf.trainer")
-ClipWriter = Callable[[Trajectory, str], Path]
+ClipRenderer = Callable[[Sequence[Trajectory]], list[bytes]]
 
 
 class HttpFeedbackSource:
-    """Registers the pairs' trajectories (and their clips, if `clip_writer` renders them) and
+    """Registers the pairs' trajectories (and their MP4 clips, if `render_clips` is given) and
     one query per pair, then reads labels after its cursor until every query has the labels it
     wants or `timeout_s` passes; then the unanswered queries are withdrawn and the iteration
     goes on with what arrived. Every call is idempotent, so a restarted trainer re-registers
@@ -26,14 +25,14 @@ class HttpFeedbackSource:
 
     def __init__(self, client: LabelingClient, experiment_id: int, *, timeout_s: float = 600.0,
                  poll_s: float = 0.5, labels_per_query: int | None = None,
-                 clip_writer: ClipWriter | None = None,
+                 render_clips: ClipRenderer | None = None,
                  on_progress: Callable[[int, int], None] | None = None):
         self.client = client
         self.experiment_id = experiment_id
         self.timeout_s = timeout_s
         self.poll_s = poll_s
         self.labels_per_query = labels_per_query
-        self.clip_writer = clip_writer
+        self.render_clips = render_clips
         self.on_progress = on_progress
         self.cursor = 0
         self.last_round: dict = {}
@@ -44,23 +43,33 @@ class HttpFeedbackSource:
     def load_state_dict(self, state: dict) -> None:
         self.cursor = int(state.get("cursor", 0))
 
-    def _register(self, tau: Trajectory, key: str, iteration: int) -> int:
-        rec = self.client.register_trajectory(
+    def _register(self, tau: Trajectory, key: str, iteration: int) -> dict:
+        return self.client.register_trajectory(
             experiment_id=self.experiment_id, key=key, policy_version=int(tau.policy_version),
             iteration=iteration, seed=int(tau.seed), length=len(tau),
             reward_return=float(tau.rewards.sum()), cost_return=float(tau.costs.sum()),
             rewards=[float(x) for x in tau.rewards], costs=[float(x) for x in tau.costs])
-        if self.clip_writer is not None and not rec["has_clip"]:
-            self.client.upload_clip(rec["id"], self.clip_writer(tau, key))
-        return rec["id"]
+
+    def _upload_clips(self, records: list[dict], trajectories: list[Trajectory]) -> None:
+        """Render (in parallel, on the rollout workers) and upload the clips still missing:
+        a resumed iteration re-renders nothing that the service already holds."""
+        todo = [(rec, tau) for rec, tau in zip(records, trajectories) if not rec["has_clip"]]
+        if self.render_clips is None or not todo:
+            return
+        clips = self.render_clips([tau for _, tau in todo])
+        for (rec, _), clip in zip(todo, clips):
+            self.client.upload_clip(rec["id"], clip, name=f"{rec['id']}.mp4")
 
     def label(self, pairs: Sequence[TrajectoryPair], iteration: int) -> list[Label]:
         if not pairs:
             return []
+        trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
+        keys = [f"{p.pair_id}/{side}" for p in pairs for side in (0, 1)]
+        records = [self._register(tau, key, iteration) for tau, key in zip(trajectories, keys)]
+        self._upload_clips(records, trajectories)
         queries = []
-        for p in pairs:
-            t0 = self._register(p.tau0, f"{p.pair_id}/0", iteration)
-            t1 = self._register(p.tau1, f"{p.pair_id}/1", iteration)
+        for i, p in enumerate(pairs):
+            t0, t1 = records[2 * i]["id"], records[2 * i + 1]["id"]
             q = {"experiment_id": self.experiment_id, "iteration": iteration,
                  "pair_key": p.pair_id, "traj0_id": t0, "traj1_id": t1}
             if self.labels_per_query is not None:

@@ -1,0 +1,151 @@
+"""One experiment on Ray against the labeling service: what `cbrlhf run` does.
+
+With no Ray address and no API it is the embedded default: a local Ray (dashboard off), the
+labeling service in this process on SQLite in the run directory, and the HTTP oracle on a
+thread. With an address and an API it joins them."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import ray
+
+from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
+from services.labeling.client import ApiError, LabelingClient
+from services.trainer.actor import PipelineSettings, TrainerActor
+
+log = logging.getLogger("cbrlhf.pipeline")
+
+
+@dataclass
+class RunTarget:
+    """Where an experiment runs and who labels it."""
+
+    ray_address: str | None = None
+    api: str | None = None
+    token: str | None = None
+    """A trainer token (or an admin token, which may also mint the oracle's)."""
+    human: bool = False
+    """Wait for people in the browser instead of starting the oracle."""
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    trainer_restarts: int = 3
+
+
+@dataclass
+class RunHandles:
+    url: str
+    experiment_id: int
+    annotator_token: str | None = None
+
+
+def start_ray(address: str | None) -> bool:
+    """Join `address`, or start a local Ray; True if this process started it."""
+    if ray.is_initialized():
+        return False
+    kwargs = {"logging_level": logging.WARNING, "log_to_driver": False}
+    if address:
+        ray.init(address=address, **kwargs)
+        return False
+    ray.init(num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
+    return True
+
+
+def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
+                   settings: PipelineSettings,
+                   on_start: Callable[[RunHandles], None] = lambda h: None,
+                   on_progress: Callable[[dict], None] = lambda p: None) -> list[dict]:
+    from services.labeling.embedded import EmbeddedService
+    from services.oracle import run_oracle
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    started_ray = start_ray(target.ray_address)
+    service = None
+    stop = threading.Event()
+    oracle_thread = None
+    actor = None
+    try:
+        if target.api is None:
+            service = EmbeddedService(out_dir / "service")
+            url, admin_token = service.url, service.admin_token
+        else:
+            url, admin_token = target.api, None
+        boss = LabelingClient(url, admin_token or target.token or "", retry_s=30)
+        me = boss.me()
+        if me["role"] == "admin":
+            admin_token = admin_token or target.token
+        exp = boss.find_or_create_experiment(out_dir.name, cfg.env, cfg.algo, json_safe(to_dict(cfg)),
+                                             labels_per_query=settings.labels_per_query or 1)
+        if admin_token:
+            trainer_token = _token(boss, f"trainer-{exp['id']}", "trainer", [])
+        else:
+            trainer_token = target.token
+        annotator_token = None
+        if target.human and admin_token:
+            annotator_token = _token(boss, f"annotator-{exp['id']}", "annotator", [exp["id"]])
+        elif admin_token and (target.api is None or not target.human):
+            oracle_client = LabelingClient(url, _token(boss, f"oracle-{exp['id']}", "oracle", []))
+            oracle_thread = threading.Thread(
+                target=run_oracle, name="oracle", daemon=True,
+                kwargs={"client": oracle_client, "teacher": target.teacher, "seed": cfg.seed,
+                        "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
+            oracle_thread.start()
+        on_start(RunHandles(url, exp["id"], annotator_token))
+        actor = TrainerActor.options(num_cpus=1, max_restarts=target.trainer_restarts,
+                                     max_task_retries=target.trainer_restarts).remote(
+            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), settings)
+        done = actor.run.remote()
+        while True:
+            ready, _ = ray.wait([done], timeout=0.5)
+            if ready:
+                break
+            try:
+                on_progress(ray.get(actor.progress.remote(), timeout=5))
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+                pass  # restarting: it resumes from its checkpoint
+        history = ray.get(done)
+        on_progress(ray.get(actor.progress.remote()))
+        return history
+    finally:
+        stop.set()
+        if actor is not None:
+            try:
+                ray.get(actor.close.remote(), timeout=30)
+            except Exception:  # noqa: BLE001 - the actor may already be gone
+                pass
+            ray.kill(actor, no_restart=True)
+        if oracle_thread is not None:
+            oracle_thread.join(10)
+        if service is not None:
+            service.stop()
+        if started_ray:
+            ray.shutdown()
+
+
+def json_safe(value):
+    """The config for JSON: infinities and NaN (e.g. the rational teacher's beta) as strings."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def _token(admin: LabelingClient, name: str, role: str, experiments: list[int]) -> str:
+    """A token for `name`, made now (the name gets a suffix if it is taken)."""
+    for attempt in range(100):
+        try:
+            suffix = "" if attempt == 0 else f"-{int(time.time())}-{attempt}"
+            return admin.create_annotator(name + suffix, role, experiments)["token"]
+        except ApiError as exc:
+            if exc.status != 409:
+                raise
+    raise RuntimeError(f"could not create a token for {name}")

@@ -1,0 +1,119 @@
+"""The trainer actor: Algorithm 1 for one experiment, on Ray, against the labeling service.
+
+Each outer iteration: the inner loop; fresh pairs from the current policy on the rollout
+workers; queries and their clips registered in the service; labels gathered until the quota
+or the timeout; the upper-level update; metrics to the service, to metrics.jsonl and to
+TensorBoard; a checkpoint. Ray restarts a killed trainer (`max_restarts`) and retries `run`
+(`max_task_retries`): the new one resumes from the last checkpoint, which holds the label
+cursor too, so it re-registers nothing and reads no label twice."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import ray
+
+from cbrlhf_core.config import from_dict, to_dict
+from services.labeling.client import LabelingClient
+from services.rollout.render import RenderSettings
+from services.trainer.feedback import HttpFeedbackSource
+
+log = logging.getLogger("cbrlhf.trainer")
+
+
+@dataclass
+class PipelineSettings:
+    """How one experiment runs on the cluster (the algorithm's settings are in its config)."""
+
+    workers: int = 2
+    cpus_per_worker: float = 1.0
+    render: RenderSettings | None = field(default_factory=RenderSettings)
+    gl: str = "auto"
+    label_timeout_s: float = 600.0
+    labels_per_query: int | None = None
+    tensorboard: bool = True
+
+
+@ray.remote(max_concurrency=2)  # run() on one thread, progress() answered on the other
+class TrainerActor:
+    def __init__(self, cfg: dict, api: str, token: str, experiment_id: int, out_dir: str,
+                 settings: PipelineSettings):
+        from cbrlhf_core.trainer import Trainer
+        from services.rollout.workers import RolloutPool
+
+        self.cfg = from_dict(cfg)
+        self.out_dir = Path(out_dir)
+        self.experiment_id = experiment_id
+        self.client = LabelingClient(api, token)
+        self.pool = RolloutPool(self.cfg, settings.workers, settings.cpus_per_worker,
+                                settings.render, settings.gl)
+        self._lock = threading.Lock()
+        self._progress = {"iteration": 0, "iterations": self.cfg.iterations, "env_steps": 0,
+                          "labels_received": 0, "labels_wanted": 0, "last": {}}
+        self.source = HttpFeedbackSource(
+            self.client, experiment_id, timeout_s=settings.label_timeout_s,
+            labels_per_query=settings.labels_per_query,
+            render_clips=self.pool.render_clips if settings.render else None,
+            on_progress=self._on_labels)
+        self.tb = None
+        if settings.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+        checkpoint = self.out_dir / "checkpoint.pt"
+        if checkpoint.is_file():
+            self.trainer = Trainer.resume(checkpoint, self.source, self.pool, self.out_dir,
+                                          on_iteration=self._on_iteration)
+            log.warning("resumed from %s at iteration %d", checkpoint, self.trainer.iteration)
+        else:
+            self.trainer = Trainer(self.cfg, self.source, self.pool, self.out_dir,
+                                   on_iteration=self._on_iteration)
+        self._progress.update(iteration=self.trainer.iteration, env_steps=self.trainer.env_steps,
+                              resumed_from=self.trainer.iteration)
+
+    def _on_labels(self, received: int, wanted: int) -> None:
+        with self._lock:
+            self._progress.update(labels_received=received, labels_wanted=wanted)
+
+    def _on_iteration(self, metrics: dict) -> None:
+        k = metrics["iteration"]
+        round_ = self.source.last_round
+        if round_.get("timed_out"):
+            metrics["labels/timed_out"] = 1.0
+        self.source.post_metrics(k, metrics)
+        if self.tb is not None:
+            for name, value in metrics.items():
+                if isinstance(value, int | float) and not isinstance(value, bool):
+                    self.tb.add_scalar(name, value, k)
+            self.tb.flush()
+        with self._lock:
+            self._progress.update(iteration=k, env_steps=metrics.get("env_steps", 0),
+                                  last=dict(metrics))
+
+    def progress(self) -> dict:
+        with self._lock:
+            return dict(self._progress)
+
+    def run(self) -> list[dict]:
+        """Run the remaining outer iterations; the experiment's status follows."""
+        self.client.update_experiment(self.experiment_id, status="running")
+        try:
+            history = self.trainer.run()
+        except Exception as exc:
+            self.client.update_experiment(self.experiment_id, status="failed",
+                                          error=f"{type(exc).__name__}: {exc}"[:4000])
+            raise
+        self.client.update_experiment(self.experiment_id, status="finished")
+        return history
+
+    def config(self) -> dict:
+        return to_dict(self.cfg)
+
+    def close(self) -> None:
+        self.trainer.close()
+        if self.tb is not None:
+            self.tb.close()
+        self.client.close()
