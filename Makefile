@@ -25,9 +25,9 @@ test: install system
 test-fast: install
 	$(PY) -m pytest -q -m "not slow"
 
-demo: install
+demo: install system
 	rm -rf runs/demo
-	$(VENV)/bin/cbrlhf train --env Swimmer --algo cb-rlhf --preset demo --out runs/demo
+	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
 
 bench: bench-sac bench-api
 

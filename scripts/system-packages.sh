@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # System packages the tests and services use, installed with apt where it exists:
-#   postgresql  the service tests run on PostgreSQL as well as SQLite
+#   postgresql          the service tests run on PostgreSQL as well as SQLite
+#   libosmesa6, libegl1 off-screen rendering of clips (OSMesa on a CPU, EGL on a GPU)
 # Packages already present are left alone; without apt, say what to install and go on.
 set -euo pipefail
-PACKAGES=(postgresql)
+PACKAGES=(postgresql libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -28,6 +28,10 @@ class RenderSettings:
     shadow_size: int = 1024
     """MuJoCo's default 4096 makes a software rasteriser ~5x slower."""
     multisamples: int = 0
+    shadows: bool = False
+    reflections: bool = False
+    """Shadows and floor reflections cost a software rasteriser 2-2.5x the frame time
+    (HalfCheetah 256x256 on one core: 112 -> 258 frames/s without them)."""
     fps: int | None = None
     """None: the task's real-time rate (its render_fps)."""
     crf: int = 23
@@ -71,6 +75,8 @@ class ClipRenderer:
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, settings.width)
             model.vis.global_.offheight = max(model.vis.global_.offheight, settings.height)
             self.renderer = mujoco.Renderer(model, settings.height, settings.width)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(settings.shadows)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(settings.reflections)
             view = CAMERAS[get_task(env_name).name]
             self.camera = mujoco.MjvCamera()
             self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING

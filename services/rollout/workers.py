@@ -49,6 +49,9 @@ class RolloutWorker:
             self.renderer.close()
 
 
+DEFAULT_RENDER = RenderSettings()
+
+
 def _split(items: Sequence, parts: int) -> list[list]:
     """Contiguous, nearly equal chunks (the order of the results is the order of the items)."""
     n = len(items)
@@ -60,13 +63,15 @@ class RolloutPool:
     """A pool of rollout workers; callable as the core trainer's rollout function."""
 
     def __init__(self, cfg: ExperimentConfig, workers: int = 2, cpus_per_worker: float = 1.0,
-                 render: RenderSettings | None = RenderSettings(), gl: str = "auto",
-                 max_restarts: int = -1, max_task_retries: int = 3):
+                 render: RenderSettings | None = DEFAULT_RENDER, gl: str = "auto",
+                 max_restarts: int = -1, max_task_retries: int = 3, spread: bool = True):
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         options = {"num_cpus": cpus_per_worker, "max_restarts": max_restarts,
                    "max_task_retries": max_task_retries,
                    "runtime_env": {"env_vars": gl_environment(gl)}}
+        if spread:  # one worker per node first, so a cluster's machines share the rendering
+            options["scheduling_strategy"] = "SPREAD"
         settings = None if render is None else asdict(render)
         self.workers = [RolloutWorker.options(**options).remote(to_dict(cfg), settings)
                         for _ in range(workers)]

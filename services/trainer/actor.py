@@ -10,6 +10,7 @@ cursor too, so it re-registers nothing and reads no label twice."""
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,7 +52,7 @@ class TrainerActor:
         self.pool = RolloutPool(self.cfg, settings.workers, settings.cpus_per_worker,
                                 settings.render, settings.gl)
         self._lock = threading.Lock()
-        self._progress = {"iteration": 0, "iterations": self.cfg.iterations, "env_steps": 0,
+        self._progress = {"pid": os.getpid(), "iteration": 0, "iterations": self.cfg.iterations, "env_steps": 0,
                           "labels_received": 0, "labels_wanted": 0, "last": {}}
         self.source = HttpFeedbackSource(
             self.client, experiment_id, timeout_s=settings.label_timeout_s,
@@ -81,8 +82,11 @@ class TrainerActor:
     def _on_iteration(self, metrics: dict) -> None:
         k = metrics["iteration"]
         round_ = self.source.last_round
-        if round_.get("timed_out"):
-            metrics["labels/timed_out"] = 1.0
+        metrics["labels/timed_out"] = float(bool(round_.get("timed_out")))
+        for key in ("register_s", "clips_s", "wait_s"):
+            if key in round_:
+                metrics[f"time/feedback_{key}"] = round_[key]
+        metrics["time/feedback_render_s"] = self.source.render_s
         self.source.post_metrics(k, metrics)
         if self.tb is not None:
             for name, value in metrics.items():

@@ -36,6 +36,7 @@ class HttpFeedbackSource:
         self.on_progress = on_progress
         self.cursor = 0
         self.last_round: dict = {}
+        self.render_s = 0.0
 
     def state_dict(self) -> dict:
         return {"cursor": self.cursor}
@@ -56,17 +57,22 @@ class HttpFeedbackSource:
         todo = [(rec, tau) for rec, tau in zip(records, trajectories) if not rec["has_clip"]]
         if self.render_clips is None or not todo:
             return
+        t = time.monotonic()
         clips = self.render_clips([tau for _, tau in todo])
+        self.render_s = time.monotonic() - t
         for (rec, _), clip in zip(todo, clips):
             self.client.upload_clip(rec["id"], clip, name=f"{rec['id']}.mp4")
 
     def label(self, pairs: Sequence[TrajectoryPair], iteration: int) -> list[Label]:
         if not pairs:
             return []
+        started = time.monotonic()
         trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
         keys = [f"{p.pair_id}/{side}" for p in pairs for side in (0, 1)]
         records = [self._register(tau, key, iteration) for tau, key in zip(trajectories, keys)]
+        t_register = time.monotonic()
         self._upload_clips(records, trajectories)
+        t_clips = time.monotonic()
         queries = []
         for i, p in enumerate(pairs):
             t0, t1 = records[2 * i]["id"], records[2 * i + 1]["id"]
@@ -103,8 +109,9 @@ class HttpFeedbackSource:
                             self.timeout_s, len(missing))
                 break
             time.sleep(self.poll_s)
-        self.last_round = {"wanted": total, "received": received,
-                           "timed_out": received < total}
+        self.last_round = {"wanted": total, "received": received, "timed_out": received < total,
+                           "register_s": t_register - started, "clips_s": t_clips - t_register,
+                           "wait_s": time.monotonic() - t_clips}
         return [lab for k in wanted for lab in got[k]]
 
     def post_metrics(self, iteration: int, metrics: dict) -> None:

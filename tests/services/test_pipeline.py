@@ -1,0 +1,182 @@
+"""The Ray pipeline: rollout workers with off-screen clips, faults, `cbrlhf run` end to end
+(embedded service and oracle), a killed trainer actor, and a two-node cluster on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbrlhf_core.config import preset
+from services.rollout.gl import choose_backend
+
+pytestmark = [pytest.mark.ray, pytest.mark.render, pytest.mark.skipif(
+    choose_backend() is None, reason="no off-screen OpenGL (apt install libosmesa6)")]
+ray = pytest.importorskip("ray")
+RAY = str(Path(sys.executable).with_name("ray"))
+CBRLHF = str(Path(sys.executable).with_name("cbrlhf"))
+
+
+def tiny(env: str = "Swimmer", iterations: int = 2):
+    cfg = preset("test")
+    cfg.env = env
+    cfg.total_steps = iterations * cfg.steps_per_iter
+    cfg.feedback.pairs_per_iter = 6
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_pool_rolls_out_like_the_core_and_renders_mp4(local_ray):
+    from cbrlhf_core.rollout import LocalRollout
+    from services.rollout.render import count_frames
+    from services.rollout.workers import RolloutPool
+
+    cfg = tiny("HalfCheetah")
+    pool = RolloutPool(cfg, workers=2, cpus_per_worker=0.5)
+    try:
+        assert {i["gl"] for i in pool.info} == {choose_backend()}
+        local = LocalRollout(cfg)
+        weights = local.actor.state_dict()
+        trajs = pool(weights, 3, list(range(5)))
+        reference = local(weights, 3, list(range(5)))
+        local.close()
+        assert [t.seed for t in trajs] == list(range(5))
+        for a, b in zip(trajs, reference):
+            np.testing.assert_array_equal(a.qpos, b.qpos)
+            np.testing.assert_array_equal(a.rewards, b.rewards)
+        clips = pool.render_clips(trajs[:3])
+        assert all(c[4:8] == b"ftyp" for c in clips)
+        assert [count_frames(c) for c in clips] == [len(t) + 1 for t in trajs[:3]]
+        assert pool.render_clips(trajs[:3]) == clips  # the same clip, byte for byte
+    finally:
+        pool.shutdown()
+
+
+def test_a_killed_worker_is_replaced_and_its_task_retried(local_ray):
+    from cbrlhf_core.rollout import LocalRollout
+    from services.rollout.workers import RolloutPool
+
+    cfg = tiny("HalfCheetah")
+    pool = RolloutPool(cfg, workers=1, cpus_per_worker=0.5)
+    try:
+        weights = LocalRollout(cfg).actor.state_dict()
+        trajs = pool(weights, 1, list(range(6)))
+        expected = pool.render_clips(trajs)
+        pid = pool.info[0]["pid"]
+        pending = pool.workers[0].render.remote(trajs)
+        time.sleep(0.5)  # mid-task
+        os.kill(pid, signal.SIGKILL)
+        assert ray.get(pending, timeout=120) == expected
+        assert ray.get(pool.workers[0].info.remote())["pid"] != pid  # a new process
+    finally:
+        pool.shutdown()
+
+
+def _db(path: Path):
+    con = sqlite3.connect(path)
+    con.row_factory = sqlite3.Row
+    return con
+
+
+def test_cbrlhf_run_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([CBRLHF, "run", "--preset", "test", "--steps", "400",
+                           "--labels-per-iter", "6", "--out", str(out), "--clip-size", "128"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "cb-rlhf on Swimmer (seed 0)" in proc.stdout
+    history = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["iteration"] for m in history] == [1, 2]
+    assert all(m["labels/received"] == 6 for m in history)
+    assert (out / "curves.png").stat().st_size > 0
+    assert any((out / "tensorboard").iterdir())
+    con = _db(out / "service" / "cbrlhf.db")
+    assert con.execute("select count(*) from query").fetchone()[0] == 12
+    assert con.execute("select count(*) from label").fetchone()[0] == 12
+    assert con.execute("select count(distinct query_id) from label").fetchone()[0] == 12
+    assert con.execute("select status from experiment").fetchone()[0] == "finished"
+    names = {r[0] for r in con.execute("select distinct name from metric")}
+    assert {"eval/return", "lagrange/lambda", "upper/L_r"} <= names
+    clip = con.execute("select clip_file, length from trajectory limit 1").fetchone()
+    from services.rollout.render import count_frames
+
+    data = (out / "service" / "clips" / clip["clip_file"]).read_bytes()
+    assert count_frames(data) == clip["length"] + 1
+
+
+def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
+    from services.pipeline import RunTarget, run_experiment
+    from services.trainer.actor import PipelineSettings
+
+    cfg = tiny(iterations=3)
+    out = tmp_path / "run"
+    killed = []
+
+    def on_progress(p):
+        # kill the trainer once, mid-run, after its first checkpoint
+        if not killed and p["iteration"] >= 1 and p.get("pid"):
+            os.kill(p["pid"], signal.SIGKILL)
+            killed.append(p["iteration"])
+
+    settings = PipelineSettings(workers=1, cpus_per_worker=0.5, tensorboard=False)
+    history = run_experiment(cfg, out, RunTarget(), settings, on_progress=on_progress)
+    assert killed, "the trainer was never killed"
+    assert [m["iteration"] for m in history] == [1, 2, 3]
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["iteration"] for m in lines] == [1, 2, 3]  # nothing logged twice
+    con = _db(out / "service" / "cbrlhf.db")
+    n = 3 * cfg.feedback.pairs_per_iter
+    assert con.execute("select count(*) from query").fetchone()[0] == n
+    assert con.execute("select count(*) from trajectory").fetchone()[0] == 2 * n
+    assert tuple(con.execute("select count(*), count(distinct query_id) from label").fetchone()) == (n, n)
+    assert all(m["labels/received"] == cfg.feedback.pairs_per_iter for m in history)
+
+
+def test_two_node_cluster_on_loopback(tmp_path):
+    from tests.pg import free_port
+
+    port = free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    address = f"127.0.0.1:{port}"
+    subprocess.run([RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                    "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats"],
+                   check=True, capture_output=True, env=env, timeout=120)
+    try:
+        subprocess.run([RAY, "start", f"--address={address}", "--node-ip-address=127.0.0.1",
+                        "--num-cpus=2"], check=True, capture_output=True, env=env, timeout=120)
+        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+        try:
+            assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+            from services.rollout.workers import RolloutPool
+
+            pool = RolloutPool(tiny(), workers=2, cpus_per_worker=0.5, render=None)
+            assert len({i["node"] for i in pool.info}) == 2  # spread over both machines
+            pool.shutdown()
+        finally:
+            ray.shutdown()
+        out = tmp_path / "run"
+        proc = subprocess.run([CBRLHF, "run", "--ray-address", address, "--preset", "test",
+                               "--steps", "200", "--labels-per-iter", "4", "--out", str(out),
+                               "--clip-size", "64"], capture_output=True, text=True, timeout=600,
+                              env=env)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        con = _db(out / "service" / "cbrlhf.db")
+        assert con.execute("select count(*) from label").fetchone()[0] == 4
+    finally:
+        subprocess.run([RAY, "stop", "--force"], capture_output=True, env=env, timeout=120)
+
+
