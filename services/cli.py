@@ -455,6 +455,9 @@ def run(
             console.print(f"label in the browser: {h.url}/  token: {h.annotator_token}")
 
     def on_progress(p: dict) -> None:
+        if p.get("waiting"):
+            progress.update(task, status="waiting for free CPUs on the cluster")
+            return
         last = p.get("last") or {}
         status = (f"steps {p['env_steps']}  labels {p['labels_received']}/{p['labels_wanted']}  "
                   f"return {last.get('eval/return', float('nan')):.1f}  "
@@ -478,6 +481,54 @@ def run(
     plot = write_plots(history, out_dir, title=f"{cfg.algo} on {cfg.env}")
     console.print(f"metrics: {out_dir / 'metrics.jsonl'}  tensorboard: {out_dir / 'tensorboard'}"
                   + (f"  plots: {plot}" if plot else ""))
+
+
+@app.command()
+def sweep(
+    config: Annotated[str, typer.Argument(help="A sweep file, e.g. configs/table1-small.yaml.")],
+    out: Annotated[str | None, typer.Option(help="Sweep directory (default runs/<name>).")] = None,
+    ray_address: Annotated[str | None, typer.Option(
+        help="Join this Ray cluster (default: start a local one).")] = None,
+    gl: Annotated[str, typer.Option(help="Off-screen GL: auto, egl or osmesa.")] = "auto",
+) -> None:
+    """Run a grid of (algorithm, env, seed) as concurrent trainer actors and aggregate it into
+    a Table-1-style table (Markdown, CSV) and plots. Finished runs in the directory are kept."""
+    import time
+    from pathlib import Path
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from services.rollout.gl import configure_gl
+    from services.sweep import SweepError, load_sweep, run_sweep
+
+    try:
+        configure_gl(gl)
+        spec = load_sweep(config)
+    except (SweepError, ValueError) as exc:
+        _fail(str(exc))
+    out_dir = Path(out) if out else Path("runs") / spec.name
+    cells = len(spec.configs())
+    console.print(f"sweep {spec.name}: {len(spec.algorithms)} algorithms x {len(spec.envs)} envs x "
+                  f"{len(spec.seeds)} seeds = {cells} runs, {spec.concurrency} at a time, in {out_dir}")
+    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+    task = progress.add_task("runs", total=cells, status="")
+
+    def on_update(state: dict) -> None:
+        active = "  ".join(f"{k} {v}" for k, v in sorted(state["active"].items()))
+        failed = f"  [red]{len(state['failed'])} failed[/]" if state["failed"] else ""
+        progress.update(task, completed=state["done"], status=active + failed)
+
+    started = time.monotonic()
+    with progress:
+        summary = run_sweep(spec, out_dir, ray_address, on_update)
+    console.print(summary["markdown"])
+    console.print(f"{out_dir / 'table.md'}  {out_dir / 'table.csv'}  {out_dir / 'table.png'}  "
+                  f"(wall time {time.monotonic() - started:.0f} s)")
+    for name, error in summary["failed"].items():
+        err_console.print(f"[red]failed:[/] {name}: {error}")
+    if summary["failed"]:
+        raise typer.Exit(1)
 
 
 def main() -> None:  # pragma: no cover

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import ray
+from ray.util.placement_group import placement_group, remove_placement_group
+from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
 from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
 from services.labeling.client import ApiError, LabelingClient
@@ -70,6 +72,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
     stop = threading.Event()
     oracle_thread = None
     actor = None
+    group = None
     try:
         if target.api is None:
             service = EmbeddedService(out_dir / "service")
@@ -97,8 +100,12 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                         "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
             oracle_thread.start()
         on_start(RunHandles(url, exp["id"], annotator_token))
-        actor = TrainerActor.options(num_cpus=1, max_restarts=target.trainer_restarts,
-                                     max_task_retries=target.trainer_restarts).remote(
+        group = _reserve(settings, on_progress)
+        actor = TrainerActor.options(
+            num_cpus=settings.trainer_cpus, max_restarts=target.trainer_restarts,
+            max_task_retries=target.trainer_restarts,
+            scheduling_strategy=PlacementGroupSchedulingStrategy(
+                group, placement_group_capture_child_tasks=True)).remote(
             to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), settings)
         done = actor.run.remote()
         while True:
@@ -120,12 +127,32 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             except Exception:  # noqa: BLE001 - the actor may already be gone
                 pass
             ray.kill(actor, no_restart=True)
+        if group is not None:
+            remove_placement_group(group)
         if oracle_thread is not None:
             oracle_thread.join(10)
         if service is not None:
             service.stop()
         if started_ray:
             ray.shutdown()
+
+
+def _reserve(settings: PipelineSettings, on_progress: Callable[[dict], None]):
+    """One placement group per run: the trainer and its rollout workers start together or
+    wait together, so concurrent runs never hold a trainer whose workers cannot start."""
+    bundles = [{"CPU": settings.trainer_cpus}] + [{"CPU": settings.cpus_per_worker}] * settings.workers
+    need = sum(b["CPU"] for b in bundles)
+    have = ray.cluster_resources().get("CPU", 0)
+    if need > have:
+        raise RuntimeError(f"this run needs {need:g} Ray CPUs (trainer {settings.trainer_cpus:g} + "
+                           f"{settings.workers} workers x {settings.cpus_per_worker:g}) but the "
+                           f"cluster has {have:g}; use fewer --workers or --cpus-per-worker")
+    group = placement_group(bundles, strategy="SPREAD")
+    while True:
+        ready, _ = ray.wait([group.ready()], timeout=1.0)
+        if ready:
+            return group
+        on_progress({"waiting": True})
 
 
 def json_safe(value):

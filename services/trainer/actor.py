@@ -30,7 +30,8 @@ class PipelineSettings:
     """How one experiment runs on the cluster (the algorithm's settings are in its config)."""
 
     workers: int = 2
-    cpus_per_worker: float = 1.0
+    cpus_per_worker: float = 0.5
+    trainer_cpus: float = 1.0
     render: RenderSettings | None = field(default_factory=RenderSettings)
     gl: str = "auto"
     label_timeout_s: float = 600.0
@@ -49,11 +50,12 @@ class TrainerActor:
         self.out_dir = Path(out_dir)
         self.experiment_id = experiment_id
         self.client = LabelingClient(api, token)
+        # the workers land in this run's placement group (captured child actors)
         self.pool = RolloutPool(self.cfg, settings.workers, settings.cpus_per_worker,
-                                settings.render, settings.gl)
+                                settings.render, settings.gl, spread=False)
         self._lock = threading.Lock()
-        self._progress = {"pid": os.getpid(), "iteration": 0, "iterations": self.cfg.iterations, "env_steps": 0,
-                          "labels_received": 0, "labels_wanted": 0, "last": {}}
+        self._progress = {"pid": os.getpid(), "iteration": 0, "iterations": self.cfg.iterations,
+                          "env_steps": 0, "labels_received": 0, "labels_wanted": 0, "last": {}}
         self.source = HttpFeedbackSource(
             self.client, experiment_id, timeout_s=settings.label_timeout_s,
             labels_per_query=settings.labels_per_query,

@@ -128,7 +128,7 @@ def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
 
     def on_progress(p):
         # kill the trainer once, mid-run, after its first checkpoint
-        if not killed and p["iteration"] >= 1 and p.get("pid"):
+        if not killed and p.get("iteration", 0) >= 1 and p.get("pid"):
             os.kill(p["pid"], signal.SIGKILL)
             killed.append(p["iteration"])
 
@@ -146,10 +146,12 @@ def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
     assert all(m["labels/received"] == cfg.feedback.pairs_per_iter for m in history)
 
 
-def test_two_node_cluster_on_loopback(tmp_path):
+def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
     from tests.pg import free_port
 
     port = free_port()
+    # a cluster of its own on loopback: no shared auth token to get out of step with
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     address = f"127.0.0.1:{port}"
     subprocess.run([RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
@@ -163,7 +165,7 @@ def test_two_node_cluster_on_loopback(tmp_path):
             assert len([n for n in ray.nodes() if n["Alive"]]) == 2
             from services.rollout.workers import RolloutPool
 
-            pool = RolloutPool(tiny(), workers=2, cpus_per_worker=0.5, render=None)
+            pool = RolloutPool(tiny(), workers=2, cpus_per_worker=0.5, render=None, spread=True)
             assert len({i["node"] for i in pool.info}) == 2  # spread over both machines
             pool.shutdown()
         finally:
@@ -180,3 +182,36 @@ def test_two_node_cluster_on_loopback(tmp_path):
         subprocess.run([RAY, "stop", "--force"], capture_output=True, env=env, timeout=120)
 
 
+
+
+def test_sweep_runs_a_grid_and_writes_the_table(tmp_path):
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text("name: tiny\npreset: test\nalgorithms: [cb-rlhf, pebble]\nenvs: [Swimmer]\n"
+                    "seeds: [0, 1]\nsteps: 200\nlabels_per_iter: 4\nconcurrency: 2\n")
+    out = tmp_path / "sweep"
+    proc = subprocess.run([CBRLHF, "sweep", str(spec), "--out", str(out)], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = (out / "table.csv").read_text().splitlines()
+    assert rows[0].startswith("algorithm,env,seeds") and len(rows) == 3
+    assert all(",Swimmer,2," in r for r in rows[1:])
+    table = (out / "table.md").read_text()
+    assert "| Swimmer |" in table and "pebble" in table and "±" in table
+    assert (out / "table.png").stat().st_size > 0
+    # a second call keeps the finished runs and only aggregates
+    again = subprocess.run([CBRLHF, "sweep", str(spec), "--out", str(out)], capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode == 0 and (out / "table.csv").read_text().splitlines() == rows
+
+
+def test_sweep_files_are_checked(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    for text, words in (("algorithms: [ppo]\nenvs: [Swimmer]\nseeds: [0]\n", "unknown algorithm"),
+                        ("algorithms: [parl]\nenvs: [Ant]\nseeds: [0]\n", "unknown task"),
+                        ("algorithms: [parl]\nenvs: [Swimmer]\nseeds: [0]\nsteeps: 5\n", "steeps"),
+                        ("algorithms: [parl]\nenvs: [Swimmer]\n", "seeds must be"),
+                        ("[1, 2", "not valid YAML")):
+        bad.write_text(text)
+        proc = subprocess.run([CBRLHF, "sweep", str(bad)], capture_output=True, text=True)
+        assert proc.returncode == 2 and words in proc.stderr, (text, proc.stderr)
+        assert "Traceback" not in proc.stderr

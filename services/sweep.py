@@ -1,0 +1,260 @@
+"""`cbrlhf sweep CONFIG.yaml`: a grid of (algorithm, env, seed) as concurrent trainer actors on
+one cluster and one labeling service, aggregated into a Table-1-style table and plots."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from cbrlhf_core.algorithms import ALGORITHMS
+from cbrlhf_core.config import ConfigError, ExperimentConfig, apply_overrides, preset
+from cbrlhf_core.envs import get_task
+from services.rollout.render import RenderSettings
+from services.trainer.actor import PipelineSettings
+
+# Column order of the paper's Table 1.
+PAPER_ORDER = ("pebble", "safe-rlhf", "parl", "cb-rlhf")
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot be run; the message says what to change."""
+
+
+@dataclass
+class Sweep:
+    name: str
+    algorithms: list[str]
+    envs: list[str]
+    seeds: list[int]
+    preset: str = "demo"
+    steps: int | None = None
+    steps_per_iter: int | None = None
+    labels_per_iter: int | None = None
+    set: list[str] = field(default_factory=list)
+    concurrency: int = 2
+    workers_per_run: int = 1
+    cpus_per_worker: float = 0.5
+    trainer_cpus: float = 0.5
+    clips: bool = False
+    clip_size: int = 256
+    label_timeout_s: float = 600.0
+
+    def configs(self) -> list[ExperimentConfig]:
+        out = []
+        for algo, env, seed in itertools.product(self.algorithms, self.envs, self.seeds):
+            cfg = preset(self.preset)
+            cfg.algo, cfg.env, cfg.seed = algo, env, seed
+            if self.steps is not None:
+                cfg.total_steps = self.steps
+            if self.steps_per_iter is not None:
+                cfg.steps_per_iter = self.steps_per_iter
+            if self.labels_per_iter is not None:
+                cfg.feedback.pairs_per_iter = self.labels_per_iter
+            apply_overrides(cfg, self.set)
+            out.append(cfg.validate())
+        return out
+
+    def pipeline(self) -> PipelineSettings:
+        return PipelineSettings(workers=self.workers_per_run, cpus_per_worker=self.cpus_per_worker,
+                                trainer_cpus=self.trainer_cpus,
+                                render=RenderSettings(width=self.clip_size, height=self.clip_size)
+                                if self.clips else None,
+                                label_timeout_s=self.label_timeout_s, tensorboard=True)
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"no sweep file at {path}") from None
+    except yaml.YAMLError as exc:
+        raise SweepError(f"{path} is not valid YAML: {exc}") from None
+    if not isinstance(raw, dict):
+        raise SweepError(f"{path} must hold a mapping (name:, algorithms:, envs:, seeds: ...)")
+    known = set(Sweep.__dataclass_fields__)
+    unknown = set(raw) - known
+    if unknown:
+        raise SweepError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; "
+                         f"known: {', '.join(sorted(known))}")
+    raw.setdefault("name", path.stem)
+    for key in ("algorithms", "envs", "seeds"):
+        if not isinstance(raw.get(key), list) or not raw[key]:
+            raise SweepError(f"{path}: {key} must be a non-empty list")
+    bad = [a for a in raw["algorithms"] if a not in ALGORITHMS]
+    if bad:
+        raise SweepError(f"{path}: unknown algorithm(s) {bad}; choose from {', '.join(ALGORITHMS)}")
+    try:
+        raw["envs"] = [get_task(e).name for e in raw["envs"]]
+        sweep = Sweep(**raw)
+        sweep.configs()  # every cell must validate before anything starts
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise SweepError(f"{path}: {exc}") from None
+    if sweep.concurrency < 1:
+        raise SweepError(f"{path}: concurrency must be at least 1")
+    return sweep
+
+
+def run_name(cfg: ExperimentConfig) -> str:
+    return f"{cfg.algo}-{cfg.env}-s{cfg.seed}"
+
+
+def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
+              on_update: Callable[[dict], None] = lambda s: None) -> dict:
+    """Run every cell (those already finished in `out_dir` are kept); returns the summary."""
+    from services.labeling.embedded import EmbeddedService
+    from services.pipeline import RunTarget, run_experiment, start_ray
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    started = start_ray(ray_address)
+    service = EmbeddedService(out_dir / "service", port=0)
+    lock = threading.Lock()
+    state: dict = {"done": 0, "failed": {}, "active": {}, "total": 0}
+    try:
+        cells = sweep.configs()
+        state["total"] = len(cells)
+
+        def one(cfg: ExperimentConfig) -> None:
+            name = run_name(cfg)
+            run_dir = out_dir / name
+            if _finished(run_dir, cfg):
+                with lock:
+                    state["done"] += 1
+                on_update(dict(state))
+                return
+
+            def progress(p: dict) -> None:
+                with lock:
+                    state["active"][name] = ("queued" if p.get("waiting") else
+                                             f"{p['iteration']}/{p['iterations']}")
+                on_update(dict(state))
+
+            try:
+                run_experiment(cfg, run_dir, RunTarget(api=service.url, token=service.admin_token,
+                                                       teacher=cfg.feedback.teacher),
+                               sweep.pipeline(), on_progress=progress)
+            except Exception as exc:  # noqa: BLE001 - one failed cell does not stop the grid
+                with lock:
+                    state["failed"][name] = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            finally:
+                with lock:
+                    state["active"].pop(name, None)
+                    state["done"] += 1
+                on_update(dict(state))
+
+        with ThreadPoolExecutor(max_workers=sweep.concurrency) as pool:
+            list(pool.map(one, cells))
+    finally:
+        service.stop()
+        if started:
+            import ray
+
+            ray.shutdown()
+    summary = aggregate(sweep, out_dir)
+    summary["failed"] = state["failed"]
+    return summary
+
+
+def _finished(run_dir: Path, cfg: ExperimentConfig) -> bool:
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return False
+    lines = path.read_text().splitlines()
+    return bool(lines) and json.loads(lines[-1])["iteration"] >= cfg.iterations
+
+
+def _history(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    a = np.asarray(values, float)
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
+
+
+def aggregate(sweep: Sweep, out_dir: Path) -> dict:
+    """table.md and table.csv (final evaluation, mean ± std over seeds) and table.png."""
+    rows = []
+    curves: dict[tuple[str, str], list[list[dict]]] = {}
+    for algo, env in itertools.product(sweep.algorithms, sweep.envs):
+        finals = []
+        for seed in sweep.seeds:
+            history = _history(out_dir / f"{algo}-{env}-s{seed}")
+            evals = [m for m in history if "eval/return" in m]
+            if evals:
+                finals.append(evals[-1])
+                curves.setdefault((algo, env), []).append(evals)
+        if not finals:
+            rows.append({"algorithm": algo, "env": env, "seeds": 0})
+            continue
+        ret = _mean_std([m["eval/return"] for m in finals])
+        viol = _mean_std([m["eval/violation_rate"] for m in finals])
+        rows.append({"algorithm": algo, "env": env, "seeds": len(finals),
+                     "env_steps": finals[0]["env_steps"], "return_mean": ret[0],
+                     "return_std": ret[1], "violation_mean": viol[0], "violation_std": viol[1]})
+    with open(out_dir / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["algorithm", "env", "seeds", "env_steps",
+                                               "return_mean", "return_std", "violation_mean",
+                                               "violation_std"])
+        writer.writeheader()
+        writer.writerows(rows)
+    algos = [a for a in PAPER_ORDER if a in sweep.algorithms] + [
+        a for a in sweep.algorithms if a not in PAPER_ORDER]
+    cell = {(r["algorithm"], r["env"]): r for r in rows}
+    lines = [f"# {sweep.name}: final return / violation rate (mean ± std over "
+             f"{len(sweep.seeds)} seeds)", "",
+             "| env | " + " | ".join(algos) + " |", "| --- |" + " --- |" * len(algos)]
+    for env in sweep.envs:
+        parts = []
+        for algo in algos:
+            r = cell[(algo, env)]
+            parts.append("-" if not r["seeds"] else
+                         f"{r['return_mean']:.2f} ± {r['return_std']:.2f} / "
+                         f"{r['violation_mean']:.2f} ± {r['violation_std']:.2f}")
+        lines.append(f"| {env} | " + " | ".join(parts) + " |")
+    table = "\n".join(lines) + "\n"
+    (out_dir / "table.md").write_text(table)
+    _plot(curves, sweep, algos, out_dir / "table.png")
+    return {"rows": rows, "markdown": table}
+
+
+def _plot(curves, sweep: Sweep, algos: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(sweep.envs), figsize=(4 * len(sweep.envs), 6.4), squeeze=False)
+    for j, env in enumerate(sweep.envs):
+        for key, row, label in (("eval/return", 0, "return"),
+                                ("eval/violation_rate", 1, "violation rate")):
+            ax = axes[row][j]
+            for algo in algos:
+                runs = curves.get((algo, env))
+                if not runs:
+                    continue
+                n = min(len(r) for r in runs)
+                steps = [runs[0][i]["env_steps"] for i in range(n)]
+                values = np.array([[r[i][key] for i in range(n)] for r in runs])
+                mean, std = values.mean(0), values.std(0)
+                ax.plot(steps, mean, marker="o", ms=3, label=algo)
+                ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            ax.set_title(f"{env}: {label}", fontsize=10)
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
