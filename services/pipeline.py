@@ -52,6 +52,7 @@ def start_ray(address: str | None) -> bool:
     if ray.is_initialized():
         return False
     kwargs = {"logging_level": logging.WARNING, "log_to_driver": False}
+    address = address or os.environ.get("RAY_ADDRESS")  # set for drivers of Ray jobs
     if address:
         ray.init(address=address, **kwargs)
         return False

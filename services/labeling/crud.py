@@ -191,7 +191,7 @@ def get_experiment(session: Session, experiment_id: int, who: Principal | None =
 def create_experiment(session: Session, body: schemas.ExperimentCreate) -> Experiment:
     if session.execute(select(Experiment.id).where(Experiment.name == body.name)).first():
         raise ServiceError(409, f"an experiment named {body.name!r} exists")
-    exp = Experiment(**body.model_dump(), description=describe(body.env, body.config))
+    exp = Experiment(**body.model_dump(exclude={"launch"}), description=describe(body.env, body.config))
     session.add(exp)
     session.commit()
     return exp

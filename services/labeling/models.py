@@ -21,6 +21,8 @@ class Experiment(SQLModel, table=True):
     config: dict = Field(default_factory=dict, sa_column=Column(JSON, nullable=False))
     status: str = Field(default="created", max_length=20)
     error: str | None = Field(default=None, max_length=4000)
+    job_id: str | None = Field(default=None, max_length=100)
+    """The Ray job running it, when the service launched it."""
     description: str = Field(default="", max_length=1000)
     gold_rate: float = 0.0
     labels_per_query: int = 1

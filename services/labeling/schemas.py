@@ -29,6 +29,21 @@ class Status(BaseModel):
 
 
 # ------------------------------------------------------------------ experiments
+class Launch(Request):
+    """Run the experiment on the configured Ray cluster (`cbrlhf run` as a Ray job)."""
+
+    preset: Literal["paper", "demo", "test"] = "demo"
+    steps: int | None = Field(None, ge=1, le=10**9)
+    steps_per_iter: int | None = Field(None, ge=1, le=10**9)
+    labels_per_iter: int | None = Field(None, ge=1, le=100_000)
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    workers: int = Field(2, ge=1, le=1024)
+    clips: bool = True
+    label_timeout_s: float = Field(600.0, gt=0, le=7 * 86400)
+    overrides: list[Annotated[str, Field(max_length=200, pattern=r"^[A-Za-z0-9_.]+=[^\s;&|`$]*$")]] = Field(
+        default_factory=list, max_length=100, description="Settings as key=value.")
+
+
 class ExperimentCreate(Request):
     name: Name
     env: str = Field(description=f"One of {', '.join(TASKS)}.")
@@ -37,6 +52,8 @@ class ExperimentCreate(Request):
     gold_rate: float = Field(0.0, ge=0.0, le=1.0,
                              description="Share of an annotator's queries drawn from gold pairs.")
     labels_per_query: int = Field(1, ge=1, le=100)
+    launch: Launch | None = Field(None, description="Also start it on the Ray cluster the "
+                                                    "service is configured with.")
 
     @field_validator("env")
     @classmethod
@@ -54,7 +71,7 @@ class ExperimentCreate(Request):
 
 
 class ExperimentUpdate(Request):
-    status: Literal["created", "running", "finished", "failed"] | None = None
+    status: Literal["created", "pending", "running", "finished", "failed"] | None = None
     error: str | None = Field(None, max_length=4000)
     gold_rate: float | None = Field(None, ge=0.0, le=1.0)
 
@@ -73,6 +90,7 @@ class ExperimentPublic(BaseModel):
     labels_received: int
     queries_pending: int = 0
     iteration: int | None = None
+    job_id: str | None = None
     created_at: datetime
     updated_at: datetime
 

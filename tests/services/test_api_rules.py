@@ -79,6 +79,16 @@ def test_refuses_to_start_without_a_strong_admin_token(tmp_path):
 
 
 # ------------------------------------------------------------------ experiments and visibility
+def test_launch_needs_a_configured_cluster(service: Service):
+    r = service.http.post("/api/v1/experiments", headers=service.admin, json={
+        "name": "x", "env": "Swimmer", "algorithm": "parl", "launch": {"preset": "test"}})
+    assert r.status_code == 422 and "CBRLHF_RAY_ADDRESS" in r.json()["detail"]
+    r = service.http.post("/api/v1/experiments", headers=service.admin, json={
+        "name": "y", "env": "Swimmer", "algorithm": "parl",
+        "launch": {"overrides": ["sac.lr=1; rm -rf /"]}})
+    assert r.status_code == 422  # nothing shell-like reaches the command line
+
+
 def test_bad_experiments_get_a_message(service: Service):
     service.experiment("one")
     for body, words in (({"name": "one", "env": "Swimmer", "algorithm": "parl"}, "exists"),
@@ -394,11 +404,13 @@ def test_health_and_openapi(service: Service):
 def test_migrations_create_exactly_the_models(service: Service):
     from alembic.autogenerate import compare_metadata
     from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
     from sqlmodel import SQLModel
 
     engine = db.make_engine(service.settings.resolved_database_url)
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), SQLModel.metadata)
-    assert db.current_revision(engine) == "0001"
+    head = ScriptDirectory.from_config(db.alembic_config(engine)).get_current_head()
+    assert db.current_revision(engine) == head
     engine.dispose()
     assert diff == []

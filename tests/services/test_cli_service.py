@@ -35,9 +35,9 @@ def test_serve_refuses_unsafe_or_unreachable_settings(tmp_path):
 def test_db_upgrade_is_idempotent(tmp_path):
     url = f"sqlite:///{tmp_path / 'x.db'}"
     out = cbrlhf("db", "upgrade", "--database-url", url)
-    assert out.returncode == 0 and "schema empty -> 0001" in out.stdout, out.stderr
+    assert out.returncode == 0 and "schema empty -> 0002" in out.stdout, out.stderr
     out = cbrlhf("db", "upgrade", "--database-url", url)
-    assert out.returncode == 0 and "schema 0001 -> 0001" in out.stdout
+    assert out.returncode == 0 and "schema 0002 -> 0002" in out.stdout
 
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)

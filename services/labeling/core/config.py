@@ -37,6 +37,13 @@ class Settings(BaseSettings):
     """A leased query goes back to the queue after this many seconds without a label."""
     max_clip_bytes: int = Field(50 * 1024 * 1024, gt=0)
     clip_url_ttl_s: float = Field(3600.0, gt=0)
+    ray_address: str | None = None
+    """Ray's job server (http://head:8265): experiments created with `launch` run there."""
+    public_url: str | None = None
+    """The URL at which jobs on the cluster reach this service (default: the URL the launch
+    request came to)."""
+    runs_dir: str = "runs"
+    """Where launched runs keep their run directories (on the cluster's nodes)."""
     sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL|EXTRA)$")
     """FULL: a label answered 2xx survives power loss, not only a crash of the process."""
 

@@ -9,24 +9,65 @@ from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Admin, Anyone, SessionDep, Trainer
+from services.labeling.api.deps import Admin, Anyone, SessionDep, SettingsDep, Trainer
+from services.labeling.launcher import JobLauncher
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.ExperimentPublic)
-def create_experiment(body: schemas.ExperimentCreate, session: SessionDep, _: Trainer):
-    return crud.experiment_public(session, crud.create_experiment(session, body))
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.ExperimentPublic,
+             responses={502: {"description": "The Ray job server did not take the launch."}})
+def create_experiment(body: schemas.ExperimentCreate, request: Request, session: SessionDep,
+                      settings: SettingsDep, _: Trainer):
+    """An experiment; with `launch`, also submitted as a Ray job to the configured cluster
+    (its status then follows the job: pending, running, finished or failed with the error)."""
+    if body.launch is not None and not settings.ray_address:
+        raise crud.ServiceError(422, "this service has no Ray cluster to launch on; start it with "
+                                     "CBRLHF_RAY_ADDRESS=http://<head>:8265")
+    exp = crud.create_experiment(session, body)
+    if body.launch is not None:
+        token = crud.create_annotator(session, schemas.AnnotatorCreate(
+            name=f"job-{exp.id}-{exp.name}"[:100], role="trainer")).token
+        api_url = settings.public_url or str(request.base_url).rstrip("/")
+        try:
+            exp.job_id = launcher(request).submit(exp, body.launch, api_url, token,
+                                                  settings.runs_dir)
+            exp.status = "pending"
+        except crud.ServiceError as exc:
+            exp.status, exp.error = "failed", exc.message
+            session.add(exp)
+            session.commit()
+            raise
+        session.add(exp)
+        session.commit()
+    return crud.experiment_public(session, exp)
+
+
+def launcher(request: Request) -> JobLauncher:
+    state = request.app.state
+    if getattr(state, "launcher", None) is None:
+        state.launcher = JobLauncher(state.settings.ray_address)
+    return state.launcher
+
+
+def _followed(request: Request, session, exp):
+    """The experiment with its status brought in line with its Ray job, if it has one."""
+    if exp.job_id and request.app.state.settings.ray_address and launcher(request).reconcile(exp):
+        session.add(exp)
+        session.commit()
+    return exp
 
 
 @router.get("", response_model=list[schemas.ExperimentPublic])
-def list_experiments(session: SessionDep, who: Anyone):
-    return [crud.experiment_public(session, e) for e in crud.list_experiments(session, who)]
+def list_experiments(request: Request, session: SessionDep, who: Anyone):
+    return [crud.experiment_public(session, _followed(request, session, e))
+            for e in crud.list_experiments(session, who)]
 
 
 @router.get("/{experiment_id}", response_model=schemas.ExperimentPublic)
-def get_experiment(experiment_id: int, session: SessionDep, who: Anyone):
-    return crud.experiment_public(session, crud.get_experiment(session, experiment_id, who))
+def get_experiment(experiment_id: int, request: Request, session: SessionDep, who: Anyone):
+    exp = crud.get_experiment(session, experiment_id, who)
+    return crud.experiment_public(session, _followed(request, session, exp))
 
 
 @router.patch("/{experiment_id}", response_model=schemas.ExperimentPublic)

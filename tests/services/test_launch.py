@@ -1,0 +1,96 @@
+"""Launch from the service: POST /experiments with `launch` submits `cbrlhf run` as a Ray job
+(Job Submission API), and the experiment's status follows the job."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.pg import free_port
+from tests.services.conftest import ADMIN_TOKEN, auth
+
+pytestmark = [pytest.mark.ray]
+BIN = Path(sys.executable).parent
+H = auth(ADMIN_TOKEN)
+
+
+@pytest.fixture
+def cluster_and_service(tmp_path):
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0",
+           "PATH": f"{BIN}:{os.environ['PATH']}"}
+    port, dash = free_port(), free_port()
+    subprocess.run([str(BIN / "ray"), "start", "--head", f"--port={port}", "--num-cpus=2",
+                    "--node-ip-address=127.0.0.1", "--include-dashboard=true",
+                    "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
+                    "--disable-usage-stats"], check=True, capture_output=True, env=env, timeout=180)
+    api_port = free_port()
+    serve_env = {**env, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
+                 "CBRLHF_RAY_ADDRESS": f"http://127.0.0.1:{dash}",
+                 "CBRLHF_RUNS_DIR": str(tmp_path / "runs")}
+    log = open(tmp_path / "serve.log", "w")
+    serve = subprocess.Popen([str(BIN / "cbrlhf"), "serve", "--port", str(api_port), "--data-dir",
+                              str(tmp_path / "data"), "--log-level", "warning"], env=serve_env,
+                             stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{api_port}"
+    procs = [serve]
+    try:
+        for _ in range(150):
+            try:
+                if httpx.get(url + "/healthz").status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.2)
+        oracle_token = httpx.post(url + "/api/v1/annotators", headers=H,
+                                  json={"name": "oracle", "role": "oracle"}).json()["token"]
+        procs.append(subprocess.Popen([str(BIN / "cbrlhf"), "oracle", "--api", url, "--token",
+                                       oracle_token], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))
+        yield url, tmp_path
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(10)
+        log.close()
+        subprocess.run([str(BIN / "ray"), "stop", "--force"], capture_output=True, env=env,
+                       timeout=120)
+
+
+def wait_for(url: str, exp_id: int, states: set[str], timeout_s: float = 420) -> dict:
+    deadline = time.monotonic() + timeout_s
+    seen = []
+    while time.monotonic() < deadline:
+        exp = httpx.get(f"{url}/api/v1/experiments/{exp_id}", headers=H).json()
+        if not seen or seen[-1] != exp["status"]:
+            seen.append(exp["status"])
+        if exp["status"] in states:
+            exp["seen"] = seen
+            return exp
+        time.sleep(1)
+    raise AssertionError(f"experiment {exp_id} stayed {seen}")
+
+
+def test_launched_experiments_follow_their_ray_job(cluster_and_service):
+    url, tmp = cluster_and_service
+    body = {"name": "launched", "env": "Swimmer", "algorithm": "cb-rlhf",
+            "launch": {"preset": "test", "steps": 200, "labels_per_iter": 4, "workers": 1,
+                       "clips": False}}
+    r = httpx.post(url + "/api/v1/experiments", headers=H, json=body, timeout=60)
+    assert r.status_code == 201, r.text
+    exp = r.json()
+    assert exp["status"] == "pending" and exp["job_id"].startswith("cbrlhf-")
+    done = wait_for(url, exp["id"], {"finished", "failed"})
+    assert done["status"] == "finished", (done["error"], (tmp / "serve.log").read_text()[-2000:])
+    assert done["labels_received"] == 4
+    assert (tmp / "runs" / "launched" / "metrics.jsonl").is_file()
+
+    # a job that fails: its experiment says so, with the job's message
+    bad = {**body, "name": "broken", "launch": {**body["launch"], "overrides": ["sac.lr=fast"]}}
+    exp = httpx.post(url + "/api/v1/experiments", headers=H, json=bad, timeout=60).json()
+    failed = wait_for(url, exp["id"], {"finished", "failed"}, timeout_s=180)
+    assert failed["status"] == "failed" and failed["error"]
