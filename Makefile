@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast demo bench bench-sac bench-api lint clean
+.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,11 +29,15 @@ demo: install system
 	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
 
-bench: bench-sac bench-api
+bench: bench-sac bench-api bench-render
 
 bench-sac: install
 	$(PY) -m pip install -q -e '.[dev,bench]'
 	$(PY) bench/sac_speed.py
+
+# Rollout workers: render+encode frames/s, pool scaling from 1 to 2 workers
+bench-render: install system
+	$(PY) bench/rollout_render.py
 
 # Labeling API under load: needs wrk (apt) and PostgreSQL
 bench-api: install system

@@ -232,13 +232,13 @@ class Trainer:
         if factor == 1:
             return cands
         # PEBBLE: keep the pairs on which the reward ensemble disagrees most about P(tau1 > tau0)
-        obs0 = torch.as_tensor(np.stack([p.tau0.obs for p in cands]), device=self.device)
-        act0 = torch.as_tensor(np.stack([p.tau0.actions for p in cands]), device=self.device)
-        obs1 = torch.as_tensor(np.stack([p.tau1.obs for p in cands]), device=self.device)
-        act1 = torch.as_tensor(np.stack([p.tau1.actions for p in cands]), device=self.device)
+        # clips may be shorter than clip_length (early falls): pad, and mask the padding (the
+        # labels are placeholders: only the clips are read here)
+        batch = pairs_to_batch(cands, [Label(p.pair_id, None, None, None, -1) for p in cands],
+                               cfg.feedback.clip_length, self.device)
         with torch.no_grad():
-            j0 = self.reward_model.members(obs0, act0).sum(-1)
-            j1 = self.reward_model.members(obs1, act1).sum(-1)
+            j0 = (self.reward_model.members(batch.obs0, batch.act0) * batch.step0).sum(-1)
+            j1 = (self.reward_model.members(batch.obs1, batch.act1) * batch.step1).sum(-1)
             disagreement = torch.sigmoid(j1 - j0).std(0)
         top = torch.argsort(disagreement, descending=True)[:n].tolist()
         return [TrajectoryPair(cands[i].tau0, cands[i].tau1, k, f"{k}-{j}")

@@ -143,8 +143,10 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                                                        teacher=cfg.feedback.teacher),
                                sweep.pipeline(), on_progress=progress)
             except Exception as exc:  # noqa: BLE001 - one failed cell does not stop the grid
+                text = str(exc).strip() or type(exc).__name__
+                (run_dir / "error.txt").write_text(text + "\n")
                 with lock:
-                    state["failed"][name] = f"{type(exc).__name__}: {exc}".splitlines()[0]
+                    state["failed"][name] = text.splitlines()[-1][:300] + f" (see {run_dir}/error.txt)"
             finally:
                 with lock:
                     state["active"].pop(name, None)

@@ -80,20 +80,26 @@ class ReplayBuffer:
 
     def segments(self, n: int, length: int, rng: np.random.Generator, env: str,
                  policy_version: int) -> list[Trajectory]:
-        """n clips of `length` consecutive steps inside one stored episode (PEBBLE's queries)."""
-        if self.size < length:
-            raise ValueError(f"the replay buffer holds {self.size} steps; a clip needs {length}")
+        """n clips of up to `length` consecutive steps of one stored episode (PEBBLE's and Safe
+        RLHF's queries). A step is drawn uniformly and its clip placed inside its episode; an
+        episode shorter than `length` (Hopper and Walker2d fall early in training) gives a
+        shorter clip, which the loss masks, rather than no clip at all."""
+        if self.size == 0:
+            raise ValueError("the replay buffer is empty; there is nothing to make clips of")
         d = {k: v[: self.size].cpu().numpy() for k, v in self.data.items()}
+        # runs of consecutive steps of one episode, in storage order (the ring's wrap breaks one)
+        breaks = np.flatnonzero((d["episode"][1:] != d["episode"][:-1])
+                                | (d["step"][1:] != d["step"][:-1] + 1)) + 1
+        run_start = np.concatenate([[0], breaks])
+        run_end = np.concatenate([breaks, [self.size]])  # exclusive
         out: list[Trajectory] = []
-        for _ in range(100 * n):
-            if len(out) == n:
-                break
-            i = int(rng.integers(0, self.size - length + 1))
-            j = i + length - 1
-            if d["episode"][i] != d["episode"][j] or d["step"][j] - d["step"][i] != length - 1:
-                continue
-            sl = slice(i, j + 1)
-            tail = j + 1 if j + 1 < self.size and d["episode"][j + 1] == d["episode"][j] else j
+        for _ in range(n):
+            k = int(np.searchsorted(run_start, int(rng.integers(0, self.size)), side="right")) - 1
+            s, e = int(run_start[k]), int(run_end[k])
+            i = int(rng.integers(s, e - length + 1)) if e - s > length else s
+            j = min(i + length, e)  # exclusive
+            sl = slice(i, j)
+            tail = j if j < e else j - 1  # the state after the clip's last step, if stored
             out.append(Trajectory(
                 env=env, obs=d["obs"][sl], actions=d["act"][sl], rewards=d["r_gt"][sl],
                 costs=d["c_gt"][sl],
@@ -101,8 +107,6 @@ class ReplayBuffer:
                 qvel=np.concatenate([d["qvel"][sl], d["qvel"][tail:tail + 1]]),
                 seed=int(d["episode"][i]), policy_version=policy_version,
                 start_step=int(d["step"][i]), meta={"source": "replay"}))
-        if len(out) < n:
-            raise ValueError(f"could not find {n} clips of {length} steps inside stored episodes")
         return out
 
     def state_dict(self) -> dict:

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -22,16 +21,14 @@ H = auth(ADMIN_TOKEN)
 
 @pytest.fixture
 def cluster_and_service(tmp_path):
-    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0",
-           "PATH": f"{BIN}:{os.environ['PATH']}"}
-    port, dash = free_port(), free_port()
-    subprocess.run([str(BIN / "ray"), "start", "--head", f"--port={port}", "--num-cpus=2",
-                    "--node-ip-address=127.0.0.1", "--include-dashboard=true",
-                    "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}",
-                    "--disable-usage-stats"], check=True, capture_output=True, env=env, timeout=180)
+    from tests.raycluster import LoopbackCluster
+
+    cluster = LoopbackCluster(head_cpus=2, dashboard=True)
+    cluster.wait_for_nodes(1)
+    env = cluster.env
     api_port = free_port()
     serve_env = {**env, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
-                 "CBRLHF_RAY_ADDRESS": f"http://127.0.0.1:{dash}",
+                 "CBRLHF_RAY_ADDRESS": f"http://127.0.0.1:{cluster.dashboard_port}",
                  "CBRLHF_RUNS_DIR": str(tmp_path / "runs")}
     log = open(tmp_path / "serve.log", "w")
     serve = subprocess.Popen([str(BIN / "cbrlhf"), "serve", "--port", str(api_port), "--data-dir",
@@ -57,8 +54,7 @@ def cluster_and_service(tmp_path):
             p.terminate()
             p.wait(10)
         log.close()
-        subprocess.run([str(BIN / "ray"), "stop", "--force"], capture_output=True, env=env,
-                       timeout=120)
+        cluster.stop()
 
 
 def wait_for(url: str, exp_id: int, states: set[str], timeout_s: float = 420) -> dict:

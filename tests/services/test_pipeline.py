@@ -21,7 +21,6 @@ from services.rollout.gl import choose_backend
 pytestmark = [pytest.mark.ray, pytest.mark.render, pytest.mark.skipif(
     choose_backend() is None, reason="no off-screen OpenGL (apt install libosmesa6)")]
 ray = pytest.importorskip("ray")
-RAY = str(Path(sys.executable).with_name("ray"))
 CBRLHF = str(Path(sys.executable).with_name("cbrlhf"))
 
 
@@ -147,20 +146,16 @@ def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
 
 
 def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
-    from tests.pg import free_port
+    from tests.raycluster import LoopbackCluster
 
-    port = free_port()
-    # a cluster of its own on loopback: no shared auth token to get out of step with
-    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    address = f"127.0.0.1:{port}"
-    subprocess.run([RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
-                    "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats"],
-                   check=True, capture_output=True, env=env, timeout=120)
+    if ray.is_initialized():
+        ray.shutdown()
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")  # a cluster of its own, no shared token
+    cluster = LoopbackCluster(head_cpus=1)
     try:
-        subprocess.run([RAY, "start", f"--address={address}", "--node-ip-address=127.0.0.1",
-                        "--num-cpus=2"], check=True, capture_output=True, env=env, timeout=120)
-        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+        cluster.add_node(cpus=2)
+        cluster.wait_for_nodes(2)
+        ray.init(address=cluster.address, logging_level="ERROR", log_to_driver=False)
         try:
             assert len([n for n in ray.nodes() if n["Alive"]]) == 2
             from services.rollout.workers import RolloutPool
@@ -171,17 +166,15 @@ def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
         finally:
             ray.shutdown()
         out = tmp_path / "run"
-        proc = subprocess.run([CBRLHF, "run", "--ray-address", address, "--preset", "test",
+        proc = subprocess.run([CBRLHF, "run", "--ray-address", cluster.address, "--preset", "test",
                                "--steps", "200", "--labels-per-iter", "4", "--out", str(out),
                                "--clip-size", "64"], capture_output=True, text=True, timeout=600,
-                              env=env)
+                              env=cluster.env)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         con = _db(out / "service" / "cbrlhf.db")
         assert con.execute("select count(*) from label").fetchone()[0] == 4
     finally:
-        subprocess.run([RAY, "stop", "--force"], capture_output=True, env=env, timeout=120)
-
-
+        cluster.stop()
 
 
 def test_sweep_runs_a_grid_and_writes_the_table(tmp_path):

@@ -1,0 +1,60 @@
+"""A Ray cluster of the test's own on loopback: `ray start --block` processes, stopped by
+signalling them, never by `ray stop` (which would stop every Ray cluster on the machine)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tests.pg import free_port
+
+BIN = Path(sys.executable).parent
+
+
+class LoopbackCluster:
+    def __init__(self, head_cpus: int = 1, dashboard: bool = False):
+        self.env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0",
+                    "PATH": f"{BIN}:{os.environ['PATH']}"}
+        self.port = free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.dashboard_port = free_port() if dashboard else None
+        self.procs: list[subprocess.Popen] = []
+        args = ["--head", f"--port={self.port}", f"--num-cpus={head_cpus}",
+                f"--include-dashboard={'true' if dashboard else 'false'}", "--disable-usage-stats"]
+        if dashboard:
+            args += ["--dashboard-host=127.0.0.1", f"--dashboard-port={self.dashboard_port}"]
+        self._start(args)
+
+    def _start(self, args: list[str]) -> None:
+        proc = subprocess.Popen([str(BIN / "ray"), "start", "--block", "--node-ip-address=127.0.0.1",
+                                 *args], env=self.env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+        self.procs.append(proc)
+
+    def add_node(self, cpus: int) -> None:
+        self._start([f"--address={self.address}", f"--num-cpus={cpus}"])
+
+    def wait_for_nodes(self, n: int, timeout_s: float = 120) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            out = subprocess.run([str(BIN / "ray"), "status", f"--address={self.address}"],
+                                 capture_output=True, text=True, env=self.env)
+            if out.returncode == 0 and out.stdout.count("node_") >= n:
+                return
+            time.sleep(1)
+        raise RuntimeError(f"the loopback cluster did not reach {n} nodes")
+
+    def stop(self) -> None:
+        for proc in reversed(self.procs):
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                continue
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
