@@ -56,7 +56,8 @@ def start_ray(address: str | None) -> bool:
     if address:
         ray.init(address=address, **kwargs)
         return False
-    ray.init(num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
+    # address="local": a new cluster even where `ray start` left a cluster file behind
+    ray.init(address="local", num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
     return True
 
 

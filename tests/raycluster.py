@@ -58,3 +58,6 @@ class LoopbackCluster:
                 proc.wait(30)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
+        marker = Path("/tmp/ray/ray_current_cluster")  # what `ray stop` would remove
+        if marker.is_file() and marker.read_text().strip().endswith(f":{self.port}"):
+            marker.unlink()
