@@ -124,25 +124,11 @@ def train(
     """Run one experiment in this process with the synthetic oracle (no Ray, no HTTP)."""
     from pathlib import Path
 
-    from cbrlhf_core.config import ConfigError, apply_overrides, preset
-    from cbrlhf_core.envs import get_task
     from cbrlhf_core.feedback import SyntheticOracle
-    from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
     from cbrlhf_core.trainer import Trainer
 
-    try:
-        cfg = preset(preset_name)
-        cfg.env, cfg.algo, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
-        if steps is not None:
-            cfg.total_steps = steps
-        if steps_per_iter is not None:
-            cfg.steps_per_iter = steps_per_iter
-        if labels_per_iter is not None:
-            cfg.feedback.pairs_per_iter = labels_per_iter
-        apply_overrides(cfg, overrides or [])
-        cfg.validate()
-    except (ConfigError, ValueError) as exc:
-        _fail(str(exc))
+    cfg = _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
+                             device, overrides)
     out_dir = Path(out) if out else Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}"
     checkpoint = out_dir / "checkpoint.pt"
     if resume and not checkpoint.is_file():
@@ -175,6 +161,13 @@ def train(
                                  completed=trainer.iteration, status="")
         history = trainer.run()
     trainer.close()
+    _print_results(history, cfg, out_dir, f"checkpoint: {checkpoint}")
+
+
+def _print_results(history: list[dict], cfg, out_dir, extra: str) -> None:
+    """The results table, the plots, and where everything is."""
+    from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
+
     table = Table(title=f"{cfg.algo} on {cfg.env} (seed {cfg.seed})")
     for _, name, _ in SUMMARY_COLUMNS:
         table.add_column(name, justify="right")
@@ -182,9 +175,8 @@ def train(
         table.add_row(*row)
     console.print(table)
     plot = write_plots(history, out_dir, title=f"{cfg.algo} on {cfg.env}")
-    console.print(f"metrics: {out_dir / 'metrics.jsonl'}  checkpoint: {checkpoint}"
+    console.print(f"metrics: {out_dir / 'metrics.jsonl'}  {extra}"
                   + (f"  plots: {plot}" if plot else ""))
-
 
 # ------------------------------------------------------------------ the labeling service
 def _settings(database_url: str | None, data_dir: str | None, dev: bool):
@@ -428,7 +420,6 @@ def run(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
     from services.labeling.client import ApiError
     from services.pipeline import RunTarget, run_experiment
     from services.rollout.render import RenderError, RenderSettings
@@ -472,15 +463,7 @@ def run(
     except Exception as exc:  # noqa: BLE001 - a failed run says why, in one line
         cause = exc.__cause__ or exc
         _fail(f"the run failed: {type(cause).__name__}: {str(cause).strip().splitlines()[-1]}")
-    table = Table(title=f"{cfg.algo} on {cfg.env} (seed {cfg.seed})")
-    for _, name, _ in SUMMARY_COLUMNS:
-        table.add_column(name, justify="right")
-    for row in summary_rows(history):
-        table.add_row(*row)
-    console.print(table)
-    plot = write_plots(history, out_dir, title=f"{cfg.algo} on {cfg.env}")
-    console.print(f"metrics: {out_dir / 'metrics.jsonl'}  tensorboard: {out_dir / 'tensorboard'}"
-                  + (f"  plots: {plot}" if plot else ""))
+    _print_results(history, cfg, out_dir, f"tensorboard: {out_dir / 'tensorboard'}")
 
 
 @app.command()
