@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy import text
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlmodel import Session
@@ -69,6 +70,8 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
         return {"status": "ok", "database": engine.dialect.name}
 
     _install_error_handlers(app)
+    if settings.webui_dir.is_dir():  # last: the API routes above take precedence
+        app.mount("/", StaticFiles(directory=settings.webui_dir, html=True), name="webui")
     return app
 
 

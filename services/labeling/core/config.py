@@ -44,6 +44,8 @@ class Settings(BaseSettings):
     request came to)."""
     runs_dir: str = "runs"
     """Where launched runs keep their run directories (on the cluster's nodes)."""
+    webui_dir: Path = Path(__file__).resolve().parents[3] / "webui"
+    """The browser pages (labeling at /, dashboard at /dashboard.html)."""
     sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL|EXTRA)$")
     """FULL: a label answered 2xx survives power loss, not only a crash of the process."""
 

@@ -1,0 +1,215 @@
+"""The web UI in a real headless Chromium (Debian's /usr/bin/chromium, driven by Playwright)
+against a real `cbrlhf serve` on loopback with real H.264 clips."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.labeling.client import LabelingClient
+from tests.pg import free_port
+from tests.services.conftest import ADMIN_TOKEN
+
+CHROMIUM = "/usr/bin/chromium"
+pytestmark = [pytest.mark.browser, pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="Chromium is not installed (apt install chromium)")]
+playwright_api = pytest.importorskip("playwright.sync_api")
+BIN = Path(sys.executable).parent
+ARTIFACTS = Path(os.environ.get("CBRLHF_ARTIFACTS", "test-artifacts"))
+LEASE_TTL_S = 6
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+         "--autoplay-policy=no-user-gesture-required"]
+
+RENDER = """
+import sys
+from services.rollout.gl import configure_gl
+configure_gl()
+from cbrlhf_core.config import preset
+from cbrlhf_core.rollout import LocalRollout
+from services.rollout.render import ClipRenderer, RenderSettings
+cfg = preset("test"); cfg.env = "Swimmer"
+local = LocalRollout(cfg)
+renderer = ClipRenderer("Swimmer", RenderSettings(width=128, height=128))
+for i, t in enumerate(local(local.actor.state_dict(), 0, range(4))):
+    open(f"{sys.argv[1]}/clip{i}.mp4", "wb").write(renderer.clip(t))
+renderer.close(); local.close()
+"""
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory):
+    out = tmp_path_factory.mktemp("clips")
+    subprocess.run([sys.executable, "-c", RENDER, str(out)], check=True, timeout=300,
+                   capture_output=True)
+    return [(out / f"clip{i}.mp4").read_bytes() for i in range(4)]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    data = tmp_path_factory.mktemp("service")
+    port = free_port()
+    env = {**os.environ, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_LEASE_TTL_S": str(LEASE_TTL_S)}
+    proc = subprocess.Popen([str(BIN / "cbrlhf"), "serve", "--port", str(port), "--data-dir",
+                             str(data), "--log-level", "warning"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(150):
+        try:
+            if httpx.get(url + "/healthz").status_code == 200:
+                break
+        except httpx.TransportError:
+            time.sleep(0.2)
+    yield url
+    proc.terminate()
+    proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with playwright_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser):
+    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    pg = context.new_page()
+    yield pg
+    context.close()
+
+
+def setup_experiment(url: str, clips: list[bytes], name: str, pairs: int) -> tuple[int, str, LabelingClient]:
+    admin = LabelingClient(url, ADMIN_TOKEN)
+    exp = admin.create_experiment(name, "Swimmer", "cb-rlhf")["id"]
+    token = admin.create_annotator(f"{name}-person", "annotator", [exp])["token"]
+    if pairs:
+        add_pairs(admin, exp, clips, pairs)
+    return exp, token, admin
+
+
+def add_pairs(admin: LabelingClient, exp: int, clips: list[bytes], pairs: int, start: int = 0) -> None:
+    queries = []
+    for i in range(start, start + pairs):
+        ids = []
+        for side in (0, 1):
+            rec = admin.register_trajectory(experiment_id=exp, key=f"{i}/{side}", policy_version=0,
+                                            iteration=1, seed=i, length=20, reward_return=1.0,
+                                            cost_return=0.0, rewards=[0.05] * 20, costs=[0.0] * 20)
+            admin.upload_clip(rec["id"], clips[(2 * i + side) % len(clips)])
+            ids.append(rec["id"])
+        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": f"1-{i}",
+                        "traj0_id": ids[0], "traj1_id": ids[1]})
+    admin.create_queries(queries)
+
+
+def sign_in(page, url: str, token: str, path: str = "/") -> None:
+    page.goto(url + path)
+    page.fill("#token", token)
+    page.click("#sign-in-form button")
+
+
+def stored(admin: LabelingClient, exp: int, n: int, timeout_s: float = 15) -> list[dict]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        labels = admin.labels_since(exp, 0)["labels"]
+        if len(labels) >= n:
+            return labels
+        time.sleep(0.2)
+    raise AssertionError(f"{n} labels expected, {len(labels)} stored")
+
+
+def test_label_with_the_mouse_then_with_the_keyboard(server, clips, page):
+    exp, token, admin = setup_experiment(server, clips, "mouse-and-keys", 2)
+    page.goto(server + "/")
+    page.fill("#token", "cbr_not-a-token")
+    page.click("#sign-in-form button")
+    playwright_api.expect(page.locator("#sign-in-error")).to_contain_text("not valid")
+    sign_in(page, server, token)
+    playwright_api.expect(page.locator("#query")).to_be_visible()
+    playwright_api.expect(page.locator("#description")).to_contain_text("Swimmer")
+    # both clips load and decode in the browser (H.264 MP4), at the same size
+    page.wait_for_function("[0, 1].every(i => document.getElementById('clip' + i).videoWidth > 0)")
+    sizes = page.eval_on_selector_all("video", "vs => vs.map(v => [v.clientWidth, v.clientHeight])")
+    assert sizes[0] == sizes[1] and sizes[0][0] > 100
+    assert page.is_disabled("#submit")
+
+    # query 1 with the mouse: left does the task better, right is safer, left violates
+    page.check("input[name=y_r][value=left]")
+    page.check("input[name=y_c][value=right]")
+    page.check("input[name=z0][value=yes]")
+    assert page.is_disabled("#submit")  # z1 is not answered yet
+    page.check("input[name=z1][value=no]")
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "labeling.png"), full_page=True)
+    pair = page.locator("#status").inner_text()
+    page.click("#submit")
+    first = stored(admin, exp, 1)[0]
+    assert (first["y_r"], first["y_c"], first["z0"], first["z1"]) == (0, 0, 1, -1)
+    assert first["time_ms"] > 0
+
+    # query 2 with the keyboard only: equally, can't tell, left violates, right does not
+    playwright_api.expect(page.locator("#given")).to_have_text("1")
+    playwright_api.expect(page.locator("#status")).not_to_have_text(pair)  # the next pair is up
+    for key in ("3", "r", "a", "l"):
+        page.keyboard.press(key)
+    page.keyboard.press("Enter")
+    second = stored(admin, exp, 2)[1]
+    assert second["query_id"] != first["query_id"]
+    assert (second["y_r"], second["y_c"], second["z0"], second["z1"]) == (0.5, None, 1, -1)
+    playwright_api.expect(page.locator("#waiting")).to_be_visible()
+
+
+def test_waiting_state_picks_up_new_queries(server, clips, page):
+    exp, token, admin = setup_experiment(server, clips, "waiting", 0)
+    sign_in(page, server, token, f"/?experiment={exp}")
+    playwright_api.expect(page.locator("#waiting")).to_contain_text("Nothing to label right now")
+    add_pairs(admin, exp, clips, 1)
+    playwright_api.expect(page.locator("#query")).to_be_visible(timeout=15_000)
+    playwright_api.expect(page.locator("#remaining")).to_have_text("1")
+
+
+def test_an_expired_lease_is_explained_and_the_next_pair_loads(server, clips, page):
+    exp, token, admin = setup_experiment(server, clips, "expired", 2)
+    sign_in(page, server, token)
+    playwright_api.expect(page.locator("#query")).to_be_visible()
+    pair = page.locator("#status").inner_text()
+    time.sleep(LEASE_TTL_S + 1)  # the annotator walks away; someone else takes the pair
+    other = LabelingClient(server, admin.create_annotator("expired-other", "annotator", [exp])["token"])
+    taken = other.next_query(exp)["query"]
+    other.submit_label(taken["query_id"], 1, 1, -1, -1)
+    for key in ("1", "q", "s", "l"):
+        page.keyboard.press(key)
+    page.keyboard.press("Enter")
+    playwright_api.expect(page.locator("#error")).to_contain_text("ran out")
+    labels = stored(admin, exp, 1)
+    assert [lab["annotator"] for lab in labels] == ["expired-other"]  # nothing stored twice
+    playwright_api.expect(page.locator("#status")).not_to_have_text(pair)  # moved on
+
+
+def test_dashboard_draws_charts(server, clips, page):
+    admin = LabelingClient(server, ADMIN_TOKEN)
+    exp = admin.create_experiment("dashboard", "HalfCheetah", "cb-rlhf")["id"]
+    for k in range(1, 6):
+        admin.post_metrics(exp, k, {"eval/return": 10.0 * k, "eval/violation_rate": 1 / k,
+                                    "lagrange/lambda": 0.3 * k, "upper/L_r": 1.0 / k,
+                                    "upper/L_c": 2.0 / k, "upper/subdifferential_phi": 0.1 * (k % 2),
+                                    "labels/received": 30})
+    sign_in(page, server, ADMIN_TOKEN, "/dashboard.html")
+    row = page.locator(f"tr.experiment[data-id='{exp}']")
+    playwright_api.expect(row).to_contain_text("dashboard")
+    row.click()
+    playwright_api.expect(page.locator("#detail-title")).to_contain_text("cb-rlhf on HalfCheetah")
+    page.wait_for_function("document.querySelectorAll('.chart canvas').length >= 7")
+    titles = page.locator(".chart h3").all_inner_texts()
+    assert "cumulative return" in titles and "lambda" in titles
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)

@@ -1,0 +1,112 @@
+// The experiment dashboard: the experiments, and live charts over outer iterations of the
+// selected one (metrics posted by its trainer), refreshed every few seconds.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const CHARTS = [
+  ["eval/return", "cumulative return"],
+  ["eval/violation_rate", "violation rate"],
+  ["lagrange/lambda", "lambda"],
+  ["upper/L_r", "reward loss L_r"],
+  ["upper/L_c", "cost loss L_c"],
+  ["upper/norm_grad_F_phi", "hypergradient: |grad F| (phi)"],
+  ["upper/norm_grad_F_psi", "hypergradient: |grad F| (psi)"],
+  ["upper/subdifferential_phi", "Prop. 1 branch: share subdifferential (phi)"],
+  ["labels/received", "labels received per iteration"],
+  ["time/feedback_wait_s", "seconds waiting for labels"],
+];
+const state = { selected: null, timer: null, plots: {} };
+
+async function signIn(token) {
+  Api.setToken(token);
+  try {
+    const me = await Api.call("GET", "/me");
+    if (me.role !== "admin" && me.role !== "trainer") throw Object.assign(
+      new Error(`The dashboard needs a trainer or admin token; this one is ${me.role} ${me.name}.`), { status: 403 });
+    $("who").textContent = `${me.name} (${me.role})`;
+    $("sign-in").hidden = true; $("board").hidden = false; $("sign-out").hidden = false;
+    const wanted = new URLSearchParams(location.search).get("experiment");
+    if (wanted) state.selected = Number(wanted);
+    refresh();
+  } catch (err) {
+    Api.setToken(null);
+    $("sign-in").hidden = false; $("board").hidden = true;
+    $("sign-in-error").textContent = err.status === 401
+      ? "That token is not valid: it is unknown, mistyped or revoked." : err.message;
+  }
+}
+
+async function refresh() {
+  clearTimeout(state.timer);
+  try {
+    const experiments = await Api.call("GET", "/experiments");
+    drawTable(experiments);
+    if (state.selected !== null) await drawDetail(experiments.find((e) => e.id === state.selected));
+    $("error").textContent = "";
+  } catch (err) {
+    $("error").textContent = err.network ? "The service cannot be reached; retrying…" : err.message;
+  }
+  state.timer = setTimeout(refresh, 5000);
+}
+
+function drawTable(experiments) {
+  const body = $("experiments").querySelector("tbody");
+  body.replaceChildren(...experiments.map((e) => {
+    const tr = document.createElement("tr");
+    tr.className = "experiment" + (e.id === state.selected ? " selected" : "");
+    tr.dataset.id = e.id;
+    for (const v of [e.id, e.name, e.status, e.algorithm, e.env, e.iteration ?? "–", e.labels_received]) {
+      const td = document.createElement("td");
+      td.textContent = v;
+      tr.appendChild(td);
+    }
+    tr.addEventListener("click", () => { state.selected = e.id; state.plots = {}; $("charts").replaceChildren(); refresh(); });
+    return tr;
+  }));
+}
+
+async function drawDetail(exp) {
+  if (!exp) { $("detail").hidden = true; return; }
+  $("detail").hidden = false;
+  $("detail-title").textContent = `${exp.name}: ${exp.algorithm} on ${exp.env}`;
+  $("detail-status").textContent = `status ${exp.status}` + (exp.error ? ` — ${exp.error}` : "") +
+    ` · ${exp.labels_received} labels · ${exp.queries_pending} queries pending`;
+  const [metrics, agreement] = await Promise.all([
+    Api.call("GET", `/experiments/${exp.id}/metrics`),
+    Api.call("GET", `/experiments/${exp.id}/agreement`)]);
+  const pct = (q) => q.agreement === null ? "–" : `${Math.round(100 * q.agreement)} %`;
+  $("agreement").textContent = agreement.queries_with_several_labels
+    ? `agreement between annotators over ${agreement.queries_with_several_labels} queries: ` +
+      `task ${pct(agreement.y_r)}, constraint ${pct(agreement.y_c)}, violation ${pct(agreement.z)}`
+    : "agreement between annotators: no query has several labels yet";
+  const series = {};
+  for (const m of metrics) (series[m.name] ||= []).push([m.iteration, m.value]);
+  for (const [name, title] of CHARTS) {
+    const points = series[name];
+    if (!points) continue;
+    points.sort((a, b) => a[0] - b[0]);
+    const data = [points.map((p) => p[0]), points.map((p) => p[1])];
+    if (state.plots[name]) { state.plots[name].setData(data); continue; }
+    const box = document.createElement("div");
+    box.className = "chart";
+    box.dataset.metric = name;
+    box.innerHTML = `<h3></h3>`;
+    box.querySelector("h3").textContent = title;
+    $("charts").appendChild(box);
+    state.plots[name] = new uPlot({
+      width: 320, height: 180, legend: { show: false },
+      scales: { x: { time: false } },
+      axes: [{ label: "outer iteration" }, {}],
+      series: [{}, { label: title, stroke: "#3366cc", width: 2, points: { show: true, size: 5 } }],
+    }, data, box);
+  }
+  $("dl-csv").onclick = () => Api.download(`/experiments/${exp.id}/labels/export?format=csv`, `${exp.name}-labels.csv`);
+  $("dl-jsonl").onclick = () => Api.download(`/experiments/${exp.id}/labels/export?format=jsonl`, `${exp.name}-labels.jsonl`);
+  $("dl-metrics").onclick = () => Api.download(`/experiments/${exp.id}/metrics`, `${exp.name}-metrics.json`);
+}
+
+document.addEventListener("DOMContentLoaded", () => {
+  $("sign-in-form").addEventListener("submit", (e) => { e.preventDefault(); signIn($("token").value.trim()); });
+  $("sign-out").addEventListener("click", () => { Api.setToken(null); location.reload(); });
+  if (Api.token()) signIn(Api.token()); else $("sign-in").hidden = false;
+});
