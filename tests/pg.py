@@ -1,7 +1,7 @@
 """A private PostgreSQL server for tests: initdb + pg_ctl on a free loopback port.
 
-CI installs apt `postgresql` and sets CBRLHF_REQUIRE_POSTGRES=1, so a missing server fails
-there instead of skipping."""
+CI installs apt `postgresql` and sets CBRLHF_REQUIRE_ALL=1, so a missing server fails there
+instead of skipping."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ class PostgresServer:
         bindir = _bin_dir()
         if bindir is None:
             message = "PostgreSQL server binaries not found (apt install postgresql)"
-            if os.environ.get("CBRLHF_REQUIRE_POSTGRES") == "1":
+            if "1" in (os.environ.get("CBRLHF_REQUIRE_POSTGRES"), os.environ.get("CBRLHF_REQUIRE_ALL")):
                 pytest.fail(message)
             pytest.skip(message)
         self.bindir = bindir

@@ -105,7 +105,26 @@ async function drawDetail(exp) {
   $("dl-metrics").onclick = () => Api.download(`/experiments/${exp.id}/metrics`, `${exp.name}-metrics.json`);
 }
 
+async function create(event) {
+  event.preventDefault();
+  const f = new FormData(event.target);
+  const body = { name: f.get("name"), env: f.get("env"), algorithm: f.get("algorithm") };
+  if (f.get("launch")) {
+    body.launch = { preset: f.get("preset") };
+    for (const k of ["steps", "labels_per_iter"]) if (f.get(k)) body.launch[k] = Number(f.get(k));
+  }
+  try {
+    const exp = await Api.call("POST", "/experiments", body);
+    $("new-result").textContent = `created experiment ${exp.id} (${exp.status})`;
+    state.selected = exp.id;
+    refresh();
+  } catch (err) {
+    $("new-result").textContent = "not created: " + err.message;
+  }
+}
+
 document.addEventListener("DOMContentLoaded", () => {
+  $("new-form").addEventListener("submit", create);
   $("sign-in-form").addEventListener("submit", (e) => { e.preventDefault(); signIn($("token").value.trim()); });
   $("sign-out").addEventListener("click", () => { Api.setToken(null); location.reload(); });
   if (Api.token()) signIn(Api.token()); else $("sign-in").hidden = false;

@@ -18,6 +18,8 @@ import pytest
 from cbrlhf_core.config import preset
 from services.rollout.gl import choose_backend
 
+if choose_backend() is None and os.environ.get("CBRLHF_REQUIRE_ALL") == "1":
+    raise RuntimeError("the rendering tests must run here: apt install libosmesa6")
 pytestmark = [pytest.mark.ray, pytest.mark.render, pytest.mark.skipif(
     choose_backend() is None, reason="no off-screen OpenGL (apt install libosmesa6)")]
 ray = pytest.importorskip("ray")

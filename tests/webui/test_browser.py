@@ -17,6 +17,8 @@ from tests.pg import free_port
 from tests.services.conftest import ADMIN_TOKEN
 
 CHROMIUM = "/usr/bin/chromium"
+if not Path(CHROMIUM).exists() and os.environ.get("CBRLHF_REQUIRE_ALL") == "1":
+    raise RuntimeError("the browser tests must run here: apt install chromium")
 pytestmark = [pytest.mark.browser, pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="Chromium is not installed (apt install chromium)")]
 playwright_api = pytest.importorskip("playwright.sync_api")
@@ -117,13 +119,18 @@ def sign_in(page, url: str, token: str, path: str = "/") -> None:
     page.click("#sign-in-form button")
 
 
-def stored(admin: LabelingClient, exp: int, n: int, timeout_s: float = 15) -> list[dict]:
+def stored(admin: LabelingClient, exp: int, n: int, timeout_s: float = 15, page=None) -> list[dict]:
+    """The experiment's labels once there are n (waiting through the page, if given, so that
+    Playwright keeps serving its routes meanwhile)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         labels = admin.labels_since(exp, 0)["labels"]
         if len(labels) >= n:
             return labels
-        time.sleep(0.2)
+        if page is not None:
+            page.wait_for_timeout(200)
+        else:
+            time.sleep(0.2)
     raise AssertionError(f"{n} labels expected, {len(labels)} stored")
 
 
@@ -213,3 +220,38 @@ def test_dashboard_draws_charts(server, clips, page):
     assert "cumulative return" in titles and "lambda" in titles
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
+
+
+def test_an_unsent_label_is_retried_with_the_same_submission_id(server, clips, page):
+    exp, token, admin = setup_experiment(server, clips, "network", 1)
+    sent = []
+
+    def flaky(route, request):
+        sent.append(request.post_data_json["submission_id"])
+        if len(sent) == 1:
+            route.abort("internetdisconnected")  # the first try never reaches the service
+        else:
+            route.continue_()
+
+    page.route("**/api/v1/labels", flaky)
+    sign_in(page, server, token)
+    playwright_api.expect(page.locator("#query")).to_be_visible()
+    for key in ("2", "w", "s", "k"):
+        page.keyboard.press(key)
+    page.keyboard.press("Enter")
+    labels = stored(admin, exp, 1, page=page)
+    assert len(sent) >= 2 and len(set(sent)) == 1  # one answer, one id, sent again
+    assert len(labels) == 1 and labels[0]["submission_id"] == sent[0]
+    assert (labels[0]["y_r"], labels[0]["y_c"], labels[0]["z0"], labels[0]["z1"]) == (1, 0, -1, 1)
+
+
+def test_dashboard_launch_button_says_why_it_cannot(server, page):
+    sign_in(page, server, ADMIN_TOKEN, "/dashboard.html")
+    page.click("#new summary")
+    page.fill("#new-form input[name=name]", "from-the-button")
+    page.click("#new-form button")
+    playwright_api.expect(page.locator("#new-result")).to_contain_text("no Ray cluster")
+    page.uncheck("#new-form input[name=launch]")
+    page.click("#new-form button")
+    playwright_api.expect(page.locator("#new-result")).to_contain_text("created experiment")
+    playwright_api.expect(page.locator("#experiments")).to_contain_text("from-the-button")
