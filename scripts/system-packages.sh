@@ -3,9 +3,10 @@
 #   postgresql          the service tests run on PostgreSQL as well as SQLite
 #   libosmesa6, libegl1 off-screen rendering of clips (OSMesa on a CPU, EGL on a GPU)
 #   chromium            the web UI tests drive a real headless Chromium
+#   docker-compose      validates docker-compose.yml against the Compose spec (no engine needed)
 # Packages already present are left alone; without apt, say what to install and go on.
 set -euo pipefail
-PACKAGES=(postgresql libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 chromium)
+PACKAGES=(postgresql libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 chromium docker-compose)
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

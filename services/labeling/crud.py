@@ -97,17 +97,19 @@ def principal_for_token(session: Session, token: str) -> Principal | None:
     return Principal(row.id, row.name, row.role, experiments)
 
 
-def ensure_admin(session: Session, token: str) -> None:
-    """Install the configured admin token (idempotent: at every start)."""
+def ensure_token(session: Session, token: str, name: str = "admin", role: str = "admin") -> None:
+    """Install a configured token for `name` (idempotent: at every start)."""
     digest = hash_token(token)
     if session.execute(select(ApiToken.id).where(ApiToken.token_hash == digest)).first():
         return
-    admin = session.execute(select(Annotator).where(Annotator.name == "admin")).scalars().first()
-    if admin is None:
-        admin = Annotator(name="admin", role="admin")
-        session.add(admin)
+    owner = session.execute(select(Annotator).where(Annotator.name == name)).scalars().first()
+    if owner is None:
+        owner = Annotator(name=name, role=role)
+        session.add(owner)
         session.flush()
-    session.add(ApiToken(annotator_id=admin.id, token_hash=digest, prefix=token[:8]))
+    elif owner.role != role:
+        raise ServiceError(409, f"user {name!r} exists with role {owner.role}, not {role}")
+    session.add(ApiToken(annotator_id=owner.id, token_hash=digest, prefix=token[:8]))
     session.commit()
 
 

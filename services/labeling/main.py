@@ -29,6 +29,7 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
     safe to run with, e.g. no admin token outside dev mode."""
     settings = settings or Settings()
     admin_token = settings.admin_token_value
+    preset_tokens = settings.bootstrap_tokens()
     engine = engine or db.engine_for(settings)
 
     @asynccontextmanager
@@ -38,7 +39,9 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
 
     db.upgrade(engine)
     with Session(engine) as session:
-        crud.ensure_admin(session, admin_token)
+        crud.ensure_token(session, admin_token)
+        for name, role, token in preset_tokens:
+            crud.ensure_token(session, token, name, role)
     settings.clip_dir.mkdir(parents=True, exist_ok=True)
 
     app = FastAPI(title="cbrlhf labeling service", version="1",

@@ -28,6 +28,11 @@ class Settings(BaseSettings):
     postgresql+psycopg://user:password@host:5432/db."""
     admin_token: SecretStr | None = None
     """The first admin token. Required unless dev is set."""
+    trainer_token: SecretStr | None = None
+    """Optional: a trainer token installed at start (user "trainer"), for deployments where
+    the trainer cannot be handed a token made at run time (docker compose)."""
+    oracle_token: SecretStr | None = None
+    """Optional: an oracle token installed at start (user "oracle")."""
     dev: bool = False
     """Local/dev mode: without an admin token, one is generated and written to
     <data_dir>/admin-token (readable by the owner only)."""
@@ -81,6 +86,20 @@ class Settings(BaseSettings):
         path.touch(mode=0o600)
         path.write_text(token + "\n")
         return token
+
+    def bootstrap_tokens(self) -> list[tuple[str, str, str]]:
+        """(name, role, token) of the preset tokens, each checked like the admin token."""
+        out = []
+        for name, secret in (("trainer", self.trainer_token), ("oracle", self.oracle_token)):
+            token = secret.get_secret_value() if secret else ""
+            if not token:
+                continue
+            if not self.dev and (token.lower() in WEAK_ADMIN_TOKENS
+                                 or len(token) < MIN_ADMIN_TOKEN_CHARS):
+                raise SettingsError(f"CBRLHF_{name.upper()}_TOKEN is a default or short value; "
+                                    f"use at least {MIN_ADMIN_TOKEN_CHARS} random characters")
+            out.append((name, name, token))
+        return out
 
     @cached_property
     def signing_key(self) -> bytes:

@@ -1,0 +1,147 @@
+# A whole synthetic-oracle experiment: `docker compose --profile cpu up` (or `--profile gpu`),
+# Project name: COMPOSE_PROJECT_NAME in .env.
+# scaled out with `--scale ray-worker=N` (or ray-worker-gpu). Settings come from .env (see
+# .env.example); secrets only from the environment.
+
+x-image: &image
+  image: ${CBRLHF_IMAGE:-cbrlhf:latest}
+  build:
+    context: .
+    args:
+      TORCH_INDEX: ${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}
+  restart: unless-stopped
+
+x-app-env: &app-env
+  CBRLHF_DATABASE_URL: postgresql+psycopg://cbrlhf:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/cbrlhf
+  CBRLHF_ADMIN_TOKEN: ${CBRLHF_ADMIN_TOKEN:?set CBRLHF_ADMIN_TOKEN}
+  CBRLHF_TRAINER_TOKEN: ${CBRLHF_TRAINER_TOKEN:?set CBRLHF_TRAINER_TOKEN}
+  CBRLHF_ORACLE_TOKEN: ${CBRLHF_ORACLE_TOKEN:?set CBRLHF_ORACLE_TOKEN}
+  CBRLHF_RAY_ADDRESS: http://ray-head:8265
+
+services:
+  postgres:
+    image: postgres:15
+    restart: unless-stopped
+    environment:
+      POSTGRES_USER: cbrlhf
+      POSTGRES_DB: cbrlhf
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U cbrlhf -d cbrlhf"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    profiles: [cpu, gpu]
+
+  api:
+    <<: *image
+    environment: *app-env
+    command: ["sh", "-c", "cbrlhf db upgrade && cbrlhf serve --host 0.0.0.0 --port 8000"]
+    ports:
+      - "${CBRLHF_API_PORT:-8000}:8000"
+    volumes:
+      - clips:/data
+    depends_on:
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://localhost:8000/healthz"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+    profiles: [cpu, gpu]
+
+  ray-head:
+    <<: *image
+    command: ["ray", "start", "--head", "--block", "--port=6379", "--dashboard-host=0.0.0.0",
+              "--num-cpus=${RAY_HEAD_CPUS:-2}", "--disable-usage-stats"]
+    environment:
+      RAY_AUTH_MODE: disabled
+    shm_size: 2gb
+    ports:
+      - "${RAY_DASHBOARD_PORT:-8265}:8265"
+    volumes:
+      - runs:/runs
+    healthcheck:
+      test: ["CMD", "ray", "status", "--address=localhost:6379"]
+      interval: 5s
+      timeout: 10s
+      retries: 30
+    profiles: [cpu, gpu]
+
+  ray-worker:
+    <<: *image
+    command: ["ray", "start", "--address=ray-head:6379", "--block",
+              "--num-cpus=${RAY_WORKER_CPUS:-2}", "--disable-usage-stats"]
+    environment:
+      RAY_AUTH_MODE: disabled
+      MUJOCO_GL: osmesa
+    shm_size: 2gb
+    volumes:
+      - runs:/runs
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    profiles: [cpu]
+
+  ray-worker-gpu:
+    <<: *image
+    build:
+      context: .
+      args:
+        TORCH_INDEX: ${TORCH_INDEX_GPU:-https://download.pytorch.org/whl/cu124}
+    command: ["ray", "start", "--address=ray-head:6379", "--block",
+              "--num-cpus=${RAY_WORKER_CPUS:-2}", "--num-gpus=1", "--disable-usage-stats"]
+    environment:
+      RAY_AUTH_MODE: disabled
+      MUJOCO_GL: egl
+    shm_size: 2gb
+    volumes:
+      - runs:/runs
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    profiles: [gpu]
+
+  trainer:
+    <<: *image
+    restart: "no"
+    environment:
+      RAY_AUTH_MODE: disabled
+      CBRLHF_TOKEN: ${CBRLHF_TRAINER_TOKEN:?set CBRLHF_TRAINER_TOKEN}
+    command: ["cbrlhf", "run", "--ray-address", "ray-head:6379", "--api", "http://api:8000",
+              "--env", "${CBRLHF_ENV:-Swimmer}", "--algo", "${CBRLHF_ALGO:-cb-rlhf}",
+              "--preset", "${CBRLHF_PRESET:-demo}", "--seed", "${CBRLHF_SEED:-0}",
+              "--workers", "${CBRLHF_WORKERS:-2}", "--no-clips", "--out", "/runs/compose"]
+    volumes:
+      - runs:/runs
+    depends_on:
+      api:
+        condition: service_healthy
+      ray-head:
+        condition: service_healthy
+    profiles: [cpu, gpu]
+
+  oracle:
+    <<: *image
+    environment:
+      CBRLHF_TOKEN: ${CBRLHF_ORACLE_TOKEN:?set CBRLHF_ORACLE_TOKEN}
+    command: ["cbrlhf", "oracle", "--api", "http://api:8000", "--teacher", "${CBRLHF_TEACHER:-rational}"]
+    depends_on:
+      api:
+        condition: service_healthy
+    profiles: [cpu, gpu]
+
+volumes:
+  pgdata:
+  clips:
+  runs:
