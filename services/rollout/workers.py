@@ -79,8 +79,10 @@ class RolloutPool:
             self.info = ray.get([w.info.remote() for w in self.workers])
         except ray.exceptions.RayActorError as exc:
             self.shutdown()
-            cause = exc.__cause__ or exc
-            raise RenderError(str(cause).strip().splitlines()[-1]) from None
+            message = str(exc.__cause__ or exc).strip().splitlines()[-1]
+            if "RenderError" in str(exc) or "rendering" in message:  # the self-test failed
+                raise RenderError(message) from None
+            raise RuntimeError(f"a rollout worker did not start: {message}") from None
         self._weights: tuple[int, ray.ObjectRef] | None = None
 
     def _weights_ref(self, actor_state: dict, policy_version: int) -> ray.ObjectRef:

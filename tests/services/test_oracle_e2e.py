@@ -89,7 +89,8 @@ def test_http_oracle_gives_the_core_oracles_labels(server):
     strip = [(lab.pair_id, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in got]
     assert strip == [(lab.pair_id, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in expected]
     assert len({(lab.y_r, lab.y_c) for lab in got}) > 1 and {-1, 1} <= {lab.z0 for lab in got}
-    assert source.last_round == {"wanted": 40, "received": 40, "timed_out": False}
+    assert {k: source.last_round[k] for k in ("wanted", "received", "timed_out")} == {
+        "wanted": 40, "received": 40, "timed_out": False}
     # the cursor moved past them: nothing is read twice
     assert trainer.labels_since(exp, source.cursor)["labels"] == []
     rows = admin.queries(exp)

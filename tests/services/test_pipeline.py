@@ -159,6 +159,9 @@ def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
         cluster.wait_for_nodes(2)
         ray.init(address=cluster.address, logging_level="ERROR", log_to_driver=False)
         try:
+            deadline = time.monotonic() + 60  # both nodes up and offering their CPUs
+            while ray.cluster_resources().get("CPU", 0) < 3 and time.monotonic() < deadline:
+                time.sleep(0.5)
             assert len([n for n in ray.nodes() if n["Alive"]]) == 2
             from services.rollout.workers import RolloutPool
 
@@ -210,3 +213,12 @@ def test_sweep_files_are_checked(tmp_path):
         proc = subprocess.run([CBRLHF, "sweep", str(bad)], capture_output=True, text=True)
         assert proc.returncode == 2 and words in proc.stderr, (text, proc.stderr)
         assert "Traceback" not in proc.stderr
+
+
+def test_rendering_self_test_names_what_to_install():
+    code = ("from services.rollout.render import ClipRenderer, RenderError\n"
+            "try:\n    ClipRenderer('Swimmer')\nexcept RenderError as e:\n    print(e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "MUJOCO_GL": "glx", "DISPLAY": ""})
+    assert "off-screen rendering with MUJOCO_GL=glx failed" in out.stdout, out.stdout + out.stderr
+    assert "libosmesa6" in out.stdout
