@@ -9,10 +9,9 @@ import os
 import shutil
 import subprocess
 import sys
-import time
+from contextlib import ExitStack
 from pathlib import Path
 
-import httpx
 import psycopg
 import pytest
 import yaml
@@ -109,31 +108,23 @@ def test_dockerfile_lints_clean():
 @pytest.mark.postgres
 @pytest.mark.ray
 def test_compose_without_containers(tmp_path, monkeypatch):
-    from tests.pg import PostgresServer, free_port
+    from tests.pg import PostgresServer
     from tests.raycluster import LoopbackCluster
+    from tests.servers import serving
 
     pg = PostgresServer()
     cluster = LoopbackCluster(head_cpus=1)
     procs = []
+    stack = ExitStack()
     try:
         cluster.add_node(cpus=2)
         cluster.wait_for_nodes(2)
         url_db = pg.create_database("cbrlhf")
-        port = free_port()
         env = {**cluster.env, "CBRLHF_DATABASE_URL": url_db,
                **{k: v for k, v in SECRETS.items() if k.startswith("CBRLHF_")}}
         subprocess.run([str(BIN / "cbrlhf"), "db", "upgrade"], env=env, check=True,
                        capture_output=True, timeout=120)
-        procs.append(subprocess.Popen([str(BIN / "cbrlhf"), "serve", "--host", "127.0.0.1",
-                                       "--port", str(port), "--data-dir", str(tmp_path / "data")],
-                                      env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        api = f"http://127.0.0.1:{port}"
-        for _ in range(150):
-            try:
-                if httpx.get(api + "/healthz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.2)
+        api = stack.enter_context(serving(tmp_path / "data", env))
         procs.append(subprocess.Popen([str(BIN / "cbrlhf"), "oracle", "--api", api],
                                       env={**env, "CBRLHF_TOKEN": SECRETS["CBRLHF_ORACLE_TOKEN"]},
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
@@ -154,5 +145,6 @@ def test_compose_without_containers(tmp_path, monkeypatch):
         for p in procs:
             p.terminate()
             p.wait(10)
+        stack.close()
         cluster.stop()
         pg.close()

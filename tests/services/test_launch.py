@@ -11,7 +11,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.pg import free_port
+from tests.servers import serving
 from tests.services.conftest import ADMIN_TOKEN, auth
 
 pytestmark = [pytest.mark.ray]
@@ -26,34 +26,22 @@ def cluster_and_service(tmp_path):
     cluster = LoopbackCluster(head_cpus=2, dashboard=True)
     cluster.wait_for_nodes(1)
     env = cluster.env
-    api_port = free_port()
     serve_env = {**env, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
                  "CBRLHF_RAY_ADDRESS": f"http://127.0.0.1:{cluster.dashboard_port}",
                  "CBRLHF_RUNS_DIR": str(tmp_path / "runs")}
-    log = open(tmp_path / "serve.log", "w")
-    serve = subprocess.Popen([str(BIN / "cbrlhf"), "serve", "--port", str(api_port), "--data-dir",
-                              str(tmp_path / "data"), "--log-level", "warning"], env=serve_env,
-                             stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{api_port}"
-    procs = [serve]
+    oracle = None
     try:
-        for _ in range(150):
-            try:
-                if httpx.get(url + "/healthz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.2)
-        oracle_token = httpx.post(url + "/api/v1/annotators", headers=H,
-                                  json={"name": "oracle", "role": "oracle"}).json()["token"]
-        procs.append(subprocess.Popen([str(BIN / "cbrlhf"), "oracle", "--api", url, "--token",
+        with serving(tmp_path / "data", serve_env) as url:
+            oracle_token = httpx.post(url + "/api/v1/annotators", headers=H,
+                                      json={"name": "oracle", "role": "oracle"}).json()["token"]
+            oracle = subprocess.Popen([str(BIN / "cbrlhf"), "oracle", "--api", url, "--token",
                                        oracle_token], env=env, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL))
-        yield url, tmp_path
+                                      stderr=subprocess.DEVNULL)
+            yield url, tmp_path
     finally:
-        for p in procs:
-            p.terminate()
-            p.wait(10)
-        log.close()
+        if oracle is not None:
+            oracle.terminate()
+            oracle.wait(10)
         cluster.stop()
 
 
@@ -81,7 +69,7 @@ def test_launched_experiments_follow_their_ray_job(cluster_and_service):
     exp = r.json()
     assert exp["status"] == "pending" and exp["job_id"].startswith("cbrlhf-")
     done = wait_for(url, exp["id"], {"finished", "failed"})
-    assert done["status"] == "finished", (done["error"], (tmp / "serve.log").read_text()[-2000:])
+    assert done["status"] == "finished", (done["error"], (tmp / "data" / "serve.log").read_text()[-2000:])
     assert done["labels_received"] == 4
     assert (tmp / "runs" / "launched" / "metrics.jsonl").is_file()
 

@@ -3,14 +3,9 @@ in-process clients) and the trainer-side HTTP feedback source, on SQLite and Pos
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 import threading
-import time
-from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
@@ -22,36 +17,16 @@ from cbrlhf_core.trainer import Trainer
 from services.labeling.client import LabelingClient
 from services.oracle import run_oracle
 from services.trainer.feedback import HttpFeedbackSource
-from tests.pg import free_port
+from tests.servers import CBRLHF, serving
 from tests.services.conftest import ADMIN_TOKEN
-
-CBRLHF = str(Path(sys.executable).with_name("cbrlhf"))
 
 
 @pytest.fixture
 def server(database_url, tmp_path):
     """A real `cbrlhf serve` process on a free loopback port."""
-    port = free_port()
-    env = {**os.environ, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_DATABASE_URL": database_url}
-    log = open(tmp_path / "serve.log", "w")
-    proc = subprocess.Popen([CBRLHF, "serve", "--port", str(port), "--data-dir",
-                             str(tmp_path / "data"), "--log-level", "warning"],
-                            env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(url + "/healthz").status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError("cbrlhf serve did not start: " + (tmp_path / "serve.log").read_text())
-        time.sleep(0.2)
-    yield url
-    proc.terminate()
-    proc.wait(10)
-    log.close()
+    with serving(tmp_path / "data", {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
+                                     "CBRLHF_DATABASE_URL": database_url}) as url:
+        yield url
 
 
 def random_pairs(n: int, iteration: int, rng: np.random.Generator) -> list[TrajectoryPair]:

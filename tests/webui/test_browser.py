@@ -9,11 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
 import pytest
 
 from services.labeling.client import LabelingClient
-from tests.pg import free_port
+from tests.servers import serving
 from tests.services.conftest import ADMIN_TOKEN
 
 CHROMIUM = "/usr/bin/chromium"
@@ -55,22 +54,9 @@ def clips(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    data = tmp_path_factory.mktemp("service")
-    port = free_port()
-    env = {**os.environ, "CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_LEASE_TTL_S": str(LEASE_TTL_S)}
-    proc = subprocess.Popen([str(BIN / "cbrlhf"), "serve", "--port", str(port), "--data-dir",
-                             str(data), "--log-level", "warning"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(150):
-        try:
-            if httpx.get(url + "/healthz").status_code == 200:
-                break
-        except httpx.TransportError:
-            time.sleep(0.2)
-    yield url
-    proc.terminate()
-    proc.wait(10)
+    env = {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_LEASE_TTL_S": str(LEASE_TTL_S)}
+    with serving(tmp_path_factory.mktemp("service"), env) as url:
+        yield url
 
 
 @pytest.fixture(scope="module")
