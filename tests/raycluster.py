@@ -4,6 +4,7 @@ signalling them, never by `ray stop` (which would stop every Ray cluster on the 
 from __future__ import annotations
 
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -30,8 +31,15 @@ class LoopbackCluster:
         self._start(args)
 
     def _start(self, args: list[str]) -> None:
+        # Every node on this machine gets ports of its own: two nodes (or two clusters) left
+        # to Ray's defaults can collide on an agent port, and actors then never start there.
+        ports = [f"--{name}={free_port()}" for name in (
+            "node-manager-port", "object-manager-port", "dashboard-agent-listen-port",
+            "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port")]
+        base = random.randrange(10000, 30000, 500)  # below the kernel's ephemeral ports
+        ports += [f"--min-worker-port={base}", f"--max-worker-port={base + 499}"]
         proc = subprocess.Popen([str(BIN / "ray"), "start", "--block", "--node-ip-address=127.0.0.1",
-                                 *args], env=self.env, stdout=subprocess.DEVNULL,
+                                 *ports, *args], env=self.env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL, start_new_session=True)
         self.procs.append(proc)
 
@@ -47,6 +55,30 @@ class LoopbackCluster:
                 return
             time.sleep(1)
         raise RuntimeError(f"the loopback cluster did not reach {n} nodes")
+
+    def wait_until_ready(self, timeout_s: float = 90) -> None:
+        """Every node runs a task with a runtime_env (the agents of a node that just joined
+        may not take actors yet). Call after ray.init(address=self.address)."""
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        @ray.remote(num_cpus=0)
+        def ping() -> str:
+            return ray.get_runtime_context().get_node_id()
+
+        deadline = time.monotonic() + timeout_s
+        for node in [n["NodeID"] for n in ray.nodes() if n["Alive"]]:
+            while True:
+                try:
+                    strategy = NodeAffinitySchedulingStrategy(node, soft=False)
+                    ray.get(ping.options(scheduling_strategy=strategy,
+                                         runtime_env={"env_vars": {"CBRLHF_PING": "1"}}).remote(),
+                            timeout=30)
+                    break
+                except Exception:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(1)
 
     def stop(self) -> None:
         for proc in reversed(self.procs):

@@ -18,7 +18,8 @@ const KEYS = {
   a: ["z0", "yes"], s: ["z0", "no"], k: ["z1", "yes"], l: ["z1", "no"],
 };
 
-const state = { experiment: null, query: null, shownAt: 0, given: 0, polling: null, busy: false };
+const state = { experiment: null, query: null, shownAt: 0, given: 0, polling: null, busy: false,
+                offline: false };
 
 function show(id, on) { $(id).hidden = !on; }
 function say(text) { $("status").textContent = text || ""; }
@@ -54,9 +55,10 @@ async function next() {
   let answer;
   try {
     answer = await Api.call("GET", path);
-    warn("");
+    if (state.offline) { warn(""); state.offline = false; }  // keep explanations of a 409
   } catch (err) {
     warn(err.network ? "The service cannot be reached; trying again…" : err.message);
+    state.offline = true;
     state.polling = setTimeout(next, 3000);
     return;
   }

@@ -108,6 +108,7 @@ def test_dockerfile_lints_clean():
 @pytest.mark.postgres
 @pytest.mark.ray
 def test_compose_without_containers(tmp_path, monkeypatch):
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
     from tests.pg import PostgresServer
     from tests.raycluster import LoopbackCluster
     from tests.servers import serving
@@ -119,6 +120,13 @@ def test_compose_without_containers(tmp_path, monkeypatch):
     try:
         cluster.add_node(cpus=2)
         cluster.wait_for_nodes(2)
+        import ray
+
+        ray.init(address=cluster.address, logging_level="ERROR", log_to_driver=False)
+        try:
+            cluster.wait_until_ready()
+        finally:
+            ray.shutdown()
         url_db = pg.create_database("cbrlhf")
         env = {**cluster.env, "CBRLHF_DATABASE_URL": url_db,
                **{k: v for k, v in SECRETS.items() if k.startswith("CBRLHF_")}}

@@ -163,6 +163,7 @@ def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
             while ray.cluster_resources().get("CPU", 0) < 3 and time.monotonic() < deadline:
                 time.sleep(0.5)
             assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+            cluster.wait_until_ready()
             from services.rollout.workers import RolloutPool
 
             pool = RolloutPool(tiny(), workers=2, cpus_per_worker=0.5, render=None, spread=True)
