@@ -64,14 +64,12 @@ class RolloutPool:
 
     def __init__(self, cfg: ExperimentConfig, workers: int = 2, cpus_per_worker: float = 1.0,
                  render: RenderSettings | None = DEFAULT_RENDER, gl: str = "auto",
-                 max_restarts: int = -1, max_task_retries: int = 3, spread: bool = False):
+                 max_restarts: int = -1, max_task_retries: int = 3):
         if workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         options = {"num_cpus": cpus_per_worker, "max_restarts": max_restarts,
                    "max_task_retries": max_task_retries,
                    "runtime_env": {"env_vars": gl_environment(gl)}}
-        if spread:  # one worker per node first (outside a placement group, which places them)
-            options["scheduling_strategy"] = "SPREAD"
         settings = None if render is None else asdict(render)
         self.workers = [RolloutWorker.options(**options).remote(to_dict(cfg), settings)
                         for _ in range(workers)]

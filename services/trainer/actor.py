@@ -52,7 +52,7 @@ class TrainerActor:
         self.client = LabelingClient(api, token)
         # the workers land in this run's placement group (captured child actors)
         self.pool = RolloutPool(self.cfg, settings.workers, settings.cpus_per_worker,
-                                settings.render, settings.gl, spread=False)
+                                settings.render, settings.gl)
         self._lock = threading.Lock()
         self._progress = {"pid": os.getpid(), "iteration": 0, "iterations": self.cfg.iterations,
                           "env_steps": 0, "labels_received": 0, "labels_wanted": 0, "last": {}}

@@ -164,11 +164,6 @@ def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
                 time.sleep(0.5)
             assert len([n for n in ray.nodes() if n["Alive"]]) == 2
             cluster.wait_until_ready()
-            from services.rollout.workers import RolloutPool
-
-            pool = RolloutPool(tiny(), workers=2, cpus_per_worker=0.5, render=None, spread=True)
-            assert len({i["node"] for i in pool.info}) == 2  # spread over both machines
-            pool.shutdown()
         finally:
             ray.shutdown()
         out = tmp_path / "run"
