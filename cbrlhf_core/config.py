@@ -229,6 +229,26 @@ class ExperimentConfig:
 SCORE_ESTIMATORS = ("auto", "mc", "lambda-only")
 
 
+def build_config(preset_name: str, env: str, algo: str, seed: int = 0, *,
+                 steps: int | None = None, steps_per_iter: int | None = None,
+                 pairs_per_iter: int | None = None, overrides: list[str] | tuple[str, ...] = (),
+                 device: str = "auto") -> ExperimentConfig:
+    """A preset with the usual command-line choices and `key=value` overrides, validated
+    (raises ConfigError or ValueError with a message for people)."""
+    from cbrlhf_core.envs import get_task
+
+    cfg = preset(preset_name)
+    cfg.env, cfg.algo, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
+    if steps is not None:
+        cfg.total_steps = steps
+    if steps_per_iter is not None:
+        cfg.steps_per_iter = steps_per_iter
+    if pairs_per_iter is not None:
+        cfg.feedback.pairs_per_iter = pairs_per_iter
+    apply_overrides(cfg, list(overrides))
+    return cfg.validate()
+
+
 def preset(name: str) -> ExperimentConfig:
     """Named starting points. ``paper``: appendix A.10 settings. ``demo``: a run of a few
     minutes on a laptop CPU. ``test``: seconds, for the test suite."""

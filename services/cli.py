@@ -349,23 +349,14 @@ def oracle(
 # ------------------------------------------------------------------ the pipeline on Ray
 def _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
                        device, overrides):
-    from cbrlhf_core.config import ConfigError, apply_overrides, preset
-    from cbrlhf_core.envs import get_task
+    from cbrlhf_core.config import ConfigError, build_config
 
     try:
-        cfg = preset(preset_name)
-        cfg.env, cfg.algo, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
-        if steps is not None:
-            cfg.total_steps = steps
-        if steps_per_iter is not None:
-            cfg.steps_per_iter = steps_per_iter
-        if labels_per_iter is not None:
-            cfg.feedback.pairs_per_iter = labels_per_iter
-        apply_overrides(cfg, overrides or [])
-        cfg.validate()
+        return build_config(preset_name, env, algo, seed, steps=steps,
+                            steps_per_iter=steps_per_iter, pairs_per_iter=labels_per_iter,
+                            overrides=overrides or [], device=device)
     except (ConfigError, ValueError) as exc:
         _fail(str(exc))
-    return cfg
 
 
 @app.command()

@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 
 from cbrlhf_core.algorithms import ALGORITHMS
-from cbrlhf_core.config import ConfigError, ExperimentConfig, apply_overrides, preset
+from cbrlhf_core.config import ConfigError, ExperimentConfig, build_config
 from cbrlhf_core.envs import get_task
 from services.rollout.render import RenderSettings
 from services.trainer.actor import PipelineSettings
@@ -49,19 +49,10 @@ class Sweep:
     label_timeout_s: float = 600.0
 
     def configs(self) -> list[ExperimentConfig]:
-        out = []
-        for algo, env, seed in itertools.product(self.algorithms, self.envs, self.seeds):
-            cfg = preset(self.preset)
-            cfg.algo, cfg.env, cfg.seed = algo, env, seed
-            if self.steps is not None:
-                cfg.total_steps = self.steps
-            if self.steps_per_iter is not None:
-                cfg.steps_per_iter = self.steps_per_iter
-            if self.labels_per_iter is not None:
-                cfg.feedback.pairs_per_iter = self.labels_per_iter
-            apply_overrides(cfg, self.set)
-            out.append(cfg.validate())
-        return out
+        return [build_config(self.preset, env, algo, seed, steps=self.steps,
+                             steps_per_iter=self.steps_per_iter,
+                             pairs_per_iter=self.labels_per_iter, overrides=self.set)
+                for algo, env, seed in itertools.product(self.algorithms, self.envs, self.seeds)]
 
     def pipeline(self) -> PipelineSettings:
         return PipelineSettings(workers=self.workers_per_run, cpus_per_worker=self.cpus_per_worker,

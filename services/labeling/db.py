@@ -8,13 +8,11 @@ PostgreSQL: pre-ping pooled connections, so a restarted server is picked up by i
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import Engine, create_engine, event
-from sqlmodel import Session
 
 from services.labeling.core.config import Settings
 
@@ -95,8 +93,3 @@ def current_revision(engine: Engine) -> str | None:
 
 def engine_for(settings: Settings) -> Engine:
     return make_engine(settings.resolved_database_url, settings.sqlite_synchronous)
-
-
-def sessions(engine: Engine) -> Iterator[Session]:
-    with Session(engine, expire_on_commit=False) as session:
-        yield session

@@ -13,7 +13,7 @@ from cbrlhf_core.feedback import Label
 from services.labeling.client import LabelingClient
 
 log = logging.getLogger("cbrlhf.trainer")
-ClipRenderer = Callable[[Sequence[Trajectory]], list[bytes]]
+RenderClips = Callable[[Sequence[Trajectory]], list[bytes]]
 
 
 class HttpFeedbackSource:
@@ -25,7 +25,7 @@ class HttpFeedbackSource:
 
     def __init__(self, client: LabelingClient, experiment_id: int, *, timeout_s: float = 600.0,
                  poll_s: float = 0.5, labels_per_query: int | None = None,
-                 render_clips: ClipRenderer | None = None,
+                 render_clips: RenderClips | None = None,
                  on_progress: Callable[[int, int], None] | None = None):
         self.client = client
         self.experiment_id = experiment_id

@@ -2,14 +2,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Request, Response, UploadFile, status
+from fastapi import APIRouter, Depends, File, Request, Response, UploadFile, status
 from fastapi.responses import FileResponse
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Anyone, SessionDep, SettingsDep, Trainer
+from services.labeling.api.deps import Anyone, SessionDep, SettingsDep, Trainer, optional_principal
 from services.labeling.clips import clip_path, store_clip
 from services.labeling.core.security import verify_clip
-from services.labeling.crud import ServiceError
+from services.labeling.crud import Principal, ServiceError
 
 router = APIRouter(tags=["trajectories and clips"])
 PRIVATE_ROLES = ("admin", "trainer", "oracle")
@@ -54,7 +54,8 @@ def upload_clip(trajectory_id: int, request: Request, session: SessionDep, setti
 @router.get("/clips/{trajectory_id}", response_class=FileResponse,
             responses={200: {"content": {"video/mp4": {}, "video/webm": {}}},
                        206: {"description": "Partial content (a Range request)."}})
-def get_clip(trajectory_id: int, request: Request, session: SessionDep, settings: SettingsDep,
+def get_clip(trajectory_id: int, session: SessionDep, settings: SettingsDep,
+             who: Annotated[Principal | None, Depends(optional_principal)],
              exp: int | None = None, sig: str | None = None):
     """The clip, with HTTP range requests. Authorised by a bearer token or by the signature in
     the URL that `GET /queries/next` hands out (browsers send no header with <video src>)."""
@@ -62,13 +63,9 @@ def get_clip(trajectory_id: int, request: Request, session: SessionDep, settings
     signed = exp is not None and sig is not None and verify_clip(
         settings.signing_key, trajectory_id, exp, sig[:64])
     if not signed:
-        header = request.headers.get("authorization", "")
-        if not header.lower().startswith("bearer "):
+        if who is None:
             raise ServiceError(401, "this needs `Authorization: Bearer <token>` or a signed clip "
                                     "URL from GET /api/v1/queries/next (it may have expired)")
-        who = crud.principal_for_token(session, header[7:].strip())
-        if who is None:
-            raise ServiceError(401, "the token is not valid (unknown or revoked)")
         if rec is None or not who.may_see(rec.experiment_id):
             raise crud.not_found(f"clip {trajectory_id}")
     if rec is None:
