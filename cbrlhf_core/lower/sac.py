@@ -28,11 +28,51 @@ _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 REWARD_1, REWARD_2, COST = 0, 1, 2
 
 
-def _adam(params, cfg: SACConfig) -> torch.optim.Optimizer:
-    try:  # one fused kernel for all parameter tensors where this torch build has it
-        return torch.optim.Adam(params, lr=cfg.lr, betas=cfg.betas, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.Adam(params, lr=cfg.lr, betas=cfg.betas, foreach=True)
+class Adam:
+    """torch.optim.Adam's update (no weight decay, no amsgrad) as one fused kernel call.
+
+    torch.optim's step spends more time in Python than in arithmetic for a few small tensors
+    (460 us against 206 us per critic step on one core); SAC steps three optimizers per env
+    step. The moments and the step count are plain tensors, saved by state_dict()."""
+
+    def __init__(self, params, lr: float, betas: tuple[float, float], eps: float = 1e-8):
+        self.params = list(params)
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        device = self.params[0].device
+        # one step counter shared by all tensors (the fused kernel takes one per tensor)
+        self.step_count = torch.zeros((), dtype=torch.float32, device=device)
+        self._fused = hasattr(torch, "_fused_adam_")
+        if not self._fused:  # builds without the fused kernel: the same math through torch.optim
+            self._fallback = torch.optim.Adam(self.params, lr=lr, betas=betas, eps=eps)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step from the parameters' .grad."""
+        if not self._fused:
+            self._fallback.step()
+            return
+        self.step_count += 1
+        torch._fused_adam_(self.params, [p.grad for p in self.params], self.exp_avg,
+                           self.exp_avg_sq, [], [self.step_count] * len(self.params),
+                           lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
+                           weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
+
+    def state_dict(self) -> dict:
+        if not self._fused:
+            return {"torch_optim": self._fallback.state_dict()}
+        return {"step": int(self.step_count), "exp_avg": [t.clone() for t in self.exp_avg],
+                "exp_avg_sq": [t.clone() for t in self.exp_avg_sq]}
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict) -> None:
+        if not self._fused:
+            self._fallback.load_state_dict(state["torch_optim"])
+            return
+        self.step_count.fill_(state["step"])
+        for dst, src in zip(self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"]):
+            dst.copy_(src)
 
 
 class Actor(nn.Module):
@@ -81,13 +121,15 @@ class LagrangianSAC:
         self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=self.device,
                                       requires_grad=cfg.learn_temperature)
         self.target_entropy = -float(act_dim)
-        self.actor_opt = _adam(self.actor.parameters(), cfg)
-        self.critic_opt = _adam(self.critic.parameters(), cfg)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=cfg.betas)
+        self.actor_opt = Adam(self.actor.parameters(), cfg.lr, cfg.betas)
+        self.critic_opt = Adam(self.critic.parameters(), cfg.lr, cfg.betas)
+        self.alpha_opt = Adam([self.log_alpha], cfg.lr, cfg.betas)
         self.lam = float(lagrange.init)
         self.lambda_capped = False
         self.updates = 0
         self.metrics: dict[str, Tensor] = {}
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
 
     @property
     def alpha(self) -> float:
@@ -106,46 +148,64 @@ class LagrangianSAC:
         a = a.cpu().numpy()
         return a[0] if squeeze else a
 
+    @torch.no_grad()
     def update(self, batch: SACBatch) -> None:
-        """One gradient step of the critics, the actor and the temperature."""
+        """One gradient step of the critics, the actor and the temperature.
+
+        The gradients are written out by hand (`_fused` below) rather than taken by autograd:
+        the math is that of the textbook update (tests/core/sac_reference.py checks one step
+        against it), but on a CPU the graph bookkeeping and the actor loss's unneeded
+        gradients of the critic weights cost as much as the matrix products themselves."""
         cfg = self.cfg
-        alpha = self.log_alpha.exp().detach()
-        with torch.no_grad():
-            next_act, next_logp = self.actor.sample(batch.next_obs)
-            tq = self.q_values(self.critic_target, batch.next_obs, next_act)
-            not_done = 1.0 - batch.done
-            soft_v = torch.minimum(tq[REWARD_1], tq[REWARD_2]) - alpha * next_logp
-            y_r = batch.rew + cfg.gamma * not_done * soft_v
-            y_c = batch.cost + cfg.gamma * not_done * tq[COST]  # cost critic: no entropy term
-            target = torch.stack([y_r, y_r, y_c])
-        q = self.q_values(self.critic, batch.obs, batch.act)
-        critic_loss = 0.5 * (q - target).pow(2).mean(-1).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        alpha = self.log_alpha.exp()
+        n = batch.obs.shape[0]
+        # One actor pass for both halves: next states (for the targets) and states (for the
+        # actor loss). Noise is drawn in the textbook order, next states first.
+        noise = torch.cat([torch.randn_like(batch.act), torch.randn_like(batch.act)])
+        pi = _ActorPass(self.actor, torch.cat([batch.next_obs, batch.obs]), noise)
+        next_act, next_logp = pi.action[:n], pi.log_prob[:n]
+
+        tq = _ensemble_forward(self.critic_target, torch.cat([batch.next_obs, next_act], -1))[-1]
+        tq = tq.squeeze(-1)
+        not_done = 1.0 - batch.done
+        soft_v = torch.minimum(tq[REWARD_1], tq[REWARD_2]) - alpha * next_logp
+        y_r = batch.rew + cfg.gamma * not_done * soft_v
+        y_c = batch.cost + cfg.gamma * not_done * tq[COST]  # cost critic: no entropy term
+        target = torch.stack([y_r, y_r, y_c])
+
+        # critic: 0.5 * sum_e mean_b (Q_e - y_e)^2
+        acts = _ensemble_forward(self.critic, torch.cat([batch.obs, batch.act], -1))
+        err = acts[-1].squeeze(-1) - target
+        critic_loss = err.pow(2).sum() * (0.5 / n)
+        _ensemble_backward(self.critic, acts, err.unsqueeze(-1).mul_(1.0 / n), weights=True)
         self.critic_opt.step()
 
-        act, logp = self.actor.sample(batch.obs)
-        qa = self.q_values(self.critic, batch.obs, act)
+        # actor: mean(alpha * log pi - (min(Q_r1, Q_r2) - lambda * Q_c)), critics just updated
+        act, logp = pi.action[n:], pi.log_prob[n:]
+        acts = _ensemble_forward(self.critic, torch.cat([batch.obs, act], -1))
+        qa = acts[-1].squeeze(-1)
         q_lagrangian = torch.minimum(qa[REWARD_1], qa[REWARD_2]) - self.lam * qa[COST]
         actor_loss = (alpha * logp - q_lagrangian).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()  # also leaves grads on the critic; zeroed before its next step
+        g_q = torch.empty_like(qa)
+        # d min(a, b): to the smaller one, half to each on a tie (as torch.minimum's backward)
+        tie = 0.5 * (qa[REWARD_1] == qa[REWARD_2])
+        g_q[REWARD_1] = -((qa[REWARD_1] < qa[REWARD_2]) + tie) / n
+        g_q[REWARD_2] = -((qa[REWARD_2] < qa[REWARD_1]) + tie) / n
+        g_q[COST] = self.lam / n
+        g_in = _ensemble_backward(self.critic, acts, g_q.unsqueeze(-1), weights=False)
+        g_act = g_in[:, batch.obs.shape[1]:]
+        pi.backward(g_act, alpha / n, rows=slice(n, None))
         self.actor_opt.step()
 
         if cfg.learn_temperature:
-            alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
+            self.log_alpha.grad = -(logp + self.target_entropy).mean()
             self.alpha_opt.step()
 
         self.updates += 1
         if self.updates % cfg.target_update_every == 0:
-            with torch.no_grad():
-                torch._foreach_lerp_(list(self.critic_target.parameters()),
-                                     list(self.critic.parameters()), cfg.tau)
-        self.metrics = {"train/critic_loss": critic_loss.detach(),
-                        "train/actor_loss": actor_loss.detach(),
-                        "train/entropy": -logp.detach().mean()}
+            torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
+        self.metrics = {"train/critic_loss": critic_loss, "train/actor_loss": actor_loss,
+                        "train/entropy": -logp.mean()}
 
     @torch.no_grad()
     def cost_value(self, obs: Tensor, samples: int = 4) -> Tensor:
@@ -196,3 +256,67 @@ class LagrangianSAC:
         self.alpha_opt.load_state_dict(state["alpha_opt"])
         self.lam, self.lambda_capped = state["lam"], state["lambda_capped"]
         self.updates = state["updates"]
+
+
+# ---------------------------------------------------------------- hand-written gradients
+def _ensemble_forward(net: EnsembleMLP, x: Tensor) -> list[Tensor]:
+    """The activations of every layer: [input (E, B, in), hidden..., output (E, B, out)]."""
+    out = [x.unsqueeze(0).expand(net.members, -1, -1)]
+    for i, layer in enumerate(net.layers):
+        z = torch.bmm(out[-1], layer.weight).add_(layer.bias)  # ~10 % faster than baddbmm here
+        out.append(z.relu_() if i < len(net.layers) - 1 else z)
+    return out
+
+
+def _ensemble_backward(net: EnsembleMLP, acts: list[Tensor], grad: Tensor,
+                       weights: bool) -> Tensor | None:
+    """Back-propagate d loss / d output (E, B, out); with `weights`, set the parameters' .grad,
+    otherwise return only d loss / d input (B, in), summed over members (the shared input)."""
+    for i in range(len(net.layers) - 1, -1, -1):
+        layer = net.layers[i]
+        if weights:
+            layer.weight.grad = torch.bmm(acts[i].transpose(1, 2), grad)
+            layer.bias.grad = grad.sum(1, keepdim=True)
+        if i == 0 and weights:
+            return None
+        grad = torch.bmm(grad, layer.weight.transpose(1, 2))
+        if i > 0:
+            grad = torch.ops.aten.threshold_backward(grad, acts[i], 0)
+    return grad.sum(0)
+
+
+class _ActorPass:
+    """Actor.sample() forward with what its hand-written backward needs."""
+
+    def __init__(self, actor: Actor, obs: Tensor, noise: Tensor):
+        self.actor = actor
+        self.linears = [m for m in actor.net if isinstance(m, nn.Linear)]
+        self.acts = [obs]
+        for i, lin in enumerate(self.linears):
+            z = torch.addmm(lin.bias, self.acts[-1], lin.weight.t())
+            self.acts.append(z.relu_() if i < len(self.linears) - 1 else z)
+        mean, raw = self.acts[-1].chunk(2, dim=-1)
+        self.t_raw = torch.tanh(raw)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (self.t_raw + 1)
+        self.noise, self.std = noise, log_std.exp()
+        self.squashed = torch.tanh(mean + noise * self.std)
+        self.jac = actor.scale * (1 - self.squashed.pow(2)) + 1e-6
+        self.log_prob = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI
+                         - torch.log(self.jac)).sum(-1)
+        self.action = self.squashed * actor.scale + actor.offset
+
+    def backward(self, g_action: Tensor, g_log_prob: Tensor | float, rows: slice) -> None:
+        """Set the actor's .grad from d loss / d action and d loss / d log_prob of `rows`."""
+        sq, scale = self.squashed[rows], self.actor.scale
+        one_minus = 1 - sq.pow(2)
+        # through action = tanh(pre) * scale + offset and the -log(scale (1 - tanh^2) + eps) term
+        g_pre = (g_action * scale + g_log_prob * 2 * scale * sq / self.jac[rows]) * one_minus
+        g_log_std = g_pre * self.noise[rows] * self.std[rows] - g_log_prob
+        g_raw = g_log_std * (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) * (1 - self.t_raw[rows].pow(2))
+        grad = torch.cat([g_pre, g_raw], dim=-1)
+        for i in range(len(self.linears) - 1, -1, -1):
+            lin, x = self.linears[i], self.acts[i][rows]
+            lin.weight.grad = grad.t().mm(x)
+            lin.bias.grad = grad.sum(0)
+            if i > 0:
+                grad = torch.ops.aten.threshold_backward(grad.mm(lin.weight), x, 0)

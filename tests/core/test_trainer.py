@@ -63,7 +63,7 @@ def test_dual_step_moves_lambda_with_the_sign_of_the_cost():
     trainer.close()
 
 
-def held_out_ranking_accuracy(trainer: Trainer, n_pairs: int = 60) -> float:
+def held_out_ranking_accuracy(trainer: Trainer, n_pairs: int = 200) -> float:
     """Share of oracle-labelled held-out pairs (random-policy clips) the learned reward orders
     the same way as the ground truth (ties in the ground truth are left out)."""
     env = trainer.env
@@ -104,7 +104,8 @@ def test_learning_smoke(algo):
     last = history[-1]
     assert np.isfinite(last["eval/return"]) and 0 <= last["eval/violation_rate"] <= 1
     assert last["labels/used"] == cfg.iterations * cfg.feedback.pairs_per_iter
-    # the learned reward ranks held-out oracle pairs better than chance (0.5)
+    # the learned reward ranks held-out oracle pairs better than chance (0.5); 200 pairs keep
+    # the estimate's own noise (sd ~0.035) well below the margin
     assert accuracy > 0.6
     if ALGORITHMS[algo].lagrangian:
         assert "lagrange/j_c_hat" in last

@@ -1,0 +1,93 @@
+"""The hand-written SAC update against the autograd reference: same parameters after each step."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from cbrlhf_core.config import LagrangeConfig, SACConfig
+from cbrlhf_core.data.replay import SACBatch
+from cbrlhf_core.lower.sac import LagrangianSAC
+from tests.core.sac_reference import reference_update
+
+OBS, ACT, N = 7, 3, 32
+
+
+def _batch(gen: torch.Generator) -> SACBatch:
+    def r(*shape):
+        return torch.randn(*shape, generator=gen)
+    return SACBatch(obs=r(N, OBS), act=torch.rand(N, ACT, generator=gen) * 2 - 1, rew=r(N),
+                    cost=r(N).abs(), next_obs=r(N, OBS),
+                    done=(torch.rand(N, generator=gen) < 0.2).float())
+
+
+def _state(sac: LagrangianSAC) -> dict[str, torch.Tensor]:
+    out = {f"actor.{k}": v for k, v in sac.actor.state_dict().items()}
+    out |= {f"critic.{k}": v for k, v in sac.critic.state_dict().items()}
+    out |= {f"target.{k}": v for k, v in sac.critic_target.state_dict().items()}
+    out["log_alpha"] = sac.log_alpha.detach()
+    for name in ("actor_opt", "critic_opt"):
+        opt = getattr(sac, name)
+        if isinstance(opt, torch.optim.Adam):
+            squares = [st["exp_avg_sq"] for st in opt.state_dict()["state"].values()]
+        else:
+            squares = opt.exp_avg_sq
+        out |= {f"{name}.{i}.exp_avg_sq": t for i, t in enumerate(squares)}
+    return out
+
+
+def _textbook_optimizers(sac: LagrangianSAC) -> None:
+    """torch.optim.Adam in place of the fused one, for the reference."""
+    cfg = sac.cfg
+    sac.actor_opt = torch.optim.Adam(sac.actor.parameters(), lr=cfg.lr, betas=cfg.betas)
+    sac.critic_opt = torch.optim.Adam(sac.critic.parameters(), lr=cfg.lr, betas=cfg.betas)
+    sac.alpha_opt = torch.optim.Adam([sac.log_alpha], lr=cfg.lr, betas=cfg.betas)
+
+
+@pytest.mark.parametrize("lam,learn_temperature", [(0.0, True), (0.7, True), (2.5, False)])
+def test_update_matches_autograd_reference(lam, learn_temperature):
+    torch.manual_seed(0)
+    cfg = SACConfig(hidden=(32, 32), batch_size=N, target_update_every=2,
+                    learn_temperature=learn_temperature)
+    ours = LagrangianSAC(OBS, ACT, cfg, LagrangeConfig(init=lam), -np.ones(ACT), 2 * np.ones(ACT))
+    ref, initial = copy.deepcopy(ours), copy.deepcopy(ours)
+    _textbook_optimizers(ref)
+    gen = torch.Generator().manual_seed(1)
+    for step in range(4):
+        batch = _batch(gen)
+        torch.manual_seed(100 + step)
+        ours.update(batch)
+        torch.manual_seed(100 + step)
+        reference_update(ref, batch)
+        for key in ours.metrics:
+            assert float(ours.metrics[key]) == pytest.approx(float(ref.metrics[key]), rel=1e-5,
+                                                             abs=1e-6), key
+        a, b = _state(ours), _state(ref)
+        assert a.keys() == b.keys()
+        for key in a:
+            torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-6, msg=key)
+    # the steps moved the parameters: the comparison is not between two untouched networks
+    for net in ("actor", "critic", "critic_target"):
+        moved = [not torch.allclose(p, q) for p, q in zip(getattr(ours, net).parameters(),
+                                                            getattr(initial, net).parameters())]
+        assert all(moved), net
+
+
+def test_optimizer_state_round_trips():
+    cfg = SACConfig(hidden=(16,), batch_size=N)
+    sac = LagrangianSAC(OBS, ACT, cfg, LagrangeConfig(), -np.ones(ACT), np.ones(ACT))
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        sac.update(_batch(gen))
+    fresh = LagrangianSAC(OBS, ACT, cfg, LagrangeConfig(), -np.ones(ACT), np.ones(ACT))
+    fresh.load_state_dict(sac.state_dict())
+    batch = _batch(gen)
+    torch.manual_seed(5)
+    sac.update(batch)
+    torch.manual_seed(5)
+    fresh.update(batch)
+    for p, q in zip(sac.actor.parameters(), fresh.actor.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
