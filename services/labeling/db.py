@@ -8,6 +8,7 @@ PostgreSQL: pre-ping pooled connections, so a restarted server is picked up by i
 from __future__ import annotations
 
 import threading
+import weakref
 from pathlib import Path
 
 from alembic import command
@@ -17,6 +18,13 @@ from sqlalchemy import Engine, create_engine, event
 from services.labeling.core.config import Settings
 
 ALEMBIC_DIR = Path(__file__).parent / "alembic"
+_WRITE_LOCKS: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()
+
+
+def sqlite_write_lock(engine: Engine) -> threading.Lock:
+    """The FIFO mutex this process's writers take before SQLite's write lock (see below): for
+    code that writes through a raw DB-API connection, where the engine's events do not fire."""
+    return _WRITE_LOCKS[engine]
 
 
 def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
@@ -41,6 +49,7 @@ def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
         # served) rather than in SQLite's busy handler, which sleeps up to 100 ms per retry
         # and lets latecomers overtake: same throughput, a far shorter tail.
         writer = threading.Lock()
+        _WRITE_LOCKS[engine] = writer
 
         @event.listens_for(engine, "begin")
         def _begin_immediate(conn):

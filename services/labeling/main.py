@@ -19,6 +19,7 @@ from services.labeling.api.deps import PrincipalCache
 from services.labeling.api.routes import annotators, experiments, labels, queries, trajectories
 from services.labeling.core.config import Settings
 from services.labeling.crud import ServiceError
+from services.labeling.label_writer import LabelWriter
 
 log = logging.getLogger("cbrlhf.labeling")
 API_PREFIX = "/api/v1"
@@ -35,6 +36,7 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         yield
+        app.state.label_writer.close()
         engine.dispose()
 
     db.upgrade(engine)
@@ -51,9 +53,11 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
     app.state.settings = settings
     app.state.engine = engine
     app.state.principals = PrincipalCache()
+    app.state.label_writer = LabelWriter(engine)
 
     api = APIRouter(prefix=API_PREFIX)
-    for module in (experiments, annotators, trajectories, queries, labels):
+    # the annotators' hot paths first: routes are matched in order
+    for module in (labels, queries, trajectories, experiments, annotators):
         api.include_router(module.router)
     app.include_router(api)
 

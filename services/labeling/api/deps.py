@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import Engine
 from sqlmodel import Session
+from starlette.concurrency import run_in_threadpool
 
 from services.labeling import crud
 from services.labeling.core.config import Settings
@@ -40,43 +42,55 @@ class PrincipalCache:
         self.ttl_s = ttl_s
         self._entries: dict[str, tuple[Principal, float]] = {}
 
-    def get(self, session: Session, token: str) -> Principal | None:
+    async def get(self, engine: Engine, token: str) -> Principal | None:
         key = hash_token(token)
         hit = self._entries.get(key)
         now = time.monotonic()
         if hit is not None and hit[1] > now:
             return hit[0]
-        who = crud.principal_for_token(session, token)
-        session.rollback()  # end the read transaction before the route's own work
+        who = await run_in_threadpool(self._load, engine, token)
         if who is not None:
             if len(self._entries) > 10_000:
                 self._entries.clear()
             self._entries[key] = (who, now + self.ttl_s)
         return who
 
+    @staticmethod
+    def _load(engine: Engine, token: str) -> Principal | None:
+        with Session(engine) as session:
+            return crud.principal_for_token(session, token)
+
     def clear(self) -> None:
         self._entries.clear()
 
 
-def optional_principal(request: Request, session: SessionDep, credentials: Annotated[
-        HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal | None:
-    if credentials is None:
-        return None
-    who = request.app.state.principals.get(session, credentials.credentials)
+# The identity dependencies are coroutines: FastAPI runs a plain function dependency on a
+# worker thread, one thread hop per dependency per request, which costs more than the
+# dictionary lookup of a cached token.
+async def _lookup(request: Request, token: str) -> Principal:
+    who = await request.app.state.principals.get(request.app.state.engine, token)
     if who is None:
         raise ServiceError(401, "the token is not valid (unknown or revoked)")
     return who
 
 
+async def optional_principal(request: Request, credentials: Annotated[
+        HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal | None:
+    return None if credentials is None else await _lookup(request, credentials.credentials)
 
-def current_principal(who: Annotated[Principal | None, Depends(optional_principal)]) -> Principal:
-    if who is None:
+
+async def current_principal(request: Request, credentials: Annotated[
+        HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
+    if credentials is None:
         raise ServiceError(401, "this needs `Authorization: Bearer <token>`")
-    return who
+    return await _lookup(request, credentials.credentials)
 
 
-def require(*roles: str) -> Callable[..., Principal]:
-    def check(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
+def require(*roles: str) -> Callable[..., Awaitable[Principal]]:
+    # one level of dependencies, not three: each level is solved again on every request
+    async def check(request: Request, credentials: Annotated[
+            HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
+        who = await current_principal(request, credentials)
         if who.role not in roles:
             raise ServiceError(403, f"this needs a token with role {' or '.join(roles)}; "
                                     f"yours has role {who.role}")

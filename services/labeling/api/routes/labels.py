@@ -2,7 +2,8 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Query, Request, status
+from fastapi.responses import JSONResponse
 
 from services.labeling import crud, schemas
 from services.labeling.api.deps import Anyone, Labeller, SessionDep, Trainer
@@ -14,14 +15,12 @@ router = APIRouter(prefix="/labels", tags=["labels"])
              responses={200: {"model": schemas.LabelPublic,
                               "description": "A retry of a stored submission: nothing created."},
                         409: {"description": "Conflicts with a stored label or another lease."}})
-def submit_label(body: schemas.LabelCreate, session: SessionDep, response: Response,
-                 who: Labeller):
+async def submit_label(body: schemas.LabelCreate, request: Request, who: Labeller):
     """Answer a query. Committed before the answer is sent; safe to retry with the same
     `submission_id`."""
-    label, created = crud.submit_label(session, who, body)
-    if not created:
-        response.status_code = status.HTTP_200_OK
-    return label
+    label, created = await request.app.state.label_writer.submit(who, body)
+    content = label if isinstance(label, dict) else label.model_dump(mode="json")
+    return JSONResponse(content, status.HTTP_201_CREATED if created else status.HTTP_200_OK)
 
 
 @router.get("", response_model=schemas.LabelPage)
