@@ -37,10 +37,20 @@ def choose_backend(requested: str = "auto") -> str | None:
     return available[0] if available else None
 
 
-def gl_environment(requested: str = "auto") -> dict[str, str]:
-    """Environment variables that select the backend (for this process or a Ray worker)."""
+def gl_environment(requested: str = "auto", cpus: float | None = None) -> dict[str, str]:
+    """Environment variables that select the backend (for this process or a Ray worker).
+
+    With `cpus` (a Ray worker's share), OSMesa's rasteriser gets that many threads: llvmpipe
+    otherwise starts one per core of the machine, and workers side by side fight over them
+    (pool throughput from 1 to 2 workers: 1.58x with the default, see docs/benchmarks.md).
+    LP_NUM_THREADS, when set, wins."""
     backend = choose_backend(requested)
-    return {} if backend is None else {"MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+    if backend is None:
+        return {}
+    env = {"MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+    if backend == "osmesa" and cpus is not None:
+        env["LP_NUM_THREADS"] = os.environ.get("LP_NUM_THREADS", str(max(1, round(cpus))))
+    return env
 
 
 def configure_gl(requested: str = "auto") -> str | None:

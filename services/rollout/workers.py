@@ -69,7 +69,7 @@ class RolloutPool:
             raise ValueError(f"workers must be at least 1, got {workers}")
         options = {"num_cpus": cpus_per_worker, "max_restarts": max_restarts,
                    "max_task_retries": max_task_retries,
-                   "runtime_env": {"env_vars": gl_environment(gl)}}
+                   "runtime_env": {"env_vars": gl_environment(gl, cpus_per_worker)}}
         settings = None if render is None else asdict(render)
         self.workers = [RolloutWorker.options(**options).remote(to_dict(cfg), settings)
                         for _ in range(workers)]
