@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render lint clean
+.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,7 +29,12 @@ demo: install system
 	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
 
-bench: bench-sac bench-api bench-render
+# Every benchmark; the learning one (Table 1, about 40 min on 2 cores) with TABLE1=1.
+# Each prints its headline figure as name=value on its last line.
+bench: bench-sac bench-api bench-render bench-hypergrad
+ifeq ($(TABLE1),1)
+bench: bench-table1
+endif
 
 bench-sac: install
 	$(PY) -m pip install -q -e '.[dev,bench]'
@@ -43,6 +48,14 @@ bench-render: install system
 bench-api: install system
 	command -v wrk >/dev/null || (apt-get install -y -qq wrk || sudo apt-get install -y -qq wrk)
 	$(PY) bench/labels_api.py
+
+# One hypergradient step against labelled pairs and network size; its share of an iteration
+bench-hypergrad: install
+	$(PY) bench/hypergrad.py
+
+# Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
+bench-table1: install
+	$(PY) bench/table1.py
 
 lint: install
 	$(VENV)/bin/ruff check cbrlhf_core services tests bench

@@ -199,6 +199,11 @@ def main() -> None:
               f"{triv['per_s']:.0f} | {triv['p99_ms']:.1f} | {100 * r['share_of_ceiling']:.0f} % | "
               f"{r['stored']} / {lab['ok']} |")
     shutil.rmtree(tmp, ignore_errors=True)
+    for r in results:
+        print(f"api_labels_per_s_{r['backend']}={r['labels']['per_s']:.0f}")
+        print(f"api_p99_vs_ceiling_{r['backend']}={r['p99_vs_ceiling']:.2f}")
+    first = results[0]
+    print(f"api_share_of_ceiling_{first['backend']}={first['share_of_ceiling']:.2f}")
 
 
 if __name__ == "__main__":

@@ -108,6 +108,9 @@ def main() -> None:
     for r in pools:
         print(f"| {r['workers']} | {r['clips_per_s']:.2f} | {r['env_steps_per_s']:.0f} |")
     print(f"\nscaling 1 -> 2 workers: {out['scaling_1_to_2']:.2f}x")
+    fps = next((r for r in single if r.get("size") == 256), single[0])
+    print(f"render_encode_fps_256={fps['render_encode_fps']:.0f}")
+    print(f"render_pool_scaling_1_to_2={out['scaling_1_to_2']:.2f}")
 
 
 if __name__ == "__main__":

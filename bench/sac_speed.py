@@ -27,6 +27,7 @@ from cbrlhf_core.data.replay import ReplayBuffer
 from cbrlhf_core.lower.sac import LagrangianSAC
 
 ENV = "HalfCheetah-v5"
+OBS_DIM, ACT_DIM = 17, 6  # HalfCheetah-v5
 WARMUP = 1000  # random steps to fill the buffer before timing (both implementations)
 
 
@@ -70,6 +71,39 @@ def sb3(steps: int, batch: int, seed: int) -> float:
     return steps / elapsed
 
 
+def update_flops(batch: int, obs: int, act: int, hidden: int = 256, critics: int = 3,
+                 critic_weight_grads_in_actor_loss: bool = False) -> float:
+    """Multiply-add FLOPs of one SAC update with two hidden layers of `hidden` units.
+
+    Ours: the actor runs once on 2B rows (next states and states), the critic ensemble forward
+    on targets, critic loss and actor loss, back-propagated with weight gradients for the critic
+    loss and input gradients only for the actor loss. SB3 also forms the critics' weight
+    gradients in the actor loss (critic_weight_grads_in_actor_loss=True)."""
+    h = hidden
+    critic = critics * ((obs + act) * h + h * h + h)
+    first = critics * (obs + act) * h
+    actor = obs * h + h * h + h * 2 * act
+    macs = (2 * batch * actor                      # actor forward, both halves
+            + 3 * batch * critic                   # target, critic-loss and actor-loss forwards
+            + batch * (2 * critic - first)         # critic loss backward
+            + batch * critic                       # actor loss: input gradients through critics
+            + batch * (2 * actor - obs * h))       # actor backward
+    if critic_weight_grads_in_actor_loss:
+        macs += batch * critic
+    return 2.0 * macs
+
+
+def matmul_gflops(batch: int, hidden: int = 256, repeats: int = 300) -> float:
+    """One core's GFLOP/s on the update's dominant shape: (batch x hidden) @ (hidden x hidden)."""
+    x, w = torch.randn(3, batch, hidden), torch.randn(3, hidden, hidden)
+    for _ in range(30):
+        torch.bmm(x, w)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        torch.bmm(x, w)
+    return 2 * 3 * batch * hidden * hidden * repeats / (time.perf_counter() - t0) / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500)
@@ -89,8 +123,15 @@ def main() -> None:
                 runs[name].append(sps)
                 print(f"batch {batch} repeat {r} {name}: {sps:.1f} env-steps/s", flush=True)
         mean = {k: float(np.mean(v)) for k, v in runs.items()}
+        gflops = matmul_gflops(batch)
+        bound = gflops * 1e9 / update_flops(batch, OBS_DIM, ACT_DIM)
         results.append({"batch": batch, "runs": runs, "mean": mean,
-                        "ratio": mean["cbrlhf"] / mean["sb3"]})
+                        "ratio": mean["cbrlhf"] / mean["sb3"], "matmul_gflops": gflops,
+                        "update_gflop": update_flops(batch, OBS_DIM, ACT_DIM) / 1e9,
+                        "sb3_update_gflop": update_flops(batch, OBS_DIM, ACT_DIM, critics=2,
+                                                         critic_weight_grads_in_actor_loss=True) / 1e9,
+                        "bound_updates_per_s": bound,
+                        "share_of_bound": mean["cbrlhf"] / bound})
     meta = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
             "torch": torch.__version__, "cpu_count": os.cpu_count(), "env": ENV,
             "steps": args.steps, "repeats": args.repeats, "cores": 1, "torch_threads": 1,
@@ -98,11 +139,15 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
-    print("\n| batch | cbrlhf Lagrangian SAC (env-steps/s) | SB3 SAC (env-steps/s) | ratio |")
-    print("| --- | --- | --- | --- |")
+    print("\n| batch | cbrlhf Lagrangian SAC (env-steps/s) | SB3 SAC (env-steps/s) | ratio | "
+          "GFLOP per update (ours / SB3) | matmul GFLOP/s | bound (updates/s) | share of bound |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         print(f"| {r['batch']} | {r['mean']['cbrlhf']:.1f} | {r['mean']['sb3']:.1f} | "
-              f"{r['ratio']:.2f}x |")
+              f"{r['ratio']:.2f}x | {r['update_gflop']:.3f} / {r['sb3_update_gflop']:.3f} | "
+              f"{r['matmul_gflops']:.0f} | {r['bound_updates_per_s']:.0f} | "
+              f"{100 * r['share_of_bound']:.0f} % |")
+    print(f"sac_speedup_vs_sb3={results[0]['ratio']:.2f}")
 
 
 if __name__ == "__main__":

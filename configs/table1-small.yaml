@@ -1,14 +1,15 @@
-# Table 1 on a budget that finishes on a 2-core machine in under an hour: the same grid with
-# 2 seeds and 3,000 env steps per run (2 outer iterations of 20 labelled pairs), evaluated on
-# 10 episodes. It shows the pipeline and the table, not the paper's numbers.
+# Table 1 on a budget that a 2-core machine finishes in well under two hours: the paper's grid
+# (four algorithms, four tasks) with 3 seeds, 8,000 env steps per run in 4 outer iterations of
+# 2,000 steps and 40 labelled pairs each (160 labels per run), evaluated on 10 episodes.
+# `make bench-table1` runs it and writes docs/results/table1.md beside the paper's numbers.
 name: table1-small
 preset: demo
 algorithms: [pebble, safe-rlhf, parl, cb-rlhf]
 envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
-seeds: [0, 1]
-steps: 3000
-steps_per_iter: 1500
-labels_per_iter: 20
+seeds: [0, 1, 2]
+steps: 8000
+steps_per_iter: 2000
+labels_per_iter: 40
 set: ["eval.episodes=10"]
 concurrency: 2
 workers_per_run: 1
