@@ -1,0 +1,86 @@
+"""Faults: the labeling service killed with SIGKILL under load, restarted on the same database."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from services.labeling.client import LabelingClient
+from tests.pg import free_port
+from tests.servers import start_serve
+from tests.services.conftest import ADMIN_TOKEN
+
+pytestmark = pytest.mark.chaos
+
+
+def test_sigkill_under_load_loses_and_duplicates_no_acknowledged_label(database_url, tmp_path):
+    env = {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_DATABASE_URL": database_url}
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = start_serve(tmp_path / "data", env, port)
+    try:
+        admin = LabelingClient(url, ADMIN_TOKEN)
+        exp = admin.create_experiment("chaos", "Swimmer", "cb-rlhf")["id"]
+        trajs = [admin.register_trajectory(experiment_id=exp, key=f"t{i}", policy_version=0,
+                                           iteration=1, seed=i, length=1, reward_return=float(i),
+                                           cost_return=0.0)["id"] for i in range(2)]
+        annotators, per_annotator = 6, 60
+        queries = admin.create_queries([
+            {"experiment_id": exp, "iteration": 1, "pair_key": f"q{j}", "traj0_id": trajs[0],
+             "traj1_id": trajs[1]} for j in range(annotators * per_annotator)])
+        tokens = [admin.create_annotator(f"a{i}", "annotator", [exp])["token"]
+                  for i in range(annotators)]
+        acked: dict[str, tuple[int, float]] = {}  # submission id -> (label id, when)
+        errors: list[BaseException] = []
+        lock = threading.Lock()
+
+        def annotate(i: int) -> None:
+            # retries connection errors and 503s with the same submission id, for up to 60 s
+            with LabelingClient(url, tokens[i], timeout_s=10, retry_s=60) as client:
+                for q in queries[i * per_annotator:(i + 1) * per_annotator]:
+                    sid = f"chaos-label-{q['id']}"
+                    try:
+                        label = client.submit_label(q["id"], 1, 0, -1, 1, submission_id=sid)
+                    except BaseException as exc:
+                        errors.append(exc)
+                        return
+                    with lock:
+                        acked[sid] = (label["id"], time.monotonic())
+
+        threads = [threading.Thread(target=annotate, args=(i,)) for i in range(annotators)]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 30
+        while len(acked) < 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        proc.kill()  # SIGKILL: no shutdown hook runs, whatever is in flight is cut off
+        proc.wait(10)
+        killed_at = time.monotonic()
+        before = len(acked)
+        time.sleep(0.5)
+        proc = start_serve(tmp_path / "data", env, port)
+        for t in threads:
+            t.join(120)
+        assert not errors, errors
+        assert before >= 40 and len(acked) == annotators * per_annotator
+        assert any(when > killed_at for _, when in acked.values())  # the run went on after
+
+        stored, cursor = [], 0
+        while True:
+            page = admin.labels_since(exp, since=cursor, limit=1000)
+            if not page["labels"]:
+                break
+            stored += page["labels"]
+            cursor = page["cursor"]
+        by_submission = {lab["submission_id"]: lab for lab in stored}
+        assert len(stored) == len(by_submission) == len(acked)  # exactly once each
+        assert {sid: lab["id"] for sid, lab in by_submission.items()} == {
+            sid: label_id for sid, (label_id, _) in acked.items()}
+        assert len({lab["seq"] for lab in stored}) == len(stored)
+        assert sorted(lab["query_id"] for lab in stored) == sorted(q["id"] for q in queries)
+        admin.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
