@@ -10,7 +10,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy import text
-from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlmodel import Session
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -20,6 +20,7 @@ from services.labeling.api.routes import annotators, experiments, labels, querie
 from services.labeling.core.config import Settings
 from services.labeling.crud import ServiceError
 from services.labeling.label_writer import LabelWriter
+from services.labeling.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("cbrlhf.labeling")
 API_PREFIX = "/api/v1"
@@ -55,7 +56,7 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
     app.state.principals = PrincipalCache()
     app.state.label_writer = LabelWriter(engine)
 
-    api = APIRouter(prefix=API_PREFIX)
+    api = APIRouter(prefix=API_PREFIX, responses=ERROR_RESPONSES)
     # the annotators' hot paths first: routes are matched in order
     for module in (labels, queries, trajectories, experiments, annotators):
         api.include_router(module.router)
@@ -103,6 +104,14 @@ def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(_: Request, exc: StarletteHTTPException):
         return JSONResponse({"detail": exc.detail}, exc.status_code, headers=exc.headers)
+
+    @app.exception_handler(IntegrityError)
+    async def conflict(_: Request, exc: IntegrityError):
+        # the routes check what they can first; a constraint that still fails (a race with
+        # another writer) is a conflict with the stored state, not a server fault
+        log.info("constraint failed: %s", type(exc.orig).__name__)
+        return JSONResponse({"detail": "the change conflicts with the stored data (a constraint "
+                                       "of the database refused it); reload and retry"}, 409)
 
     @app.exception_handler(OperationalError)
     async def database_down(_: Request, exc: OperationalError):

@@ -28,6 +28,46 @@ class Status(BaseModel):
     status: str
 
 
+class ErrorBody(BaseModel):
+    """Every error answer: what went wrong, in words."""
+
+    detail: str
+
+
+class ValidationIssue(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationErrorBody(BaseModel):
+    """A request that does not match its schema: one sentence, and each issue by location."""
+
+    detail: str
+    errors: list[ValidationIssue]
+
+
+def _error(description: str, model: type[BaseModel] = ErrorBody) -> dict:
+    return {"model": model, "description": description}
+
+
+# Documented on every operation of the API, so that clients (and schema-driven tests) know
+# the shape of each error answer.
+ERROR_RESPONSES = {
+    400: _error("The body could not be parsed (malformed JSON or multipart data)."),
+    401: _error("No token, or a token that is unknown or revoked."),
+    403: _error("The token's role may not do this."),
+    404: _error("No such object, or one this token may not see."),
+    409: _error("Conflicts with the stored state (the message says which)."),
+    413: _error("The upload is larger than the service accepts."),
+    415: _error("The upload is not an MP4 or WebM video."),
+    422: _error("The request does not match its schema.", ValidationErrorBody),
+    502: _error("A service this one depends on (the Ray job server) did not answer."),
+    503: _error("The database or the clip storage is unavailable; retry shortly."),
+    507: _error("No space left on the clip storage."),
+}
+
+
 # ------------------------------------------------------------------ experiments
 class Launch(Request):
     """Run the experiment on the configured Ray cluster (`cbrlhf run` as a Ray job)."""
@@ -74,6 +114,13 @@ class ExperimentUpdate(Request):
     status: Literal["created", "pending", "running", "finished", "failed"] | None = None
     error: str | None = Field(None, max_length=4000)
     gold_rate: float | None = Field(None, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _no_null_for_required(self):
+        for name in ("status", "gold_rate"):  # an experiment always has these: leave out, or set
+            if name in self.model_fields_set and getattr(self, name) is None:
+                raise ValueError(f"{name} may be left out but not set to null")
+        return self
 
 
 class ExperimentPublic(BaseModel):

@@ -7,6 +7,8 @@ from collections.abc import Awaitable, Callable, Iterator
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi import Path as PathParam
+from fastapi import Query as QueryParam
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import Engine
 from sqlmodel import Session
@@ -30,6 +32,10 @@ def get_session(request: Request) -> Iterator[Session]:
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
+# Ids in paths and query strings are bounded: an integer beyond the database's 64 bits is a
+# 422 with a message, not an overflow deep in the driver.
+IdPath = Annotated[int, PathParam(ge=0, le=2**62)]
+IdQuery = Annotated[int, QueryParam(ge=0, le=2**62)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, status
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Admin, Anyone, SessionDep
+from services.labeling.api.deps import Admin, Anyone, IdPath, SessionDep
 
 router = APIRouter(tags=["annotators"])
 
@@ -29,12 +29,12 @@ def list_annotators(session: SessionDep, _: Admin):
 
 @router.post("/annotators/{annotator_id}/tokens", status_code=status.HTTP_201_CREATED,
              response_model=schemas.AnnotatorWithToken)
-def add_token(annotator_id: int, session: SessionDep, _: Admin):
+def add_token(annotator_id: IdPath, session: SessionDep, _: Admin):
     return crud.new_token_for(session, annotator_id)
 
 
 @router.delete("/annotators/{annotator_id}/tokens", response_model=schemas.Status)
-def revoke_tokens(annotator_id: int, request: Request, session: SessionDep, _: Admin):
+def revoke_tokens(annotator_id: IdPath, request: Request, session: SessionDep, _: Admin):
     n = crud.revoke_tokens(session, annotator_id)
     request.app.state.principals.clear()
     return schemas.Status(status=f"revoked {n} token(s)")

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Admin, Anyone, SessionDep, SettingsDep, Trainer
+from services.labeling.api.deps import Admin, Anyone, IdPath, SessionDep, SettingsDep, Trainer
 from services.labeling.launcher import JobLauncher
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
@@ -65,19 +65,19 @@ def list_experiments(request: Request, session: SessionDep, who: Anyone):
 
 
 @router.get("/{experiment_id}", response_model=schemas.ExperimentPublic)
-def get_experiment(experiment_id: int, request: Request, session: SessionDep, who: Anyone):
+def get_experiment(experiment_id: IdPath, request: Request, session: SessionDep, who: Anyone):
     exp = crud.get_experiment(session, experiment_id, who)
     return crud.experiment_public(session, _followed(request, session, exp))
 
 
 @router.patch("/{experiment_id}", response_model=schemas.ExperimentPublic)
-def update_experiment(experiment_id: int, body: schemas.ExperimentUpdate, session: SessionDep,
+def update_experiment(experiment_id: IdPath, body: schemas.ExperimentUpdate, session: SessionDep,
                       _: Trainer):
     return crud.experiment_public(session, crud.update_experiment(session, experiment_id, body))
 
 
 @router.post("/{experiment_id}/assignments", status_code=status.HTTP_204_NO_CONTENT)
-def assign_annotator(experiment_id: int, body: schemas.Assign, request: Request,
+def assign_annotator(experiment_id: IdPath, body: schemas.Assign, request: Request,
                      session: SessionDep, _: Admin):
     crud.assign(session, experiment_id, body.annotator_id)
     request.app.state.principals.clear()
@@ -85,32 +85,32 @@ def assign_annotator(experiment_id: int, body: schemas.Assign, request: Request,
 
 
 @router.post("/{experiment_id}/metrics", response_model=schemas.Status)
-def post_metrics(experiment_id: int, body: schemas.MetricBatch, session: SessionDep, _: Trainer):
+def post_metrics(experiment_id: IdPath, body: schemas.MetricBatch, session: SessionDep, _: Trainer):
     n = crud.post_metrics(session, experiment_id, body)
     return schemas.Status(status=f"stored {n} metric value(s)")
 
 
 @router.get("/{experiment_id}/metrics", response_model=list[schemas.MetricPublic])
-def get_metrics(experiment_id: int, session: SessionDep, _: Trainer,
+def get_metrics(experiment_id: IdPath, session: SessionDep, _: Trainer,
                 since_iteration: Annotated[int, Query(ge=-1, le=2**31)] = -1,
                 name: Annotated[list[str] | None, Query(max_length=100)] = None):
     return crud.get_metrics(session, experiment_id, since_iteration, name)
 
 
 @router.get("/{experiment_id}/agreement", response_model=schemas.Agreement)
-def get_agreement(experiment_id: int, session: SessionDep, _: Trainer):
+def get_agreement(experiment_id: IdPath, session: SessionDep, _: Trainer):
     return crud.agreement(session, experiment_id)
 
 
 @router.get("/{experiment_id}/gold-scores", response_model=list[schemas.AnnotatorScore])
-def get_gold_scores(experiment_id: int, session: SessionDep, _: Trainer):
+def get_gold_scores(experiment_id: IdPath, session: SessionDep, _: Trainer):
     """Each annotator's accuracy per question on the gold pairs mixed into its stream."""
     return crud.gold_scores(session, experiment_id)
 
 
 @router.get("/{experiment_id}/labels/export",
             responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}}})
-def export_labels(experiment_id: int, session: SessionDep, _: Trainer,
+def export_labels(experiment_id: IdPath, session: SessionDep, _: Trainer,
                   format: Literal["csv", "jsonl"] = "csv"):
     """All labels of the experiment with provenance, as CSV or JSON Lines."""
     rows = crud.export_rows(session, experiment_id)

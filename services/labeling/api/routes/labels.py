@@ -6,7 +6,7 @@ from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import JSONResponse
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Anyone, Labeller, SessionDep, Trainer
+from services.labeling.api.deps import Anyone, IdPath, IdQuery, Labeller, SessionDep, Trainer
 
 router = APIRouter(prefix="/labels", tags=["labels"])
 
@@ -24,7 +24,7 @@ async def submit_label(body: schemas.LabelCreate, request: Request, who: Labelle
 
 
 @router.get("", response_model=schemas.LabelPage)
-def labels_since(session: SessionDep, _: Trainer, experiment: int,
+def labels_since(session: SessionDep, _: Trainer, experiment: IdQuery,
                  since: Annotated[int, Query(ge=0, le=2**62)] = 0,
                  limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
                  include_gold: bool = False):
@@ -36,6 +36,6 @@ def labels_since(session: SessionDep, _: Trainer, experiment: int,
 
 
 @router.get("/{label_id}", response_model=schemas.LabelPublic)
-def get_label(label_id: int, session: SessionDep, who: Anyone):
+def get_label(label_id: IdPath, session: SessionDep, who: Anyone):
     """A label; annotators and oracles may read only their own."""
     return crud.label_views(session, [crud.get_label(session, label_id, who)])[0]

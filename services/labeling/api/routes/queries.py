@@ -5,7 +5,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Response, status
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Insider, Labeller, SessionDep, SettingsDep, Trainer
+from services.labeling.api.deps import IdPath, IdQuery, Insider, Labeller, SessionDep, SettingsDep, Trainer
 from services.labeling.core.security import sign_clip
 
 router = APIRouter(prefix="/queries", tags=["queries"])
@@ -19,7 +19,7 @@ def create_queries(body: schemas.QueryBatch, session: SessionDep, _: Trainer):
 
 
 @router.get("", response_model=list[schemas.QueryPublic])
-def list_queries(session: SessionDep, _: Insider, experiment: int,
+def list_queries(session: SessionDep, _: Insider, experiment: IdQuery,
                  iteration: Annotated[int | None, Query(ge=0, le=2**31)] = None,
                  status: Literal["pending", "complete", "cancelled"] | None = None):
     crud.get_experiment(session, experiment)
@@ -67,7 +67,7 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
 
 
 @router.delete("/{query_id}/lease", status_code=status.HTTP_204_NO_CONTENT)
-def release_lease(query_id: int, session: SessionDep, who: Labeller):
+def release_lease(query_id: IdPath, session: SessionDep, who: Labeller):
     """Give a leased query back without labelling it."""
     if not crud.release_lease(session, who, query_id):
         raise crud.ServiceError(404, f"you hold no lease on query {query_id}")

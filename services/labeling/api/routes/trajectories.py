@@ -2,11 +2,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, File, Request, Response, UploadFile, status
+from fastapi import APIRouter, Depends, File, Query, Request, Response, UploadFile, status
 from fastapi.responses import FileResponse
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Anyone, SessionDep, SettingsDep, Trainer, optional_principal
+from services.labeling.api.deps import Anyone, IdPath, SessionDep, SettingsDep, Trainer, optional_principal
 from services.labeling.clips import clip_path, store_clip
 from services.labeling.core.security import verify_clip
 from services.labeling.crud import Principal, ServiceError
@@ -29,14 +29,14 @@ def register_trajectory(body: schemas.TrajectoryCreate, session: SessionDep, res
 
 @router.get("/trajectories/{trajectory_id}",
             response_model=schemas.TrajectoryPrivate | schemas.TrajectoryPublic)
-def get_trajectory(trajectory_id: int, session: SessionDep, who: Anyone):
+def get_trajectory(trajectory_id: IdPath, session: SessionDep, who: Anyone):
     """Ground truth (returns, per-step values, seed) only for admin, trainer and oracle."""
     rec = crud.get_trajectory(session, trajectory_id, who)
     return crud.trajectory_view(rec, private=who.role in PRIVATE_ROLES)
 
 
 @router.put("/trajectories/{trajectory_id}/clip", response_model=schemas.TrajectoryPrivate)
-def upload_clip(trajectory_id: int, request: Request, session: SessionDep, settings: SettingsDep,
+def upload_clip(trajectory_id: IdPath, request: Request, session: SessionDep, settings: SettingsDep,
                 who: Trainer, file: Annotated[UploadFile, File(description="MP4 or WebM")]):
     """Upload (or replace) the clip of a trajectory, so rollout workers need no shared disk."""
     length = request.headers.get("content-length")
@@ -54,9 +54,10 @@ def upload_clip(trajectory_id: int, request: Request, session: SessionDep, setti
 @router.get("/clips/{trajectory_id}", response_class=FileResponse,
             responses={200: {"content": {"video/mp4": {}, "video/webm": {}}},
                        206: {"description": "Partial content (a Range request)."}})
-def get_clip(trajectory_id: int, session: SessionDep, settings: SettingsDep,
+def get_clip(trajectory_id: IdPath, session: SessionDep, settings: SettingsDep,
              who: Annotated[Principal | None, Depends(optional_principal)],
-             exp: int | None = None, sig: str | None = None):
+             exp: Annotated[int | None, Query(ge=0, le=2**62)] = None,
+             sig: str | None = None):
     """The clip, with HTTP range requests. Authorised by a bearer token or by the signature in
     the URL that `GET /queries/next` hands out (browsers send no header with <video src>)."""
     rec = session.get(crud.TrajectoryRecord, trajectory_id)
