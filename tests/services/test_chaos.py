@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import httpx
 import pytest
 
 from services.labeling.client import LabelingClient
@@ -84,3 +85,56 @@ def test_sigkill_under_load_loses_and_duplicates_no_acknowledged_label(database_
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+@pytest.mark.postgres
+def test_database_down_is_a_503_with_a_message_and_the_service_recovers(tmp_path):
+    from tests.pg import PostgresServer
+
+    pg = PostgresServer()  # a server of its own: this test stops it
+    proc = None
+    try:
+        env = {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_DATABASE_URL": pg.create_database("down")}
+        port = free_port()
+        url = f"http://127.0.0.1:{port}"
+        proc = start_serve(tmp_path / "data", env, port)
+        admin = LabelingClient(url, ADMIN_TOKEN, retry_s=0)
+        exp = admin.create_experiment("down", "Swimmer", "cb-rlhf")["id"]
+        trajs = [admin.register_trajectory(experiment_id=exp, key=f"t{i}", policy_version=0,
+                                           iteration=1, seed=i, length=1, reward_return=float(i),
+                                           cost_return=0.0)["id"] for i in range(2)]
+        q = admin.create_queries([{"experiment_id": exp, "iteration": 1, "pair_key": "q",
+                                   "traj0_id": trajs[0], "traj1_id": trajs[1]}])[0]
+        person = admin.create_annotator("ann", "annotator", [exp])["token"]
+        label = {"submission_id": "down-label-1", "query_id": q["id"], "y_r": 1, "y_c": 0,
+                 "z0": -1, "z1": 1}
+        calls = [("GET", "/healthz", None, None), ("GET", "/api/v1/experiments", ADMIN_TOKEN, None),
+                 ("GET", f"/api/v1/queries/next?experiment={exp}", person, None),
+                 ("POST", "/api/v1/labels", person, label),
+                 ("GET", "/api/v1/me", "cbr_a-token-nobody-has-seen-yet", None)]
+        pg.stop()
+        time.sleep(2.5)  # past the token cache's lifetime: every call needs the database
+        with httpx.Client(base_url=url, timeout=30) as http:
+            for method, path, token, body in calls:
+                headers = {"Authorization": f"Bearer {token}"} if token else {}
+                r = http.request(method, path, headers=headers, json=body)
+                assert r.status_code == 503, (path, r.status_code, r.text)
+                text = r.json().get("detail") or r.json().get("database")
+                assert text and "unavailable" in str(r.json()), (path, r.text)
+            pg.start()
+            deadline = time.monotonic() + 30
+            while http.get("/healthz").status_code != 200:
+                assert time.monotonic() < deadline, "the service did not recover"
+                time.sleep(0.2)
+            r = http.post("/api/v1/labels", json=label,
+                          headers={"Authorization": f"Bearer {person}"})
+            assert r.status_code == 201, r.text  # the retry after the outage is stored once
+            again = http.post("/api/v1/labels", json=label,
+                              headers={"Authorization": f"Bearer {person}"})
+            assert again.status_code == 200 and again.json()["id"] == r.json()["id"]
+        admin.close()
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
+        pg.close()

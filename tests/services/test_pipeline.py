@@ -67,6 +67,7 @@ def test_pool_rolls_out_like_the_core_and_renders_mp4(local_ray):
         pool.shutdown()
 
 
+@pytest.mark.chaos
 def test_a_killed_worker_is_replaced_and_its_task_retried(local_ray):
     from cbrlhf_core.rollout import LocalRollout
     from services.rollout.workers import RolloutPool
@@ -119,6 +120,7 @@ def test_cbrlhf_run_end_to_end(tmp_path):
     assert count_frames(data) == clip["length"] + 1
 
 
+@pytest.mark.chaos
 def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
     from services.pipeline import RunTarget, run_experiment
     from services.trainer.actor import PipelineSettings
@@ -145,6 +147,13 @@ def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
     assert con.execute("select count(*) from trajectory").fetchone()[0] == 2 * n
     assert tuple(con.execute("select count(*), count(distinct query_id) from label").fetchone()) == (n, n)
     assert all(m["labels/received"] == cfg.feedback.pairs_per_iter for m in history)
+
+    # the same seed without the kill: the resumed run ends with the same numbers
+    calm = run_experiment(cfg, tmp_path / "calm", RunTarget(), settings)
+    learned = [k for k in history[-1] if not k.startswith("time/")]
+    assert [k for k in calm[-1] if not k.startswith("time/")] == learned
+    for key in learned:
+        assert history[-1][key] == pytest.approx(calm[-1][key], rel=1e-6, abs=1e-9), key
 
 
 def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
