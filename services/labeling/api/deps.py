@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -26,7 +26,11 @@ def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_session(request: Request) -> Iterator[Session]:
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    # A coroutine, so that closing the session (which ends its transaction and, on SQLite,
+    # releases the writer lock) runs on the event loop: as a plain generator its exit would
+    # wait for a free worker thread, and under load every worker thread can be waiting for
+    # that very lock.
     with Session(request.app.state.engine, expire_on_commit=False) as session:
         yield session
 

@@ -46,7 +46,6 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
     exp = session.get(crud.Experiment, query.experiment_id)
     t0 = session.get(crud.TrajectoryRecord, query.traj0_id)
     t1 = session.get(crud.TrajectoryRecord, query.traj1_id)
-    session.rollback()
     clips = []
     for t in (t0, t1):
         url = None
@@ -63,6 +62,10 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
         pair_key=query.pair_key, lease_expires_at=lease.expires_at,
         lease_ttl_s=settings.lease_ttl_s, description=exp.description, clips=clips,
         ground_truth=truth)
+    # End the read transaction only now: a rollback expires the objects, and reading them
+    # again would open a new transaction (and, on SQLite, take the writer lock) that stays
+    # open until the session is closed after the answer.
+    session.rollback()
     return schemas.NextQuery(query=leased, iteration_remaining=remaining, retry_after_s=0.0)
 
 
