@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, FastAPI, Request
@@ -36,6 +37,10 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # after uvicorn has set up its loggers: the access log must not keep clip signatures
+        access = logging.getLogger("uvicorn.access")
+        if not any(isinstance(f, RedactSignatures) for f in access.filters):
+            access.addFilter(RedactSignatures())
         yield
         app.state.label_writer.close()
         engine.dispose()
@@ -81,6 +86,19 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
     if settings.webui_dir.is_dir():  # last: the API routes above take precedence
         app.mount("/", StaticFiles(directory=settings.webui_dir, html=True), name="webui")
     return app
+
+
+class RedactSignatures(logging.Filter):
+    """Blanks the `sig=` of signed clip URLs in access log lines: a signature is a credential
+    for its clip until it expires. (Tokens travel in headers, which are never logged.)"""
+
+    _SIG = re.compile(r"(sig=)[^&\s]*")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple) and any("sig=" in str(a) for a in record.args):
+            record.args = tuple(self._SIG.sub(r"\1[redacted]", a) if isinstance(a, str) else a
+                                for a in record.args)
+        return True
 
 
 def _install_error_handlers(app: FastAPI) -> None:
