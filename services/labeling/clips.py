@@ -54,7 +54,10 @@ def store_clip(clip_dir: Path, experiment_id: int, trajectory_id: int, src: Bina
         raise ServiceError(503, f"the clip storage is not writable ({exc.strerror}); the clip "
                                 f"was not stored") from None
     finally:
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:  # the folder itself is the problem: there is no temporary file
+            pass
     return rel, VIDEO_TYPES[kind], size
 
 

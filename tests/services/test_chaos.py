@@ -138,3 +138,83 @@ def test_database_down_is_a_503_with_a_message_and_the_service_recovers(tmp_path
             proc.terminate()
             proc.wait(10)
         pg.close()
+
+
+def _mount_tiny_filesystem(path) -> bool:
+    """A 64 KiB tmpfs at `path` (needs root and mount rights); False where it cannot be made."""
+    import shutil
+    import subprocess
+
+    path.mkdir(parents=True, exist_ok=True)
+    if shutil.which("mount") is None:
+        return False
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+def test_full_or_unwritable_clip_storage_is_a_clear_error_and_serves_nothing(tmp_path,
+                                                                            monkeypatch):
+    import errno
+    import subprocess
+
+    from fastapi.testclient import TestClient
+
+    from tests.services.conftest import Service, make_service
+
+    cfg, app = make_service(f"sqlite:///{tmp_path / 'x.db'}", tmp_path)
+    mounted = _mount_tiny_filesystem(cfg.clip_dir)
+    try:
+        if not mounted:  # the disk is the boundary: make it report ENOSPC as a full one does
+            import builtins
+
+            real_open = builtins.open
+
+            class Full:
+                def __init__(self, f):
+                    self.f = f
+
+                def __enter__(self):
+                    return self
+
+                def __exit__(self, *exc):
+                    self.f.close()
+
+                def write(self, data):
+                    raise OSError(errno.ENOSPC, "No space left on device")
+
+                def __getattr__(self, name):
+                    return getattr(self.f, name)
+
+            def full_open(file, mode="r", *args, **kwargs):
+                f = real_open(file, mode, *args, **kwargs)
+                return Full(f) if str(file).endswith(".part") else f
+
+            monkeypatch.setattr("services.labeling.clips.open", full_open, raising=False)
+        with TestClient(app) as http:
+            service = Service(http, cfg)
+            exp = service.experiment()
+            q = service.queries(exp, 1)[0]
+            big = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00mp42isom" + bytes(200_000)
+            r = http.put(f"/api/v1/trajectories/{q['traj0_id']}/clip", headers=service.admin,
+                         files={"file": ("a.mp4", big, "video/mp4")})
+            assert r.status_code == 507 and "no space left" in r.json()["detail"], r.text
+            assert not list(cfg.clip_dir.rglob("*.part")) and not list(cfg.clip_dir.rglob("*.mp4"))
+            r = http.get(f"/api/v1/clips/{q['traj0_id']}", headers=service.admin)
+            assert r.status_code == 404 and "no clip yet" in r.json()["detail"]
+            trajectory = service.ok("GET", f"/trajectories/{q['traj0_id']}")
+            assert not trajectory["has_clip"]
+
+            # unwritable: the experiment's folder is taken by a file
+            monkeypatch.undo()
+            folder = cfg.clip_dir / str(exp)
+            if folder.is_dir():
+                folder.rmdir()
+            folder.write_bytes(b"")
+            r = http.put(f"/api/v1/trajectories/{q['traj1_id']}/clip", headers=service.admin,
+                         files={"file": ("a.mp4", big[:2000], "video/mp4")})
+            assert r.status_code == 503 and "not writable" in r.json()["detail"], r.text
+            assert http.get(f"/api/v1/clips/{q['traj1_id']}",
+                            headers=service.admin).status_code == 404
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(cfg.clip_dir)], check=False)
