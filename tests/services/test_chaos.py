@@ -218,3 +218,75 @@ def test_full_or_unwritable_clip_storage_is_a_clear_error_and_serves_nothing(tmp
     finally:
         if mounted:
             subprocess.run(["umount", str(cfg.clip_dir)], check=False)
+
+
+def test_sigkill_during_a_run_with_the_http_oracle_and_trainer(database_url, tmp_path):
+    """The service dies mid-run under the trainer's feedback source and the HTTP oracle and
+    comes back on the same database: the run completes with the very numbers of a run
+    without the fault, and each query has exactly one label."""
+    from cbrlhf_core.config import preset
+    from cbrlhf_core.feedback import SyntheticOracle
+    from cbrlhf_core.trainer import Trainer
+    from services.oracle import run_oracle
+    from services.trainer.feedback import HttpFeedbackSource
+
+    cfg = preset("test")
+    cfg.total_steps = 3 * cfg.steps_per_iter
+    reference = Trainer(cfg, SyntheticOracle(cfg.feedback.teacher, seed=cfg.seed))
+    expected = reference.run()
+    reference.close()
+
+    env = {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN, "CBRLHF_DATABASE_URL": database_url}
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    procs = [start_serve(tmp_path / "data", env, port)]
+    try:
+        admin = LabelingClient(url, ADMIN_TOKEN)
+        exp = admin.create_experiment("chaos-run", cfg.env, cfg.algo)["id"]
+        trainer_client = LabelingClient(url, admin.create_annotator("trainer", "trainer")["token"])
+        oracle_client = LabelingClient(url, admin.create_annotator("oracle", "oracle")["token"])
+        stop = threading.Event()
+        oracle = threading.Thread(target=run_oracle, daemon=True, kwargs=dict(
+            client=oracle_client, teacher=cfg.feedback.teacher, seed=cfg.seed, poll_s=0.05,
+            should_stop=stop.is_set))
+        oracle.start()
+        killed = threading.Event()
+
+        def kill_once_labels_flow() -> None:
+            with LabelingClient(url, ADMIN_TOKEN, retry_s=5) as watcher:
+                while not stop.is_set():
+                    try:
+                        if len(watcher.labels_since(exp, 0)["labels"]) >= 3:
+                            break
+                    except Exception:  # noqa: BLE001 -- not up yet: look again
+                        pass
+                    time.sleep(0.02)
+            procs[0].kill()
+            procs[0].wait(10)
+            killed.set()
+            time.sleep(0.5)
+            procs.append(start_serve(tmp_path / "data", env, port))
+
+        killer = threading.Thread(target=kill_once_labels_flow, daemon=True)
+        killer.start()
+        source = HttpFeedbackSource(trainer_client, exp, timeout_s=120, poll_s=0.05)
+        trainer = Trainer(cfg, source, on_iteration=lambda m: source.post_metrics(m["iteration"], m))
+        history = trainer.run()
+        trainer.close()
+        stop.set()
+        oracle.join(10)
+        killer.join(60)
+        assert killed.is_set(), "the service was never killed"
+
+        def same(m):
+            return {k: v for k, v in m.items() if not k.startswith("time/")}
+        assert [same(m) for m in history] == [same(m) for m in expected]
+        labels = admin.labels_since(exp, 0)["labels"]
+        assert len(labels) == 3 * cfg.feedback.pairs_per_iter
+        assert len({lab["query_id"] for lab in labels}) == len(labels)
+        assert len(admin.queries(exp)) == len(labels)  # no query was asked twice
+        admin.close()
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait(10)
