@@ -104,16 +104,49 @@ def matmul_gflops(batch: int, hidden: int = 256, repeats: int = 300) -> float:
     return 2 * 3 * batch * hidden * hidden * repeats / (time.perf_counter() - t0) / 1e9
 
 
+def profile_update(batch: int, out: Path, updates: int = 100) -> None:
+    """Where one update's time goes: torch.profiler's table of our update, by operator."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from cbrlhf_core.data.replay import SACBatch
+
+    cfg = SACConfig(batch_size=batch, hidden=(256, 256), target_update_every=1)
+    sac = LagrangianSAC(OBS_DIM, ACT_DIM, cfg, LagrangeConfig(init=0.5), -np.ones(ACT_DIM),
+                        np.ones(ACT_DIM))
+    gen = torch.Generator().manual_seed(0)
+    b = SACBatch(torch.randn(batch, OBS_DIM, generator=gen), torch.rand(batch, ACT_DIM) * 2 - 1,
+                 torch.randn(batch), torch.rand(batch), torch.randn(batch, OBS_DIM), torch.zeros(batch))
+    for _ in range(20):
+        sac.update(b)
+    t0 = time.perf_counter()
+    for _ in range(updates):
+        sac.update(b)
+    per_update_ms = 1000 * (time.perf_counter() - t0) / updates
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(updates):
+            sac.update(b)
+    table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20)
+    out.write_text(f"one update at batch {batch}: {per_update_ms:.2f} ms without the profiler; "
+                   f"{update_flops(batch, OBS_DIM, ACT_DIM) / 1e9:.3f} GFLOP\n"
+                   f"totals below are for {updates} updates\n{table}\n")
+    print(out.read_text())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--batch", type=int, nargs="+", default=[100, 256])
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", default="bench/results/sac_speed.json")
+    parser.add_argument("--profile", action="store_true",
+                        help="Only profile one update at the first batch size, by operator.")
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {0})  # taskset -c 0
     torch.set_num_threads(1)
+    if args.profile:
+        profile_update(args.batch[0], Path(args.out).with_name("sac_profile.txt"))
+        return
     results = []
     for batch in args.batch:
         runs = {"cbrlhf": [], "sb3": []}
