@@ -56,8 +56,11 @@ def ours(steps: int, batch: int, seed: int) -> float:
     return steps / elapsed
 
 
-def sb3(steps: int, batch: int, seed: int) -> float:
+def sb3(steps: int, batch: int, seed: int, flush_denormal: bool = False) -> float:
     from stable_baselines3 import SAC
+
+    # SB3 as its users run it: subnormals on (ours turns them off for its own runs)
+    torch.set_flush_denormal(flush_denormal)
 
     env = gym.make(ENV)
     model = SAC("MlpPolicy", env, batch_size=batch, learning_starts=WARMUP, train_freq=1,
@@ -149,9 +152,11 @@ def main() -> None:
         return
     results = []
     for batch in args.batch:
-        runs = {"cbrlhf": [], "sb3": []}
+        runs = {"cbrlhf": [], "sb3": [], "sb3_flush_denormal": []}
         for r in range(args.repeats):
-            for name, fn in (("cbrlhf", ours), ("sb3", sb3)):
+            for name, fn in (("cbrlhf", ours), ("sb3", sb3),
+                             ("sb3_flush_denormal",
+                              lambda *a, **k: sb3(*a, **k, flush_denormal=True))):
                 sps = fn(args.steps, batch, seed=r)
                 runs[name].append(sps)
                 print(f"batch {batch} repeat {r} {name}: {sps:.1f} env-steps/s", flush=True)
@@ -159,7 +164,9 @@ def main() -> None:
         gflops = matmul_gflops(batch)
         bound = gflops * 1e9 / update_flops(batch, OBS_DIM, ACT_DIM)
         results.append({"batch": batch, "runs": runs, "mean": mean,
-                        "ratio": mean["cbrlhf"] / mean["sb3"], "matmul_gflops": gflops,
+                        "ratio": mean["cbrlhf"] / mean["sb3"],
+                        "ratio_vs_sb3_flush_denormal": mean["cbrlhf"] / mean["sb3_flush_denormal"],
+                        "matmul_gflops": gflops,
                         "update_gflop": update_flops(batch, OBS_DIM, ACT_DIM) / 1e9,
                         "sb3_update_gflop": update_flops(batch, OBS_DIM, ACT_DIM, critics=2,
                                                          critic_weight_grads_in_actor_loss=True) / 1e9,
@@ -173,11 +180,14 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
     print("\n| batch | cbrlhf Lagrangian SAC (env-steps/s) | SB3 SAC (env-steps/s) | ratio | "
-          "GFLOP per update (ours / SB3) | matmul GFLOP/s | bound (updates/s) | share of bound |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+          "SB3 with subnormals flushed | ratio to it | GFLOP per update (ours / SB3) | "
+          "matmul GFLOP/s | bound (updates/s) | share of bound |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         print(f"| {r['batch']} | {r['mean']['cbrlhf']:.1f} | {r['mean']['sb3']:.1f} | "
-              f"{r['ratio']:.2f}x | {r['update_gflop']:.3f} / {r['sb3_update_gflop']:.3f} | "
+              f"{r['ratio']:.2f}x | {r['mean']['sb3_flush_denormal']:.1f} | "
+              f"{r['ratio_vs_sb3_flush_denormal']:.2f}x | "
+              f"{r['update_gflop']:.3f} / {r['sb3_update_gflop']:.3f} | "
               f"{r['matmul_gflops']:.0f} | {r['bound_updates_per_s']:.0f} | "
               f"{100 * r['share_of_bound']:.0f} % |")
     print(f"sac_speedup_vs_sb3={results[0]['ratio']:.2f}")

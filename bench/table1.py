@@ -78,7 +78,8 @@ def main() -> None:
              "mean ± std over seeds; the paper's mean below it.", ""]
     if seconds is not None:
         lines += [f"Wall time of the sweep: {seconds / 60:.0f} min on this machine "
-                  f"({len(rows)} runs, {sweep.concurrency} at a time), {time.strftime('%Y-%m-%d')}.", ""]
+                  f"({len(rows) * len(sweep.seeds)} runs, {sweep.concurrency} at a time), "
+                  f"{time.strftime('%Y-%m-%d')}.", ""]
     lines += ["| env | " + " | ".join(NAMES[a] for a in algos) + " |",
               "| --- |" + " --- |" * len(algos)]
     checks = []

@@ -50,6 +50,10 @@ class SACConfig:
     learning_starts: int = 1000
     """Env steps of uniformly random actions before the first update."""
     updates_per_step: int = 1
+    flush_denormal: bool = True
+    """Flush float subnormals (below 1.2e-38) to zero in this process (x86 FTZ/DAZ): they
+    appear in the Adam moments and activations as training goes on and make a CPU update
+    ~20 % slower (docs/benchmarks.md); their value is far below anything SAC can resolve."""
 
 
 @dataclass

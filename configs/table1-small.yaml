@@ -1,14 +1,14 @@
-# Table 1 on a budget that a 2-core machine finishes in well under two hours: the paper's grid
-# (four algorithms, four tasks) with 3 seeds, 8,000 env steps per run in 4 outer iterations of
-# 2,000 steps and 40 labelled pairs each (160 labels per run), evaluated on 10 episodes.
+# Table 1 on a budget that a 2-core machine finishes in under an hour: the paper's grid (four
+# algorithms, four tasks) with 3 seeds, 12,000 env steps per run in 3 outer iterations of
+# 4,000 steps and 40 labelled pairs each (120 labels per run), evaluated on 10 episodes.
 # `make bench-table1` runs it and writes docs/results/table1.md beside the paper's numbers.
 name: table1-small
 preset: demo
 algorithms: [pebble, safe-rlhf, parl, cb-rlhf]
 envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
 seeds: [0, 1, 2]
-steps: 8000
-steps_per_iter: 2000
+steps: 12000
+steps_per_iter: 4000
 labels_per_iter: 40
 set: ["eval.episodes=10"]
 concurrency: 2

@@ -114,6 +114,8 @@ class LagrangianSAC:
                  action_low: np.ndarray, action_high: np.ndarray,
                  device: torch.device | str = "cpu"):
         self.cfg, self.lagrange, self.device = cfg, lagrange, torch.device(device)
+        if cfg.flush_denormal:
+            torch.set_flush_denormal(True)  # process-wide; a no-op where unsupported
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, action_low, action_high).to(self.device)
         # members: Q_r1, Q_r2 (soft reward critics) and Q_c (cost critic), fused
         self.critic = EnsembleMLP(3, obs_dim + act_dim, cfg.hidden, 1).to(self.device)
