@@ -227,8 +227,7 @@ def test_sigkill_during_a_run_with_the_http_oracle_and_trainer(database_url, tmp
     from cbrlhf_core.config import preset
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.trainer import Trainer
-    from services.oracle import run_oracle
-    from services.trainer.feedback import HttpFeedbackSource
+    from tests.services.http_run import same_numbers, train_over_http
 
     cfg = preset("test")
     cfg.total_steps = 3 * cfg.steps_per_iter
@@ -242,19 +241,11 @@ def test_sigkill_during_a_run_with_the_http_oracle_and_trainer(database_url, tmp
     procs = [start_serve(tmp_path / "data", env, port)]
     try:
         admin = LabelingClient(url, ADMIN_TOKEN)
-        exp = admin.create_experiment("chaos-run", cfg.env, cfg.algo)["id"]
-        trainer_client = LabelingClient(url, admin.create_annotator("trainer", "trainer")["token"])
-        oracle_client = LabelingClient(url, admin.create_annotator("oracle", "oracle")["token"])
-        stop = threading.Event()
-        oracle = threading.Thread(target=run_oracle, daemon=True, kwargs=dict(
-            client=oracle_client, teacher=cfg.feedback.teacher, seed=cfg.seed, poll_s=0.05,
-            should_stop=stop.is_set))
-        oracle.start()
-        killed = threading.Event()
+        killed, done = threading.Event(), threading.Event()
 
-        def kill_once_labels_flow() -> None:
+        def kill_once_labels_flow(exp: int) -> None:
             with LabelingClient(url, ADMIN_TOKEN, retry_s=5) as watcher:
-                while not stop.is_set():
+                while not done.is_set():
                     try:
                         if len(watcher.labels_since(exp, 0)["labels"]) >= 3:
                             break
@@ -267,20 +258,17 @@ def test_sigkill_during_a_run_with_the_http_oracle_and_trainer(database_url, tmp
             time.sleep(0.5)
             procs.append(start_serve(tmp_path / "data", env, port))
 
-        killer = threading.Thread(target=kill_once_labels_flow, daemon=True)
-        killer.start()
-        source = HttpFeedbackSource(trainer_client, exp, timeout_s=120, poll_s=0.05)
-        trainer = Trainer(cfg, source, on_iteration=lambda m: source.post_metrics(m["iteration"], m))
-        history = trainer.run()
-        trainer.close()
-        stop.set()
-        oracle.join(10)
-        killer.join(60)
-        assert killed.is_set(), "the service was never killed"
+        killers: list[threading.Thread] = []
 
-        def same(m):
-            return {k: v for k, v in m.items() if not k.startswith("time/")}
-        assert [same(m) for m in history] == [same(m) for m in expected]
+        def start_killer(exp: int) -> None:
+            killers.append(threading.Thread(target=kill_once_labels_flow, args=(exp,), daemon=True))
+            killers[0].start()
+
+        history, exp = train_over_http(url, admin, cfg, "chaos-run", started=start_killer)
+        done.set()
+        killers[0].join(60)
+        assert killed.is_set(), "the service was never killed"
+        assert [same_numbers(m) for m in history] == [same_numbers(m) for m in expected]
         labels = admin.labels_since(exp, 0)["labels"]
         assert len(labels) == 3 * cfg.feedback.pairs_per_iter
         assert len({lab["query_id"] for lab in labels}) == len(labels)

@@ -19,6 +19,7 @@ from services.oracle import run_oracle
 from services.trainer.feedback import HttpFeedbackSource
 from tests.servers import CBRLHF, serving
 from tests.services.conftest import ADMIN_TOKEN
+from tests.services.http_run import same_numbers, train_over_http
 
 
 @pytest.fixture
@@ -82,25 +83,9 @@ def test_trainer_over_http_matches_the_in_process_run(server):
     reference.close()
 
     admin = LabelingClient(server, ADMIN_TOKEN)
-    exp = admin.create_experiment("trainer-e2e", cfg.env, cfg.algo)["id"]
-    trainer_client = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
-    oracle_client = LabelingClient(server, admin.create_annotator("oracle", "oracle")["token"])
-    stop = threading.Event()
-    worker = threading.Thread(target=run_oracle, daemon=True, kwargs=dict(
-        client=oracle_client, teacher=cfg.feedback.teacher, seed=cfg.seed, poll_s=0.05,
-        should_stop=stop.is_set))
-    worker.start()
-    source = HttpFeedbackSource(trainer_client, exp, timeout_s=120, poll_s=0.05)
-    trainer = Trainer(cfg, source, on_iteration=lambda m: source.post_metrics(m["iteration"], m))
-    history = trainer.run()
-    trainer.close()
-    stop.set()
-    worker.join(10)
-
-    def same(m):
-        return {k: v for k, v in m.items() if not k.startswith("time/")}
-    assert [same(m) for m in history] == [same(m) for m in expected]
-    labels = trainer_client.labels_since(exp, 0)["labels"]
+    history, exp = train_over_http(server, admin, cfg, "trainer-e2e")
+    assert [same_numbers(m) for m in history] == [same_numbers(m) for m in expected]
+    labels = admin.labels_since(exp, 0)["labels"]
     assert len(labels) == 2 * cfg.feedback.pairs_per_iter
     assert len({lab["query_id"] for lab in labels}) == len(labels)  # one label per query
     stored = {(m["iteration"], m["name"]): m["value"] for m in admin.metrics(exp)}
