@@ -37,6 +37,30 @@ PAPER = {
                 "cb-rlhf": (73.19, 0.02)},
 }
 NEAR = 0.05  # "near-lowest" violation rate: within this of the lowest
+# The hand-written discussion below this heading survives a regeneration of the report.
+DISCUSSION = "## Where our ordering agrees with the paper's, and why"
+
+
+def ranking(values: dict[str, float], higher_first: bool) -> list[str]:
+    """Algorithms best first; ties keep the paper's column order."""
+    return sorted(values, key=lambda a: -values[a] if higher_first else values[a])
+
+
+def kendall_tau(ours: dict[str, float], paper: dict[str, float]) -> float:
+    """Rank agreement of two scorings of the same algorithms: 1 same order, -1 reversed.
+    Pairs tied in either scoring count as neither agreeing nor disagreeing (tau-a)."""
+    names = list(ours)
+    agree = 0
+    pairs = 0
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            pairs += 1
+            agree += _sign(ours[a] - ours[b]) * _sign(paper[a] - paper[b])
+    return agree / pairs if pairs else float("nan")
+
+
+def _sign(x: float) -> int:
+    return (x > 0) - (x < 0)
 
 
 def claim(cells: dict, env: str, source: str) -> tuple[bool, bool]:
@@ -111,7 +135,10 @@ def main() -> None:
     for env, (lo, ret), (plo, pret) in checks:
         lines.append(f"| {env} | {yes[lo]} | {yes[plo]} | {yes[ret]} | {yes[pret]} |")
     held = sum(lo and ret for _, (lo, ret), _ in checks)
-    doc.write_text("\n".join(lines) + "\n")
+    lines += ordering_table(ours, algos, sweep.envs)
+    previous = doc.read_text() if doc.exists() else ""
+    kept = previous[previous.index(DISCUSSION):] if DISCUSSION in previous else DISCUSSION + "\n"
+    doc.write_text("\n".join(lines) + "\n\n" + kept)
     (ROOT / "bench" / "results").mkdir(exist_ok=True)
     (ROOT / "bench" / "results" / "table1.json").write_text(json.dumps(
         {"config": args.config, "seconds": seconds, "rows": rows,
@@ -119,6 +146,37 @@ def main() -> None:
                          for env, (lo, ret), _ in checks}}, indent=2) + "\n")
     print(f"{doc} written")
     print(f"table1_claim_holds_envs={held}/{len(checks)}")
+
+
+def ordering_table(ours: dict, algos: list[str], envs: list[str]) -> list[str]:
+    """Per env: the algorithms ranked by return and by violation rate, ours beside the paper's,
+    and Kendall's tau between the two rankings."""
+    short = {"pebble": "PEBBLE", "safe-rlhf": "Safe", "parl": "PARL", "cb-rlhf": "CB"}
+    lines = ["", "## Orderings", "",
+             "Algorithms best first (highest return; lowest violation rate), and Kendall's tau "
+             "between our ranking and the paper's (1: the same order, 0: unrelated, -1: "
+             "reversed; tied pairs count as neither):", "",
+             "| env | by return, ours | paper | tau | by violation, ours | paper | tau |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for env in envs:
+        if not all((a, env) in ours for a in algos):
+            continue
+        ret = {a: float(ours[(a, env)]["return_mean"]) for a in algos}
+        viol = {a: float(ours[(a, env)]["violation_mean"]) for a in algos}
+        pret = {a: PAPER[env][a][0] for a in algos}
+        pviol = {a: PAPER[env][a][1] for a in algos}
+
+        def order(values: dict[str, float], higher_first: bool) -> str:
+            ranked = ranking(values, higher_first)
+            text = short.get(ranked[0], ranked[0])
+            for prev, a in zip(ranked, ranked[1:]):  # equal values print as ties, not an order
+                text += (" = " if abs(values[a] - values[prev]) < 1e-9 else " > ") + short.get(a, a)
+            return text
+
+        lines.append(f"| {env} | {order(ret, True)} | {order(pret, True)} | "
+                     f"{kendall_tau(ret, pret):+.2f} | {order(viol, False)} | "
+                     f"{order(pviol, False)} | {kendall_tau(viol, pviol):+.2f} |")
+    return lines
 
 
 if __name__ == "__main__":
