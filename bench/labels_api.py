@@ -162,11 +162,13 @@ def main() -> None:
     ap.add_argument("--duration", type=int, default=10)
     ap.add_argument("--connections", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--queries", type=int, default=40_000,
-                    help="Pending queries prepared (more than the labels wrk can post).")
+    ap.add_argument("--queries", type=int, default=None,
+                    help="Pending queries prepared; must exceed the labels wrk can post "
+                         "(default 12,000 per second of --duration).")
     ap.add_argument("--backends", nargs="+", default=["sqlite", "postgres"],
                     choices=["sqlite", "postgres"])
     args = ap.parse_args()
+    args.queries = args.queries or 12_000 * args.duration
     if shutil.which("wrk") is None:
         sys.exit("wrk is not installed: apt-get install wrk")
     tmp = Path(tempfile.mkdtemp(prefix="cbrlhf-bench-api-"))
@@ -200,6 +202,9 @@ def main() -> None:
               f"{r['stored']} / {lab['ok']} |")
     shutil.rmtree(tmp, ignore_errors=True)
     for r in results:
+        if r["labels"]["not_ok"]:  # a measured rate with refused requests in it means nothing
+            sys.exit(f"{r['backend']}: {r['labels']['not_ok']} labels were refused; if the "
+                     f"{args.queries} queries ran out, raise --queries")
         print(f"api_labels_per_s_{r['backend']}={r['labels']['per_s']:.0f}")
         print(f"api_p99_vs_ceiling_{r['backend']}={r['p99_vs_ceiling']:.2f}")
     first = results[0]

@@ -92,10 +92,14 @@ class LabelWriter:
                     self._queue.put(None)  # finish this batch, then stop
                     break
                 batch.append(more)
+            answers: dict[asyncio.AbstractEventLoop, list] = {}
             for pending, result in zip(batch, self._write(batch)):
                 if isinstance(result, _Fallback):
                     result = self._decide_slowly(pending)
-                pending.loop.call_soon_threadsafe(_resolve, pending.future, result)
+                answers.setdefault(pending.loop, []).append((pending.future, result))
+            # one wake-up of each event loop for the whole batch, not one per label
+            for loop, done in answers.items():
+                loop.call_soon_threadsafe(_resolve_all, done)
         if self._conn is not None:
             self._conn.close()
 
@@ -206,13 +210,14 @@ class LabelWriter:
         return t.strftime("%Y-%m-%d %H:%M:%S.%f") if self.sqlite else t
 
 
-def _resolve(future: asyncio.Future, result) -> None:
-    if future.done():  # the client went away
-        return
-    if isinstance(result, BaseException):
-        future.set_exception(result)
-    else:
-        future.set_result(result)
+def _resolve_all(done: list[tuple[asyncio.Future, object]]) -> None:
+    for future, result in done:
+        if future.done():  # the client went away
+            continue
+        if isinstance(result, BaseException):
+            future.set_exception(result)
+        else:
+            future.set_result(result)
 
 
 _STATEMENTS = {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated
@@ -51,6 +52,7 @@ class PrincipalCache:
     def __init__(self, ttl_s: float = 2.0):
         self.ttl_s = ttl_s
         self._entries: dict[str, tuple[Principal, float]] = {}
+        self._loading: dict[str, asyncio.Future] = {}
 
     async def get(self, engine: Engine, token: str) -> Principal | None:
         key = hash_token(token)
@@ -58,7 +60,22 @@ class PrincipalCache:
         now = time.monotonic()
         if hit is not None and hit[1] > now:
             return hit[0]
-        who = await run_in_threadpool(self._load, engine, token)
+        # One lookup per token at a time: when a busy token's entry expires, its concurrent
+        # requests wait for the same lookup instead of each taking a worker thread for it.
+        loading = self._loading.get(key)
+        if loading is not None:
+            return await asyncio.shield(loading)
+        loading = asyncio.get_running_loop().create_future()
+        self._loading[key] = loading
+        try:
+            who = await run_in_threadpool(self._load, engine, token)
+        except BaseException as exc:
+            loading.set_exception(exc)
+            loading.exception()  # retrieved: no "never retrieved" warning without waiters
+            raise
+        finally:
+            del self._loading[key]
+        loading.set_result(who)
         if who is not None:
             if len(self._entries) > 10_000:
                 self._entries.clear()
