@@ -85,6 +85,12 @@ def main() -> None:
         cbrlhf = str(Path(sys.executable).with_name("cbrlhf"))
         subprocess.run([cbrlhf, "sweep", args.config, "--out", str(out)], check=True)
         seconds = time.monotonic() - t0
+    results = ROOT / "bench" / "results" / "table1.json"
+    date = time.strftime("%Y-%m-%d")
+    if seconds is None and results.exists():  # a rebuilt report keeps the sweep's wall time
+        previous = json.loads(results.read_text())
+        if previous.get("config") == args.config and previous.get("seconds"):
+            seconds, date = previous["seconds"], previous.get("date", date)
     rows = list(csv.DictReader(open(out / "table.csv")))
     ours = {(r["algorithm"], r["env"]): r for r in rows if int(r["seeds"] or 0) > 0}
     algos = [a for a in PAPER_ORDER if a in sweep.algorithms]
@@ -103,7 +109,7 @@ def main() -> None:
     if seconds is not None:
         lines += [f"Wall time of the sweep: {seconds / 60:.0f} min on this machine "
                   f"({len(rows) * len(sweep.seeds)} runs, {sweep.concurrency} at a time), "
-                  f"{time.strftime('%Y-%m-%d')}.", ""]
+                  f"{date}.", ""]
     lines += ["| env | " + " | ".join(NAMES[a] for a in algos) + " |",
               "| --- |" + " --- |" * len(algos)]
     checks = []
@@ -139,9 +145,9 @@ def main() -> None:
     previous = doc.read_text() if doc.exists() else ""
     kept = previous[previous.index(DISCUSSION):] if DISCUSSION in previous else DISCUSSION + "\n"
     doc.write_text("\n".join(lines) + "\n\n" + kept)
-    (ROOT / "bench" / "results").mkdir(exist_ok=True)
-    (ROOT / "bench" / "results" / "table1.json").write_text(json.dumps(
-        {"config": args.config, "seconds": seconds, "rows": rows,
+    results.parent.mkdir(exist_ok=True)
+    results.write_text(json.dumps(
+        {"config": args.config, "seconds": seconds, "date": date, "rows": rows,
          "claim_holds": {env: {"lowest_violation": lo, "return_at_least_pebble": ret}
                          for env, (lo, ret), _ in checks}}, indent=2) + "\n")
     print(f"{doc} written")

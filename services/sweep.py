@@ -239,9 +239,15 @@ def _plot(curves, sweep: Sweep, algos: list[str], path: Path) -> None:
                 n = min(len(r) for r in runs)
                 steps = [runs[0][i]["env_steps"] for i in range(n)]
                 values = np.array([[r[i][key] for i in range(n)] for r in runs])
-                mean, std = values.mean(0), values.std(0)
+                # the table's spread: the sample std over seeds
+                mean, std = values.mean(0), values.std(0, ddof=1) if len(runs) > 1 else 0 * values[0]
+                low, high = mean - std, mean + std
+                if row == 1:  # a rate: the band stays within [0, 1]
+                    low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
                 ax.plot(steps, mean, marker="o", ms=3, label=algo)
-                ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+                ax.fill_between(steps, low, high, alpha=0.2)
+            if row == 1:
+                ax.set_ylim(-0.05, 1.05)
             ax.set_title(f"{env}: {label}", fontsize=10)
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
