@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Annotated
+from collections.abc import AsyncIterator
+from typing import Annotated, TypeVar
 
 from fastapi import Depends, Request
 from fastapi import Path as PathParam
 from fastapi import Query as QueryParam
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.exceptions import RequestValidationError
+from fastapi.security import HTTPBearer
+from pydantic import BaseModel, ValidationError
 from sqlalchemy import Engine
 from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
@@ -20,7 +22,7 @@ from services.labeling.core.config import Settings
 from services.labeling.core.security import hash_token
 from services.labeling.crud import Principal, ServiceError
 
-bearer = HTTPBearer(auto_error=False, description="A token made by an admin (POST /api/v1/annotators).")
+M = TypeVar("M", bound=BaseModel)
 
 
 def get_settings(request: Request) -> Settings:
@@ -91,38 +93,66 @@ class PrincipalCache:
         self._entries.clear()
 
 
-# The identity dependencies are coroutines: FastAPI runs a plain function dependency on a
-# worker thread, one thread hop per dependency per request, which costs more than the
-# dictionary lookup of a cached token.
-async def _lookup(request: Request, token: str) -> Principal:
-    who = await request.app.state.principals.get(request.app.state.engine, token)
-    if who is None:
-        raise ServiceError(401, "the token is not valid (unknown or revoked)")
-    return who
+# The caller's identity is one dependency of one level that reads the header itself: FastAPI
+# solves every level of sub-dependencies again on every request (and runs a plain-function
+# one on a worker thread), which cost more than the dictionary lookup of a cached token. As a
+# subclass of HTTPBearer it is still listed as the bearer scheme in the OpenAPI document.
+class BearerPrincipal(HTTPBearer):
+    """The caller, from `Authorization: Bearer <token>`: 401 without a valid token (None when
+    `optional`), 403 when `roles` are given and the token has none of them."""
 
+    def __init__(self, *roles: str, optional: bool = False):
+        super().__init__(auto_error=False, scheme_name="HTTPBearer",
+                         description="A token made by an admin (POST /api/v1/annotators).")
+        self.roles = roles
+        self.optional = optional
 
-async def optional_principal(request: Request, credentials: Annotated[
-        HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal | None:
-    return None if credentials is None else await _lookup(request, credentials.credentials)
-
-
-async def current_principal(request: Request, credentials: Annotated[
-        HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
-    if credentials is None:
-        raise ServiceError(401, "this needs `Authorization: Bearer <token>`")
-    return await _lookup(request, credentials.credentials)
-
-
-def require(*roles: str) -> Callable[..., Awaitable[Principal]]:
-    # one level of dependencies, not three: each level is solved again on every request
-    async def check(request: Request, credentials: Annotated[
-            HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
-        who = await current_principal(request, credentials)
-        if who.role not in roles:
-            raise ServiceError(403, f"this needs a token with role {' or '.join(roles)}; "
+    async def __call__(self, request: Request) -> Principal | None:  # type: ignore[override]
+        scheme, _, token = request.headers.get("authorization", "").partition(" ")
+        token = token.strip()
+        if not token or scheme.lower() != "bearer":
+            if self.optional:
+                return None
+            raise ServiceError(401, "this needs `Authorization: Bearer <token>`")
+        who = await request.app.state.principals.get(request.app.state.engine, token)
+        if who is None:
+            raise ServiceError(401, "the token is not valid (unknown or revoked)")
+        if self.roles and who.role not in self.roles:
+            raise ServiceError(403, f"this needs a token with role {' or '.join(self.roles)}; "
                                     f"yours has role {who.role}")
         return who
-    return check
+
+
+current_principal = BearerPrincipal()
+optional_principal = BearerPrincipal(optional=True)
+
+
+def require(*roles: str) -> BearerPrincipal:
+    return BearerPrincipal(*roles)
+
+
+def json_body(model: type[M], raw: bytes) -> M:
+    """`raw` parsed and validated in one pass (pydantic's JSON parser), for a hot route that
+    reads its own body; errors are the 422 FastAPI gives for a declared body."""
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as exc:
+        errors = []
+        for e in exc.errors(include_url=False, include_context=False):
+            e = {**e, "loc": ("body", *e["loc"])}
+            if e["type"] == "json_invalid":
+                e["msg"] = f"JSON decode error ({e['msg']})"
+            errors.append(e)
+        raise RequestValidationError(errors) from None
+
+
+def body_schema(model: type[BaseModel]) -> dict:
+    """The OpenAPI requestBody of a route that reads its own JSON body (see json_body), with
+    the model's schema inline: the model must not nest others (their $defs would dangle)."""
+    schema = model.model_json_schema()
+    if "$defs" in schema:
+        raise TypeError(f"{model.__name__} nests other models; declare it as a body parameter")
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema}}}}
 
 
 Anyone = Annotated[Principal, Depends(current_principal)]

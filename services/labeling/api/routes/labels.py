@@ -6,18 +6,31 @@ from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import JSONResponse
 
 from services.labeling import crud, schemas
-from services.labeling.api.deps import Anyone, IdPath, IdQuery, Labeller, SessionDep, Trainer
+from services.labeling.api.deps import (
+    Anyone,
+    IdPath,
+    IdQuery,
+    Labeller,
+    SessionDep,
+    Trainer,
+    body_schema,
+    json_body,
+)
 
 router = APIRouter(prefix="/labels", tags=["labels"])
 
 
+# The body is read and validated here in one pass rather than declared as a parameter:
+# the hottest route of the service, and FastAPI's generic body handling was a tenth of it.
 @router.post("", response_model=schemas.LabelPublic, status_code=status.HTTP_201_CREATED,
              responses={200: {"model": schemas.LabelPublic,
                               "description": "A retry of a stored submission: nothing created."},
-                        409: {"description": "Conflicts with a stored label or another lease."}})
-async def submit_label(body: schemas.LabelCreate, request: Request, who: Labeller):
+                        409: {"description": "Conflicts with a stored label or another lease."}},
+             openapi_extra=body_schema(schemas.LabelCreate))
+async def submit_label(request: Request, who: Labeller):
     """Answer a query. Committed before the answer is sent; safe to retry with the same
     `submission_id`."""
+    body = json_body(schemas.LabelCreate, await request.body())
     label, created = await request.app.state.label_writer.submit(who, body)
     content = label if isinstance(label, dict) else label.model_dump(mode="json")
     return JSONResponse(content, status.HTTP_201_CREATED if created else status.HTTP_200_OK)
