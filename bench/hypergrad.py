@@ -16,10 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import time
 from pathlib import Path
 
+import machine  # bench/machine.py, beside this script
 import torch
 
 from cbrlhf_core.config import build_config
@@ -65,9 +64,7 @@ def main() -> None:
             rows.append(row)
             print(f"pairs {pairs} hidden {hidden}x{hidden}: {row['step_ms']:.1f} ms per step, "
                   f"{100 * row['share']:.0f} % of the iteration", flush=True)
-    meta = {"machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-            "python": platform.python_version(), "torch": torch.__version__, "cores": 1,
-            "date": time.strftime("%Y-%m-%d")}
+    meta = {**machine.describe(), "torch": torch.__version__, "cores": 1}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -26,6 +25,7 @@ import time
 from pathlib import Path
 
 import httpx
+import machine  # bench/machine.py, beside this script
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -186,8 +186,7 @@ def main() -> None:
                 results.append(run_backend("postgres", pg.create_database("bench"), args, tmp))
             finally:
                 pg.close()
-    out = {"machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                       "python": platform.python_version()},
+    out = {"machine": machine.describe(),
            "settings": vars(args), "results": results}
     path = ROOT / "bench" / "results" / "labels_api.json"
     path.parent.mkdir(exist_ok=True)

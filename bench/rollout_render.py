@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
+
+import machine  # bench/machine.py, beside this script
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -92,7 +92,7 @@ def main() -> None:
         pools = [pool(args.env, args.clip_length, args.clips, w) for w in (1, 2)]
     finally:
         ray.shutdown()
-    out = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "gl": BACKEND},
+    out = {"machine": {**machine.describe(), "gl": BACKEND},
            "settings": vars(args), "per_worker": single, "pool": pools,
            "scaling_1_to_2": pools[1]["clips_per_s"] / pools[0]["clips_per_s"]}
     path = ROOT / "bench" / "results" / "rollout_render.json"

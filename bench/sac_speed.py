@@ -14,11 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import gymnasium as gym
+import machine  # bench/machine.py, beside this script
 import numpy as np
 import torch
 
@@ -172,10 +172,8 @@ def main() -> None:
                                                          critic_weight_grads_in_actor_loss=True) / 1e9,
                         "bound_updates_per_s": bound,
                         "share_of_bound": mean["cbrlhf"] / bound})
-    meta = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
-            "torch": torch.__version__, "cpu_count": os.cpu_count(), "env": ENV,
-            "steps": args.steps, "repeats": args.repeats, "cores": 1, "torch_threads": 1,
-            "date": time.strftime("%Y-%m-%d")}
+    meta = {**machine.describe(), "torch": torch.__version__, "env": ENV, "steps": args.steps,
+            "repeats": args.repeats, "cores": 1, "torch_threads": 1}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))

@@ -219,7 +219,7 @@ def serve(
     from sqlalchemy.exc import SQLAlchemyError
 
     from services.labeling.core.config import SettingsError
-    from services.labeling.main import create_app, tune_gc_for_serving
+    from services.labeling.main import KEEP_ALIVE_S, create_app, tune_gc_for_serving
 
     settings = _settings(database_url, data_dir, dev)
     try:
@@ -234,7 +234,8 @@ def serve(
     console.print(f"labeling service on http://{host}:{port} (API docs: /docs), database "
                   f"{_redact(settings.resolved_database_url)}")
     tune_gc_for_serving()
-    uvicorn.run(application, host=host, port=port, log_level=log_level)
+    uvicorn.run(application, host=host, port=port, log_level=log_level,
+                timeout_keep_alive=KEEP_ALIVE_S)
 
 
 def _redact(url: str) -> str:

@@ -12,7 +12,7 @@ import httpx
 import uvicorn
 
 from services.labeling.core.config import Settings
-from services.labeling.main import create_app
+from services.labeling.main import KEEP_ALIVE_S, create_app
 
 
 def _port_free(host: str, port: int) -> bool:
@@ -36,7 +36,8 @@ class EmbeddedService:
         app = create_app(self.settings)
         self.url = f"http://{host}:{port}"
         self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning",
-                                                    access_log=False))
+                                                    access_log=False,
+                                                    timeout_keep_alive=KEEP_ALIVE_S))
         self.thread = threading.Thread(target=self.server.run, name="labeling-service", daemon=True)
         self.thread.start()
         deadline = time.monotonic() + 30

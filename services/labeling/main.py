@@ -26,6 +26,10 @@ from services.labeling.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("cbrlhf.labeling")
 API_PREFIX = "/api/v1"
+# How long the server keeps an idle connection open. Longer than clients keep theirs in a pool
+# (httpx and requests: 5 s, uvicorn's default too): with equal timeouts a client can send a
+# request on a connection in the instant the server closes it, and gets no answer at all.
+KEEP_ALIVE_S = 30
 
 
 def create_app(settings: Settings | None = None, engine=None) -> FastAPI:

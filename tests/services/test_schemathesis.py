@@ -4,6 +4,7 @@ content types and response schemas that /openapi.json documents."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -44,3 +45,7 @@ def test_every_operation_answers_within_its_schema(served, who):
     assert "Operations:" in run.stdout and "29 selected" in run.stdout.replace("  ", " "), \
         run.stdout[-3000:]
     assert run.returncode == 0, run.stdout[-6000:]
+    if os.environ.get("CBRLHF_ARTIFACTS"):  # the run's summary: operations, cases, warnings
+        out = Path(os.environ["CBRLHF_ARTIFACTS"]) / f"schemathesis-{who}.txt"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(run.stdout[run.stdout.rfind("Operations:"):])
