@@ -29,7 +29,7 @@ demo: install system
 	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
 
-# Every benchmark; the learning one (Table 1, about 40 min on 2 cores) with TABLE1=1.
+# Every benchmark; the learning one (Table 1, 17-40 min on 2 cores) with TABLE1=1.
 # Each prints its headline figure as name=value on its last line.
 bench: bench-sac bench-api bench-render bench-hypergrad
 ifeq ($(TABLE1),1)
