@@ -71,3 +71,33 @@ def test_clear_forgets_everything():
     cache.clear()
     _many(cache, "good", 1)
     assert cache.loads == 2
+
+
+def test_a_request_that_goes_away_does_not_cancel_the_lookup_for_the_others():
+    cache = CountingCache(ttl_s=60)
+
+    async def run():
+        first = asyncio.ensure_future(cache.get(None, "good"))
+        others = [asyncio.ensure_future(cache.get(None, "good")) for _ in range(3)]
+        await asyncio.sleep(0.01)  # all four wait on the one lookup
+        first.cancel()
+        return await asyncio.gather(*others), first.cancelled()
+
+    answers, cancelled = asyncio.run(run())
+    assert cancelled and cache.loads == 1
+    assert all(a.id == 7 for a in answers)
+
+
+def test_a_lookup_begun_before_clear_is_not_remembered():
+    cache = CountingCache(ttl_s=60)
+
+    async def run():
+        lookup = asyncio.ensure_future(cache.get(None, "good"))
+        await asyncio.sleep(0.01)
+        cache.clear()  # e.g. an admin revoked tokens meanwhile
+        await lookup
+        await cache.get(None, "good")
+
+    asyncio.run(run())
+    assert cache.loads == 2
+

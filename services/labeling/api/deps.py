@@ -55,6 +55,7 @@ class PrincipalCache:
         self.ttl_s = ttl_s
         self._entries: dict[str, tuple[Principal, float]] = {}
         self._loading: dict[str, asyncio.Future] = {}
+        self._generation = 0  # bumped by clear(): a lookup begun before it is not remembered
 
     async def get(self, engine: Engine, token: str) -> Principal | None:
         key = hash_token(token)
@@ -63,26 +64,29 @@ class PrincipalCache:
         if hit is not None and hit[1] > now:
             return hit[0]
         # One lookup per token at a time: when a busy token's entry expires, its concurrent
-        # requests wait for the same lookup instead of each taking a worker thread for it.
-        loading = self._loading.get(key)
-        if loading is not None:
-            return await asyncio.shield(loading)
-        loading = asyncio.get_running_loop().create_future()
-        self._loading[key] = loading
-        try:
-            who = await run_in_threadpool(self._load, engine, token)
-        except BaseException as exc:
-            loading.set_exception(exc)
-            loading.exception()  # retrieved: no "never retrieved" warning without waiters
-            raise
-        finally:
-            del self._loading[key]
-        loading.set_result(who)
-        if who is not None:
+        # requests await the same lookup instead of each taking a worker thread for it. The
+        # lookup is a task of its own, so a request that goes away does not cancel it for the
+        # others.
+        lookup = self._loading.get(key)
+        if lookup is None:
+            lookup = asyncio.ensure_future(self._remember(engine, token, key))
+            self._loading[key] = lookup
+            lookup.add_done_callback(lambda done: self._forget_lookup(key, done))
+        return await asyncio.shield(lookup)
+
+    async def _remember(self, engine: Engine, token: str, key: str) -> Principal | None:
+        generation = self._generation
+        who = await run_in_threadpool(self._load, engine, token)
+        if who is not None and generation == self._generation:
             if len(self._entries) > 10_000:
                 self._entries.clear()
-            self._entries[key] = (who, now + self.ttl_s)
+            self._entries[key] = (who, time.monotonic() + self.ttl_s)
         return who
+
+    def _forget_lookup(self, key: str, done: asyncio.Future) -> None:
+        self._loading.pop(key, None)
+        if not done.cancelled():
+            done.exception()  # retrieved here too: no warning when every waiter went away
 
     @staticmethod
     def _load(engine: Engine, token: str) -> Principal | None:
@@ -91,6 +95,7 @@ class PrincipalCache:
 
     def clear(self) -> None:
         self._entries.clear()
+        self._generation += 1
 
 
 # The caller's identity is one dependency of one level that reads the header itself: FastAPI
