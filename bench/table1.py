@@ -41,9 +41,17 @@ NEAR = 0.05  # "near-lowest" violation rate: within this of the lowest
 DISCUSSION = "## Where our ordering agrees with the paper's, and why"
 
 
-def ranking(values: dict[str, float], higher_first: bool) -> list[str]:
-    """Algorithms best first; ties keep the paper's column order."""
-    return sorted(values, key=lambda a: -values[a] if higher_first else values[a])
+SHORT = {"pebble": "PEBBLE", "safe-rlhf": "Safe", "parl": "PARL", "cb-rlhf": "CB"}
+
+
+def ordering(values: dict[str, float], higher_first: bool) -> str:
+    """The algorithms best first, e.g. "CB > Safe = PARL > PEBBLE"; ties print as "=" and keep
+    the paper's column order."""
+    ranked = sorted(values, key=lambda a: -values[a] if higher_first else values[a])
+    text = SHORT.get(ranked[0], ranked[0])
+    for prev, a in zip(ranked, ranked[1:]):
+        text += (" = " if abs(values[a] - values[prev]) < 1e-9 else " > ") + SHORT.get(a, a)
+    return text
 
 
 def kendall_tau(ours: dict[str, float], paper: dict[str, float]) -> float:
@@ -157,7 +165,6 @@ def main() -> None:
 def ordering_table(ours: dict, algos: list[str], envs: list[str]) -> list[str]:
     """Per env: the algorithms ranked by return and by violation rate, ours beside the paper's,
     and Kendall's tau between the two rankings."""
-    short = {"pebble": "PEBBLE", "safe-rlhf": "Safe", "parl": "PARL", "cb-rlhf": "CB"}
     lines = ["", "## Orderings", "",
              "Algorithms best first (highest return; lowest violation rate), and Kendall's tau "
              "between our ranking and the paper's (1: the same order, 0: unrelated, -1: "
@@ -171,17 +178,9 @@ def ordering_table(ours: dict, algos: list[str], envs: list[str]) -> list[str]:
         viol = {a: float(ours[(a, env)]["violation_mean"]) for a in algos}
         pret = {a: PAPER[env][a][0] for a in algos}
         pviol = {a: PAPER[env][a][1] for a in algos}
-
-        def order(values: dict[str, float], higher_first: bool) -> str:
-            ranked = ranking(values, higher_first)
-            text = short.get(ranked[0], ranked[0])
-            for prev, a in zip(ranked, ranked[1:]):  # equal values print as ties, not an order
-                text += (" = " if abs(values[a] - values[prev]) < 1e-9 else " > ") + short.get(a, a)
-            return text
-
-        lines.append(f"| {env} | {order(ret, True)} | {order(pret, True)} | "
-                     f"{kendall_tau(ret, pret):+.2f} | {order(viol, False)} | "
-                     f"{order(pviol, False)} | {kendall_tau(viol, pviol):+.2f} |")
+        lines.append(f"| {env} | {ordering(ret, True)} | {ordering(pret, True)} | "
+                     f"{kendall_tau(ret, pret):+.2f} | {ordering(viol, False)} | "
+                     f"{ordering(pviol, False)} | {kendall_tau(viol, pviol):+.2f} |")
     return lines
 
 

@@ -107,8 +107,7 @@ def test_dockerfile_lints_clean():
 
 @pytest.mark.postgres
 @pytest.mark.ray
-def test_compose_without_containers(tmp_path, monkeypatch):
-    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
+def test_compose_without_containers(tmp_path):
     from tests.pg import PostgresServer
     from tests.raycluster import LoopbackCluster
     from tests.servers import serving

@@ -156,12 +156,11 @@ def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
         assert history[-1][key] == pytest.approx(calm[-1][key], rel=1e-6, abs=1e-9), key
 
 
-def test_two_node_cluster_on_loopback(tmp_path, monkeypatch):
+def test_two_node_cluster_on_loopback(tmp_path):
     from tests.raycluster import LoopbackCluster
 
     if ray.is_initialized():
         ray.shutdown()
-    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")  # a cluster of its own, no shared token
     cluster = LoopbackCluster(head_cpus=1)
     try:
         cluster.add_node(cpus=2)

@@ -1,5 +1,6 @@
-"""The token cache of the service: one lookup per token at a time, entries that expire, and a
-failed lookup that reaches every waiter."""
+"""The token cache of the service: one lookup per token at a time, shared by its concurrent
+requests (a failure reaches them all, a request that goes away cancels it for none), entries
+that expire, and clear() winning over a lookup that was under way."""
 
 from __future__ import annotations
 
@@ -100,4 +101,3 @@ def test_a_lookup_begun_before_clear_is_not_remembered():
 
     asyncio.run(run())
     assert cache.loads == 2
-
