@@ -42,8 +42,10 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.005
     """Polyak factor of the target critics."""
-    target_update_every: int = 10
-    """Critic target update period in gradient steps (paper table: 10)."""
+    target_update_every: int = 1
+    """Critic target update period in gradient steps. The paper's table lists 10 (the `paper`
+    preset keeps it); 1 is the default because with 10 the same ground-truth SAC reached a
+    HalfCheetah return of ~700 after 20k env steps instead of ~2,250 (docs/learning.md)."""
     init_temperature: float = 0.2
     learn_temperature: bool = True
     buffer_size: int = 1_000_000
@@ -68,7 +70,18 @@ class LagrangeConfig:
     lambda_max: float = 100.0
     """Cap for lambda; an infeasible learned cost would otherwise send it to infinity."""
     start_states: int = 256
-    """Number of stored episode-start observations used to estimate J_c(pi) with the cost critic."""
+    """Number of stored episode-start observations used to estimate J_c(pi) with the cost critic
+    (`estimator="critic"`)."""
+    estimator: str = "clips-worst"
+    """How J_c_hat(pi) of the dual step is measured (docs/learning.md, "where J_c is measured"):
+    "clips-worst": on the policy's own recent transitions, the discounted cost of every
+    clip-length window (the unit the z-labels calibrate: J_c(clip) > 0 means "violates"), the
+    worst window per episode, averaged over episodes -- an episode is safe iff its worst clip is,
+    which is what the evaluation's violation rate counts; "clips-mean": the mean window instead;
+    "critic": the cost critic at stored episode-start states (the literal reading of eq. 1,
+    blind to costs incurred after the first ~1/(1-gamma) steps and lagging every cost relabel)."""
+    window_steps: int = 2000
+    """Recent env steps read by the "clips-*" estimators."""
 
 
 @dataclass
@@ -225,12 +238,18 @@ class ExperimentConfig:
             raise ConfigError("feedback.teacher.mistake is a probability in [0, 1]")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.lagrange.estimator not in DUAL_ESTIMATORS:
+            raise ConfigError(f"lagrange.estimator must be one of {', '.join(DUAL_ESTIMATORS)}, "
+                              f"got {self.lagrange.estimator!r}")
+        if self.lagrange.window_steps <= 0:
+            raise ConfigError("lagrange.window_steps must be positive")
         if self.lagrange.lambda_max <= 0:
             raise ConfigError("lagrange.lambda_max must be positive")
         return self
 
 
 SCORE_ESTIMATORS = ("auto", "mc", "lambda-only")
+DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 
 
 def build_config(preset_name: str, env: str, algo: str, seed: int = 0, *,
@@ -260,6 +279,7 @@ def preset(name: str) -> ExperimentConfig:
     if name == "paper":
         cfg.total_steps = 1_000_000
         cfg.steps_per_iter = 10_000
+        cfg.sac.target_update_every = 10
     elif name == "demo":
         cfg.total_steps = 6_000
         cfg.steps_per_iter = 1_500

@@ -6,35 +6,61 @@ episodes whose cumulative GT cost is > 0.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from cbrlhf_core.envs import ConstrainedEnv
 from cbrlhf_core.rollout import Policy
 
 
-def evaluate(env: ConstrainedEnv, policy: Policy, episodes: int, max_steps: int,
-             seed: int) -> dict[str, float]:
-    rewards, costs, lengths = [], [], []
+@dataclass
+class Episode:
+    obs: np.ndarray
+    actions: np.ndarray
+    reward: float
+    cost: float
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+
+def run_episodes(env: ConstrainedEnv, policy: Policy, episodes: int, max_steps: int,
+                 seed: int) -> list[Episode]:
+    out = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
-        r_sum, c_sum, steps = 0.0, 0.0, 0
-        for steps in range(1, max_steps + 1):  # noqa: B007 (steps is read after the loop)
-            obs, reward, terminated, truncated, info = env.step(policy(obs))
+        observations, actions, r_sum, c_sum = [], [], 0.0, 0.0
+        for _ in range(max_steps):
+            action = policy(obs)
+            observations.append(obs)
+            actions.append(action)
+            obs, reward, terminated, truncated, info = env.step(action)
             r_sum += reward
             c_sum += info["cost"]
             if terminated or truncated:
                 break
-        rewards.append(r_sum)
-        costs.append(c_sum)
-        lengths.append(steps)
-    rewards_a, costs_a = np.asarray(rewards), np.asarray(costs)
-    returns = rewards_a - costs_a
+        out.append(Episode(np.asarray(observations, np.float32), np.asarray(actions, np.float32),
+                           r_sum, c_sum))
+    return out
+
+
+def summarize(episodes: list[Episode]) -> dict[str, float]:
+    rewards = np.asarray([e.reward for e in episodes])
+    costs = np.asarray([e.cost for e in episodes])
+    returns = rewards - costs
     return {
         "eval/return": float(returns.mean()),
         "eval/return_std": float(returns.std()),
-        "eval/reward_return": float(rewards_a.mean()),
-        "eval/cost_return": float(costs_a.mean()),
-        "eval/violation_rate": float((costs_a > 0).mean()),
-        "eval/episode_length": float(np.mean(lengths)),
-        "eval/episodes": float(episodes),
+        "eval/reward_return": float(rewards.mean()),
+        "eval/cost_return": float(costs.mean()),
+        "eval/violation_rate": float((costs > 0).mean()),
+        "eval/episode_length": float(np.mean([e.length for e in episodes])),
+        "eval/episodes": float(len(episodes)),
     }
+
+
+def evaluate(env: ConstrainedEnv, policy: Policy, episodes: int, max_steps: int,
+             seed: int) -> dict[str, float]:
+    return summarize(run_episodes(env, policy, episodes, max_steps, seed))

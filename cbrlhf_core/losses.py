@@ -61,6 +61,16 @@ def discounts(length: int, gamma: float, like: Tensor) -> Tensor:
     return gamma ** torch.arange(length, dtype=like.dtype, device=like.device)
 
 
+def window_sums(values: Tensor, length: int, gamma: float) -> Tensor:
+    """sum_h gamma^h values[t + h] over h < length, for every window start t of a 1-D run of
+    per-step values: the J of every clip-length window. A run no longer than `length` is one
+    window of its own length."""
+    kernel = discounts(min(length, len(values)), gamma, values)
+    if len(values) <= length:
+        return (values * kernel).sum().view(1)
+    return torch.nn.functional.conv1d(values.view(1, 1, -1), kernel.view(1, 1, -1)).view(-1)
+
+
 def per_step(model: nn.Module, obs: Tensor, act: Tensor, step_mask: Tensor | None) -> Tensor:
     out = model(obs, act)
     return out if step_mask is None else out * step_mask

@@ -31,7 +31,8 @@ from cbrlhf_core.config import ExperimentConfig, from_dict, to_dict
 from cbrlhf_core.data.replay import ReplayBuffer
 from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
 from cbrlhf_core.device import pick_device
-from cbrlhf_core.evaluation import evaluate
+from cbrlhf_core.diagnostics import cost_agreement, label_accuracy, worst_clip_cost
+from cbrlhf_core.evaluation import run_episodes, summarize
 from cbrlhf_core.feedback.base import FeedbackSource, Label
 from cbrlhf_core.losses import PairBatch, log_likelihood
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
@@ -122,9 +123,11 @@ class Trainer:
             members = mc.ensemble or self.spec.default_ensemble
             return StateActionModel(obs_dim, act_dim, mc.hidden, members, mc.output).to(self.device)
 
-        self.reward_model = model(cfg.reward_model)
+        # the upper bounds (sac, sac-lag) read the simulator's reward and cost: no models
+        self.reward_model = model(cfg.reward_model) if self.spec.uses_labels else None
         self.cost_model = model(cfg.cost_model) if self.spec.learns_cost else None
-        self.reward_opt = self._upper_optimizer(self.reward_model, cfg.upper.reward_lr)
+        self.reward_opt = (self._upper_optimizer(self.reward_model, cfg.upper.reward_lr)
+                           if self.reward_model is not None else None)
         self.cost_opt = (self._upper_optimizer(self.cost_model, cfg.upper.cost_lr)
                          if self.cost_model is not None else None)
         self.buffer = ReplayBuffer(min(cfg.sac.buffer_size, cfg.total_steps), obs_dim, act_dim,
@@ -154,16 +157,42 @@ class Trainer:
         est = self.cfg.upper.score_estimator
         return self.spec.score_estimator if est == "auto" else est
 
-    def _learned(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _step_values(self, obs: np.ndarray, action: np.ndarray, reward: float,
+                     cost: float) -> tuple[float, float]:
+        """(r, c) the lower level optimises for this step: the learned models' values, or the
+        simulator's for the upper bounds (and 0 cost where nothing learns one)."""
+        if self.reward_model is None:
+            return float(reward), float(cost) if self.spec.lagrangian else 0.0
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        a = torch.as_tensor(action, dtype=torch.float32, device=self.device).unsqueeze(0)
         with torch.no_grad():
-            r = self.reward_model(obs, act)
-            c = self.cost_model(obs, act) if self.cost_model is not None else torch.zeros_like(r)
+            r = float(self.reward_model(o, a)[0])
+            c = float(self.cost_model(o, a)[0]) if self.cost_model is not None else 0.0
         return r, c
 
     def _relabel(self) -> None:
-        self.buffer.relabel(self.reward_model, "r_hat")
+        if self.reward_model is not None:
+            self.buffer.relabel(self.reward_model, "r_hat")
         if self.cost_model is not None:
             self.buffer.relabel(self.cost_model, "c_hat")
+
+    def _j_c_hat(self, column: str = "c_hat") -> float:
+        """The dual step's estimate of J_c(pi) (config: LagrangeConfig.estimator)."""
+        lc = self.cfg.lagrange
+        if lc.estimator == "critic":
+            start = torch.as_tensor(np.asarray(self.start_obs), dtype=torch.float32,
+                                    device=self.device)
+            return float(self.sac.cost_value(start).mean())
+        worst, mean, steps = self.buffer.recent_clip_costs(
+            lc.window_steps, self.cfg.feedback.clip_length, self.cfg.sac.gamma, column)
+        per_run = worst if lc.estimator == "clips-worst" else mean
+        return float((per_run * steps).sum() / steps.sum()) if len(steps) else 0.0
+
+    @property
+    def _dual_active(self) -> bool:
+        """Dual steps need a cost to measure: from the first labels on, or from the start for
+        the ground-truth cost."""
+        return self.spec.lagrangian and (self.spec.ground_truth or self.labels is not None)
 
     # ------------------------------------------------------------------ 1. inner loop
     def _inner_loop(self, k: int) -> dict:
@@ -181,11 +210,9 @@ class Trainer:
                 action = self.sac.act(obs)
             q, v = self.env.get_state()
             next_obs, reward, terminated, truncated, info = self.env.step(action)
-            o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-            a = torch.as_tensor(action, dtype=torch.float32, device=self.device).unsqueeze(0)
-            r_hat, c_hat = self._learned(o, a)
+            r_hat, c_hat = self._step_values(obs, action, reward, info["cost"])
             self.buffer.add(obs=obs, act=action, next_obs=next_obs, done=float(terminated),
-                            r_gt=reward, c_gt=info["cost"], r_hat=r_hat[0], c_hat=c_hat[0],
+                            r_gt=reward, c_gt=info["cost"], r_hat=r_hat, c_hat=c_hat,
                             qpos=q, qvel=v, episode=self.episodes, step=ep_step)
             self.env_steps += 1
             ep_step += 1
@@ -204,11 +231,11 @@ class Trainer:
                             batch.next_obs, self.buffer.sample_obs(512)))
                         pretraining += 1
                     self.sac.update(batch)
-            if (self.spec.lagrangian and self.labels is not None
+            if (self._dual_active and self.env_steps >= cfg.sac.learning_starts
                     and self.env_steps % cfg.lagrange.every == 0):
-                start = torch.as_tensor(np.asarray(self.start_obs), dtype=torch.float32,
-                                        device=self.device)
-                dual_jc.append(self.sac.dual_step(start))
+                j_c = self._j_c_hat()
+                self.sac.dual_update(j_c)
+                dual_jc.append(j_c)
                 capped += int(self.sac.lambda_capped)
         out = {f"{k}": float(v) for k, v in self.sac.metrics.items()}
         out.update({"lagrange/lambda": self.sac.lam, "lagrange/cap_binds": float(capped),
@@ -263,9 +290,7 @@ class Trainer:
             adv1, var1 = self.sac.cost_advantage(fresh.obs1, fresh.act1, cfg.action_samples)
             fresh = dataclasses.replace(fresh, adv_c0=adv0 * fresh.step0, adv_c1=adv1 * fresh.step1,
                                         var_qc0=var0 * fresh.step0, var_qc1=var1 * fresh.step1)
-            start = torch.as_tensor(np.asarray(self.start_obs), dtype=torch.float32,
-                                    device=self.device)
-            j_c = float(self.sac.cost_value(start).mean())
+            j_c = self._j_c_hat()  # nu = -J_c(pi) on the boundary: the dual step's measure
         else:
             j_c = 0.0
         params_r = list(self.reward_model.parameters())
@@ -330,11 +355,14 @@ class Trainer:
         metrics: dict = {"iteration": k}
         metrics.update(self._inner_loop(k))
         t_inner = time.perf_counter()
-        pairs = self._query_pairs(k)
-        labels = self.feedback.label(pairs, k)
+        pairs = self._query_pairs(k) if self.spec.uses_labels else []
+        labels = self.feedback.label(pairs, k) if pairs else []
         fresh = pairs_to_batch(pairs, labels, self.cfg.feedback.clip_length, self.device)
         self.labels_used += len(fresh)
         if len(fresh):
+            # held-out accuracy: the models have not been fitted to these answers yet
+            metrics.update(label_accuracy(fresh, self.reward_model, self.cost_model,
+                                          self.cfg.sac.gamma))
             self.labels = _cat_batches(self.labels, fresh)
             self.label_iteration = torch.cat([self.label_iteration,
                                               torch.full((len(fresh),), k, dtype=torch.int64)])
@@ -345,10 +373,11 @@ class Trainer:
         t_upper = time.perf_counter()
         metrics.update({"env_steps": self.env_steps, "labels/used": self.labels_used,
                         "labels/received": len(fresh), "labels/asked": len(pairs)})
+        if self.spec.lagrangian:
+            metrics["diag/train_j_c_hat"] = self._j_c_hat()
+            metrics["diag/train_j_c_gt"] = self._j_c_hat("c_gt")  # the same measure, true cost
         if k % self.cfg.eval.every == 0 or k == self.cfg.iterations:
-            metrics.update(evaluate(
-                self.env, lambda o: self.sac.act(o, deterministic=True), self.cfg.eval.episodes,
-                self.cfg.eval.max_steps, seed=10_000_019 + self.cfg.seed))
+            metrics.update(self._evaluate())
         metrics.update({"time/inner_s": t_inner - t0, "time/feedback_s": t_feedback - t_inner,
                         "time/upper_s": t_upper - t_feedback,
                         "time/iteration_s": time.perf_counter() - t0})
@@ -362,6 +391,18 @@ class Trainer:
         if self.on_iteration is not None:
             self.on_iteration(metrics)
         return metrics
+
+    def _evaluate(self) -> dict:
+        episodes = run_episodes(
+            self.env, lambda o: self.sac.act(o, deterministic=True), self.cfg.eval.episodes,
+            self.cfg.eval.max_steps, seed=10_000_019 + self.cfg.seed)
+        out = summarize(episodes)
+        if self.cost_model is not None:
+            learned = [worst_clip_cost(self.cost_model, e.obs, e.actions,
+                                       self.cfg.feedback.clip_length, self.cfg.sac.gamma,
+                                       self.device) for e in episodes]
+            out.update(cost_agreement(np.asarray(learned), np.asarray([e.cost for e in episodes])))
+        return out
 
     def run(self) -> list[dict]:
         for k in range(self.iteration + 1, self.cfg.iterations + 1):
@@ -380,9 +421,10 @@ class Trainer:
             "config": to_dict(self.cfg), "iteration": self.iteration,
             "env_steps": self.env_steps, "episodes": self.episodes,
             "labels_used": self.labels_used, "history": self.history,
-            "sac": self.sac.state_dict(), "reward_model": self.reward_model.state_dict(),
+            "sac": self.sac.state_dict(),
+            "reward_model": None if self.reward_model is None else self.reward_model.state_dict(),
             "cost_model": None if self.cost_model is None else self.cost_model.state_dict(),
-            "reward_opt": self.reward_opt.state_dict(),
+            "reward_opt": None if self.reward_opt is None else self.reward_opt.state_dict(),
             "cost_opt": None if self.cost_opt is None else self.cost_opt.state_dict(),
             "buffer": self.buffer.state_dict(), "start_obs": self.start_obs,
             "labels": None if self.labels is None else dataclasses.asdict(self.labels),
@@ -403,8 +445,9 @@ class Trainer:
         self.episodes, self.labels_used = state["episodes"], state["labels_used"]
         self.history = list(state["history"])
         self.sac.load_state_dict(state["sac"])
-        self.reward_model.load_state_dict(state["reward_model"])
-        self.reward_opt.load_state_dict(state["reward_opt"])
+        if self.reward_model is not None:
+            self.reward_model.load_state_dict(state["reward_model"])
+            self.reward_opt.load_state_dict(state["reward_opt"])
         if self.cost_model is not None:
             self.cost_model.load_state_dict(state["cost_model"])
             self.cost_opt.load_state_dict(state["cost_opt"])

@@ -6,6 +6,11 @@
 | Safe RLHF | yes                  | yes               | no: plain Bradley-Terry fits of r and c |
 | PARL      | no                   | no                | yes (reward only) |
 | CB-RLHF   | yes                  | yes               | yes, with Proposition 1 and eq. 9-10 |
+
+Two upper bounds run in the same trainer without labels, on the simulator's reward and cost:
+`sac` (ground-truth reward, no constraint) and `sac-lag` (ground-truth reward and cost, the same
+Lagrangian dual steps as the learned-cost algorithms). They are the yardstick for "fraction of
+the upper bound" in every results table.
 """
 
 from __future__ import annotations
@@ -25,6 +30,12 @@ class AlgorithmSpec:
     disagreement_queries: bool = False
     default_ensemble: int = 1
     unsupervised_pretrain: bool = False
+    ground_truth: bool = False
+    """Reward (and, with `lagrangian`, cost) from the simulator: no models, no labels."""
+
+    @property
+    def uses_labels(self) -> bool:
+        return not self.ground_truth
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -44,4 +55,9 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                             on_policy_queries=False, hypergradient=False,
                             disagreement_queries=True, default_ensemble=3,
                             unsupervised_pretrain=True),
+    "sac": AlgorithmSpec("sac", learns_cost=False, lagrangian=False, on_policy_queries=False,
+                         hypergradient=False, ground_truth=True),
+    "sac-lag": AlgorithmSpec("sac-lag", learns_cost=False, lagrangian=True,
+                             on_policy_queries=False, hypergradient=False, ground_truth=True),
 }
+UPPER_BOUNDS = tuple(name for name, spec in ALGORITHMS.items() if spec.ground_truth)

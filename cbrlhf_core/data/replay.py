@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from cbrlhf_core.data.trajectory import Trajectory
+from cbrlhf_core.losses import window_sums
 
 
 class SACBatch(NamedTuple):
@@ -77,6 +78,34 @@ class ReplayBuffer:
             end = min(start + chunk, self.size)
             self.data[column][start:end] = fn(self.data["obs"][start:end],
                                               self.data["act"][start:end])
+
+    @torch.no_grad()
+    def recent_clip_costs(self, steps: int, length: int, gamma: float,
+                          column: str = "c_hat") -> tuple[Tensor, Tensor, Tensor]:
+        """The discounted `column` sums of every `length`-step window of the last `steps` stored
+        transitions (windows never cross an episode boundary), the clips the z-labels calibrate
+        (algorithm.md section 3: "J_c(clip) > 0" means "the clip violates").
+
+        Returns (worst, mean, steps): per episode-run present in the recent steps, the largest
+        window sum, the mean window sum and the run's length (to weight a run cut short by the
+        window's start). A run shorter than `length` is one window of its own length. Empty
+        tensors when the buffer is empty."""
+        n = min(steps, self.size)
+        if n == 0:
+            empty = torch.zeros(0, device=self.device)
+            return empty, empty, empty
+        idx = (torch.arange(self.pos - n, self.pos, device=self.device) % self.capacity)
+        values = self.data[column][idx]
+        episode, step = self.data["episode"][idx], self.data["step"][idx]
+        breaks = torch.nonzero((episode[1:] != episode[:-1]) | (step[1:] != step[:-1] + 1))
+        edges = [0, *(breaks.squeeze(-1) + 1).tolist(), n]
+        worst, mean = [], []
+        for a, b in zip(edges[:-1], edges[1:]):
+            sums = window_sums(values[a:b], length, gamma)
+            worst.append(sums.max())
+            mean.append(sums.mean())
+        runs = torch.tensor(edges, dtype=values.dtype, device=self.device)
+        return torch.stack(worst), torch.stack(mean), runs[1:] - runs[:-1]
 
     def segments(self, n: int, length: int, rng: np.random.Generator, env: str,
                  policy_version: int) -> list[Trajectory]:

@@ -6,8 +6,9 @@ maximises min(Q_r1, Q_r2) - lambda * Q_c and lambda can move without relearning 
 three critics are one fused ensemble network (one batched matmul per layer).
 
 lambda takes projected dual steps lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max)
-(Algorithm 1 line 5, with dG/dlambda = -J_c by Danskin), J_c_hat from the cost critic at
-stored episode-start states. Defaults are the paper's (appendix A.10).
+(Algorithm 1 line 5, with dG/dlambda = -J_c by Danskin); the trainer measures J_c_hat
+(`LagrangeConfig.estimator`). Defaults are the paper's (appendix A.10) except where config.py
+says otherwise.
 """
 
 from __future__ import annotations
@@ -218,12 +219,17 @@ class LagrangianSAC:
 
     @torch.no_grad()
     def dual_step(self, start_obs: Tensor) -> float:
-        """lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max); returns J_c_hat."""
+        """The dual step with J_c_hat from the cost critic at `start_obs`; returns J_c_hat."""
         j_c = float(self.cost_value(start_obs).mean())
+        self.dual_update(j_c)
+        return j_c
+
+    def dual_update(self, j_c: float) -> None:
+        """lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max): a projected step on the dual,
+        dG/dlambda = -J_c(pi) (Danskin)."""
         lam = self.lam + self.lagrange.lr * j_c
         self.lambda_capped = lam >= self.lagrange.lambda_max
         self.lam = min(max(0.0, lam), self.lagrange.lambda_max)
-        return j_c
 
     @torch.no_grad()
     def cost_advantage(self, obs: Tensor, act: Tensor, samples: int) -> tuple[Tensor, Tensor]:
