@@ -64,7 +64,9 @@ class LagrangeConfig:
 
     init: float = 0.0
     lr: float = 0.05
-    """omega: the dual step size."""
+    """omega: the dual step size, per unit of per-step cost: the step is omega * J_c_hat /
+    sum_{h<L} gamma^h (J_c_hat of an L-step clip over its discount mass), so that omega means
+    the same for every clip length and for the learned and the simulator's cost."""
     every: int = 100
     """Env steps between dual steps."""
     lambda_max: float = 100.0
@@ -120,6 +122,11 @@ class UpperConfig:
     """Actions sampled per visited state for A_c and Var_a Q_c."""
     curvature_floor: float = 1e-6
     """Lower bound on d2G/dlambda2 before inverting it (logged when it binds)."""
+    indirect_ratio_max: float = 1.0
+    """Bound on the path through lambda* of eq. 7-8, as a multiple of ||grad F|| (inf = the
+    paper's formula unbounded). Beyond the paper: its sampled estimate is a ratio of noisy
+    terms; unbounded it reached 8x-80x ||grad F|| on HalfCheetah and drove L_r and L_c up
+    within two iterations (docs/learning.md)."""
     label_window: int = 0
     """Outer iterations of labels used by the direct term (0 = all labels so far)."""
 
@@ -243,6 +250,8 @@ class ExperimentConfig:
                               f"got {self.lagrange.estimator!r}")
         if self.lagrange.window_steps <= 0:
             raise ConfigError("lagrange.window_steps must be positive")
+        if not self.upper.indirect_ratio_max > 0:
+            raise ConfigError("upper.indirect_ratio_max must be positive (inf for no bound)")
         if self.lagrange.lambda_max <= 0:
             raise ConfigError("lagrange.lambda_max must be positive")
         return self

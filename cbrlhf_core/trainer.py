@@ -189,6 +189,14 @@ class Trainer:
         return float((per_run * steps).sum() / steps.sum()) if len(steps) else 0.0
 
     @property
+    def _clip_discount_mass(self) -> float:
+        """sum_{h<L} gamma^h: J_c of an L-step clip over it is a per-step cost."""
+        if self.cfg.lagrange.estimator == "critic":
+            return 1.0  # the critic's J_c is not a clip's: the dual step takes it as it is
+        g, length = self.cfg.sac.gamma, self.cfg.feedback.clip_length
+        return float(length) if g == 1.0 else (1 - g**length) / (1 - g)
+
+    @property
     def _dual_active(self) -> bool:
         """Dual steps need a cost to measure: from the first labels on, or from the start for
         the ground-truth cost."""
@@ -234,7 +242,7 @@ class Trainer:
             if (self._dual_active and self.env_steps >= cfg.sac.learning_starts
                     and self.env_steps % cfg.lagrange.every == 0):
                 j_c = self._j_c_hat()
-                self.sac.dual_update(j_c)
+                self.sac.dual_update(j_c / self._clip_discount_mass)
                 dual_jc.append(j_c)
                 capped += int(self.sac.lambda_capped)
         out = {f"{k}": float(v) for k, v in self.sac.metrics.items()}
@@ -296,6 +304,7 @@ class Trainer:
         params_r = list(self.reward_model.parameters())
         params_c = list(self.cost_model.parameters()) if self.cost_model is not None else []
         n_sub = {"phi": 0, "psi": 0}
+        n_clipped = 0
         last: dict = {}
         sums: dict[str, float] = {}
         for _ in range(cfg.steps_per_iter):
@@ -311,7 +320,9 @@ class Trainer:
                     score_estimator=self.score_estimator, direct=direct)
                 if self.cost_model is not None:
                     hyper = combine(terms, eps=eps_k, curvature_floor=cfg.curvature_floor,
-                                    lambda_capped=self.sac.lambda_capped)
+                                    lambda_capped=self.sac.lambda_capped,
+                                    indirect_ratio_max=cfg.indirect_ratio_max)
+                    n_clipped += hyper.indirect_clipped
                     assign_flat_grad(params_r, hyper.g_phi)
                     assign_flat_grad(params_c, hyper.g_psi)
                     n_sub["phi"] += hyper.branch_phi == SUBDIFFERENTIAL
@@ -347,6 +358,7 @@ class Trainer:
         if use_hyper and self.cost_model is not None:
             out["upper/subdifferential_phi"] = n_sub["phi"] / cfg.steps_per_iter
             out["upper/subdifferential_psi"] = n_sub["psi"] / cfg.steps_per_iter
+            out["upper/indirect_clipped"] = n_clipped / cfg.steps_per_iter
         return out
 
     # ------------------------------------------------------------------ the outer loop

@@ -52,6 +52,9 @@ class Hypergradient:
     kappa_psi: float
     curvature_floored: bool
     """d2G/dlambda2 was below the floor and was clamped before inversion."""
+    indirect_clipped: bool = False
+    """The path through lambda* was longer than `indirect_ratio_max` times grad F and was
+    shortened to it (for phi or psi)."""
 
     def norms(self) -> dict[str, float]:
         return {
@@ -87,6 +90,7 @@ def combine(
     eps: float,
     curvature_floor: float = 0.0,
     lambda_capped: bool = False,
+    indirect_ratio_max: float = float("inf"),
 ) -> Hypergradient:
     """Eq. 7-8 with the Proposition 1 test (Algorithm 1, lines 8-17).
 
@@ -96,6 +100,11 @@ def combine(
     Otherwise lambda* has a kink near (phi, psi): the two one-sided hypergradients are H with the
     interior implicit derivative and grad F (lambda* locally constant at 0); take the min-norm
     point of their segment. A lambda held at its cap is locally constant too: H = grad F.
+
+    `indirect_ratio_max` bounds the path through lambda*, grad lambda* * dF/dlambda, to that
+    multiple of ||grad F|| (inf: the exact formula, as the gradcheck uses it). With sampled
+    pieces it is a ratio of noisy estimates that grows without bound as d2G/dlambda2 -> 0
+    (docs/learning.md).
     """
     curvature = terms.d2G_dlambda2
     floored = curvature < curvature_floor
@@ -104,12 +113,18 @@ def combine(
     inv = 1.0 / curvature if curvature > 0 else 0.0
 
     out: dict[str, Any] = {}
+    clipped = False
     for name, grad_F, cross in (
         ("phi", terms.grad_F_phi, terms.d2G_dphi_dlambda),
         ("psi", terms.grad_F_psi, terms.d2G_dpsi_dlambda),
     ):
         grad_lambda_active = -inv * cross  # implicit derivative when the constraint is active
-        H_active = grad_F + grad_lambda_active * terms.grad_F_lambda
+        indirect = grad_lambda_active * terms.grad_F_lambda
+        bound = indirect_ratio_max * _norm(grad_F)
+        if _norm(indirect) > bound:
+            indirect = indirect * (bound / _norm(indirect))
+            clipped = True
+        H_active = grad_F + indirect
         if lambda_capped:
             grad_lambda, H, branch, g, kappa = 0.0 * cross, grad_F, EXACT, grad_F, 1.0
         elif terms.lam > 0:
@@ -141,4 +156,5 @@ def combine(
         kappa_phi=out["phi"][4],
         kappa_psi=out["psi"][4],
         curvature_floored=floored,
+        indirect_clipped=clipped,
     )

@@ -110,3 +110,18 @@ def test_gradcheck_cli_rejects_bad_input():
     assert out.returncode == 2
     assert "too many to enumerate" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_the_path_through_lambda_is_bounded_relative_to_grad_F():
+    # interior: H = grad F - (1/d2G) cross * dF/dlambda = [1, 0] - 100 * [1, 0] * 2
+    terms = UpperTerms(grad_F_phi=np.array([1.0, 0.0]), grad_F_psi=np.array([0.0, 1.0]),
+                       grad_F_lambda=2.0, d2G_dlambda2=0.01,
+                       d2G_dphi_dlambda=np.array([1.0, 0.0]),
+                       d2G_dpsi_dlambda=np.array([0.0, 0.0]), lam=5.0, nu=0.0)
+    exact = combine(terms, eps=0.0)
+    np.testing.assert_allclose(exact.H_phi, [-199.0, 0.0])
+    assert not exact.indirect_clipped
+    bounded = combine(terms, eps=0.0, indirect_ratio_max=0.5)
+    np.testing.assert_allclose(bounded.H_phi, [0.5, 0.0])  # indirect shortened to 0.5 ||grad F||
+    np.testing.assert_allclose(bounded.H_psi, [0.0, 1.0])  # no path for psi: unchanged
+    assert bounded.indirect_clipped

@@ -130,3 +130,73 @@ def test_lambda_rises_when_the_constraint_is_violated(algo):
     assert cfg.lagrange.init == 0.0
     assert history[-1]["lagrange/j_c_hat"] > 0
     assert history[-1]["lagrange/lambda"] > 0
+
+
+@pytest.mark.parametrize("algo", ["sac", "sac-lag"])
+def test_upper_bounds_learn_from_the_simulator_without_labels(algo):
+    cfg = tiny(algo)
+    trainer = Trainer(cfg, SyntheticOracle(seed=0))
+    history = trainer.run()
+    buf = trainer.buffer
+    n = len(buf)
+    # the lower level optimises the simulator's reward (and, with the constraint, its cost)
+    assert torch.equal(buf.data["r_hat"][:n], buf.data["r_gt"][:n])
+    expected_cost = buf.data["c_gt"][:n] if algo == "sac-lag" else torch.zeros(n)
+    assert torch.equal(buf.data["c_hat"][:n], expected_cost)
+    trainer.close()
+    assert trainer.reward_model is None and trainer.cost_model is None
+    assert all(m["labels/used"] == 0 and m["labels/asked"] == 0 for m in history)
+    if algo == "sac-lag":
+        # Swimmer's early policies exceed the hinge limit: the true cost is positive and the
+        # same dual steps as the learned algorithms' raise lambda from 0
+        assert history[-1]["diag/train_j_c_gt"] > 0
+        assert history[-1]["lagrange/lambda"] > 0
+    else:
+        assert history[-1]["lagrange/lambda"] == 0.0
+
+
+def test_upper_bound_resumes_exactly(tmp_path):
+    reference = drop_times(Trainer(tiny("sac-lag"), SyntheticOracle()).run())
+    first = Trainer(tiny("sac-lag"), SyntheticOracle(), out_dir=tmp_path)
+    first.outer_iteration(1)
+    first.close()
+    resumed = Trainer.resume(tmp_path / "checkpoint.pt", SyntheticOracle())
+    assert drop_times(resumed.run()) == reference
+    resumed.close()
+
+
+@pytest.mark.parametrize("bias, sign", [(10.0, 1), (-10.0, -1)])
+def test_dual_step_follows_the_learned_cost_on_the_policys_clips(bias, sign):
+    """A cost model that says "every step violates" (tanh(10) ~ 1) makes J_c_hat of the recent
+    clips positive and lambda rises; one that says "safe everywhere" sends lambda to 0."""
+    cfg = tiny("safe-rlhf")
+    trainer = Trainer(cfg, SyntheticOracle(seed=0))
+    trainer.outer_iteration(1)  # fills the buffer and gives the first labels
+    layer = trainer.cost_model.net.layers[-1]
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.fill_(bias)
+    trainer._relabel()
+    j_c = trainer._j_c_hat()
+    assert np.sign(j_c) == sign
+    length = cfg.feedback.clip_length
+    mass = (1 - cfg.sac.gamma**length) / (1 - cfg.sac.gamma)
+    assert j_c == pytest.approx(sign * np.tanh(10.0) * mass, rel=1e-4)
+    trainer.sac.lam = 1.0
+    trainer._inner_loop(2)
+    if sign > 0:
+        assert trainer.sac.lam > 1.0
+    else:
+        assert trainer.sac.lam < 1.0
+    trainer.close()
+
+
+def test_diagnostics_are_logged_every_iteration():
+    trainer = Trainer(tiny("cb-rlhf"), SyntheticOracle(seed=0))
+    m = trainer.outer_iteration(1)
+    trainer.close()
+    for key in ("diag/acc_y_r", "diag/acc_z", "diag/train_j_c_hat", "diag/train_j_c_gt",
+                "diag/cost_sign_agreement", "upper/subdifferential_psi",
+                "upper/indirect_clipped"):
+        assert key in m, key
+    assert 0 <= m["diag/acc_z"] <= 1 and 0 <= m["diag/cost_sign_agreement"] <= 1

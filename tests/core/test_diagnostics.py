@@ -1,0 +1,79 @@
+"""Diagnostics and the dual step's measure of J_c, on hand-made cases."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from cbrlhf_core.data.replay import ReplayBuffer
+from cbrlhf_core.diagnostics import cost_agreement, label_accuracy
+from cbrlhf_core.losses import PairBatch, window_sums
+
+
+class FirstFeature(nn.Module):
+    """A per-step model whose value is the observation's first coordinate."""
+
+    def forward(self, obs, act):
+        return obs[..., 0]
+
+
+def batch_of(values0, values1, y_r, y_c, z0, z1):
+    """Pairs of 2-step clips whose per-step feature is the given value at both steps."""
+    def clips(values):
+        obs = torch.tensor(values, dtype=torch.float32).view(-1, 1, 1).expand(-1, 2, 1).clone()
+        return obs, torch.zeros(len(values), 2, 1)
+
+    o0, a0 = clips(values0)
+    o1, a1 = clips(values1)
+    t = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+    ones = torch.ones(len(values0))
+    return PairBatch(o0, a0, o1, a1, t(y_r), ones, t(y_c), ones.clone(), t(z0), ones.clone(),
+                     t(z1), ones.clone())
+
+
+def test_label_accuracy_reads_the_papers_encoding():
+    model = FirstFeature()
+    # pair 0: tau0 higher (y_r = 0 right); tau0 costlier so tau1 safer (y_c = 0 right);
+    # pair 1: tau1 higher but y_r says tau0 (wrong); y_c = 1 says tau0 safer, and it is (right);
+    # pair 2: an "equal" answer for y_r and y_c, which does not count
+    batch = batch_of([2.0, -1.0, 0.5], [-3.0, 1.0, 0.5], y_r=[0, 0, 0.5], y_c=[0, 1, 0.5],
+                     z0=[1, -1, 1], z1=[-1, 1, -1])
+    acc = label_accuracy(batch, model, model, gamma=1.0)
+    assert acc["diag/acc_y_r"] == pytest.approx(0.5)
+    assert acc["diag/acc_y_c"] == pytest.approx(1.0)
+    # J_c of the six clips: 4, -6 | -2, 2 | 1, 1 against z = 1, -1 | -1, 1 | 1, -1
+    assert acc["diag/acc_z"] == pytest.approx(5 / 6)
+    assert acc["diag/violating_share_z"] == pytest.approx(0.5)
+
+
+def test_cost_agreement_counts_signs_and_correlates():
+    learned = np.array([3.0, -2.0, 1.0, -1.0])
+    gt = np.array([10.0, 0.0, 0.0, 0.0])
+    out = cost_agreement(learned, gt)
+    assert out["diag/cost_sign_agreement"] == pytest.approx(0.75)
+    assert out["diag/cost_correlation"] == pytest.approx(np.corrcoef(learned, gt)[0, 1])
+    assert "diag/cost_correlation" not in cost_agreement(learned, np.zeros(4))  # undefined
+
+
+def test_window_sums_are_discounted_clip_returns():
+    v = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert window_sums(v, 2, 0.5).tolist() == pytest.approx([2.0, 3.5, 5.0])
+    assert window_sums(v, 10, 1.0).tolist() == pytest.approx([10.0])  # a short run: one window
+
+
+def test_recent_clip_costs_stay_inside_episodes_and_take_the_worst_window():
+    buf = ReplayBuffer(16, 1, 1, 1, 1)
+    # episode 0: costs 0 0 5 0 | episode 1: costs -1 -1 -1 -1 -1 -1
+    for ep, costs in ((0, [0, 0, 5, 0]), (1, [-1] * 6)):
+        for t, c in enumerate(costs):
+            buf.add(obs=[0.0], act=[0.0], c_hat=float(c), episode=ep, step=t)
+    worst, mean, steps = buf.recent_clip_costs(100, length=2, gamma=1.0)
+    assert worst.tolist() == pytest.approx([5.0, -2.0])
+    assert mean.tolist() == pytest.approx([10 / 3, -2.0])
+    assert steps.tolist() == [4, 6]
+    # only the last 3 steps: a part of episode 1
+    worst, _, steps = buf.recent_clip_costs(3, length=2, gamma=1.0)
+    assert worst.tolist() == pytest.approx([-2.0]) and steps.tolist() == [3]
+    assert math.isclose(float(buf.recent_clip_costs(0, 2, 1.0)[0].numel()), 0)
