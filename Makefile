@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 lint clean
+.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-sac-learning lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -52,6 +52,12 @@ bench-api: install system
 # One hypergradient step against labelled pairs and network size; its share of an iteration
 bench-hypergrad: install
 	$(PY) bench/hypergrad.py
+
+# Learning parity of our SAC with Stable-Baselines3's (HalfCheetah, Hopper, 3 seeds each,
+# ~25 min on 2 cores; resumes an interrupted run)
+bench-sac-learning: install
+	$(PY) -m pip install -q -e '.[dev,bench]'
+	$(PY) bench/sac_learning.py
 
 # Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
 bench-table1: install

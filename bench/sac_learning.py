@@ -23,7 +23,7 @@ import json
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import machine  # bench/machine.py, beside this script
@@ -115,14 +115,14 @@ def main() -> None:
           f"{len(todo)} to run, {args.jobs} at a time", flush=True)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futures = {pool.submit(one_run, *cell, args.steps, args.out): cell for cell in todo}
-        for i, future in enumerate(futures, 1):
+        for future in as_completed(futures):
             r = future.result()
             results[futures[future]] = r
             print(f"[{len(results)}/{len(cells)}] {r['impl']:>4} {r['env']:<12} seed {r['seed']}: "
                   f"return {r['return']:8.1f}  ({r['wall_s']:.0f} s)", flush=True)
 
     rows, ratios = [], []
-    print(f"\n| env | ours (mean ± std) | SB3 (mean ± std) | ratio |\n| --- | --- | --- | --- |")
+    print("\n| env | ours (mean ± std) | SB3 (mean ± std) | ratio |\n| --- | --- | --- | --- |")
     for env in args.envs:
         ours = np.array([results[("ours", env, s)]["return"] for s in args.seeds])
         sb3 = np.array([results[("sb3", env, s)]["return"] for s in args.seeds])

@@ -259,6 +259,7 @@ class ExperimentConfig:
 
 SCORE_ESTIMATORS = ("auto", "mc", "lambda-only")
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
+PRESETS = ("paper", "medium", "demo", "test")
 
 
 def build_config(preset_name: str, env: str, algo: str, seed: int = 0, *,
@@ -282,13 +283,23 @@ def build_config(preset_name: str, env: str, algo: str, seed: int = 0, *,
 
 
 def preset(name: str) -> ExperimentConfig:
-    """Named starting points. ``paper``: appendix A.10 settings. ``demo``: a run of a few
-    minutes on a laptop CPU. ``test``: seconds, for the test suite."""
+    """Named starting points. ``paper``: appendix A.10 settings. ``medium``: learning that
+    shows, in ~15 minutes a run on one core. ``demo``: a run of a few minutes on a laptop CPU.
+    ``test``: seconds, for the test suite."""
     cfg = ExperimentConfig()
     if name == "paper":
         cfg.total_steps = 1_000_000
         cfg.steps_per_iter = 10_000
         cfg.sac.target_update_every = 10
+    elif name == "medium":
+        # One run of any algorithm in ~15 minutes on one core of a laptop-class CPU, long
+        # enough that learning shows (ground-truth SAC passes 2,000 on HalfCheetah by 20k
+        # steps); 600 labels, the low end of B-Pref's budgets. docs/learning.md.
+        cfg.total_steps = 60_000
+        cfg.steps_per_iter = 5_000
+        cfg.feedback.pairs_per_iter = 50
+        cfg.eval.episodes = 10
+        cfg.eval.every = 2
     elif name == "demo":
         cfg.total_steps = 6_000
         cfg.steps_per_iter = 1_500
@@ -326,7 +337,7 @@ def preset(name: str) -> ExperimentConfig:
         cfg.eval.episodes = 4
         cfg.eval.max_steps = 50
     else:
-        raise ConfigError(f"unknown preset {name!r}; choose one of paper, demo, test")
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     return cfg
 
 

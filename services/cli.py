@@ -104,9 +104,10 @@ def envs(
 def train(
     env: Annotated[str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")] = (
         "Swimmer"),
-    algo: Annotated[str, typer.Option(help="cb-rlhf, safe-rlhf, parl or pebble.")] = "cb-rlhf",
+    algo: Annotated[str, typer.Option(
+        help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")] = "cb-rlhf",
     preset_name: Annotated[str, typer.Option(
-        "--preset", help="Starting configuration: paper, demo or test.")] = "paper",
+        "--preset", help="Starting configuration: paper, medium, demo or test.")] = "paper",
     steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
     steps_per_iter: Annotated[int | None, typer.Option(
         help="Environment steps per outer iteration.")] = None,
@@ -365,11 +366,12 @@ def _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per
 def run(
     env: Annotated[str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")] = (
         "Swimmer"),
-    algo: Annotated[str, typer.Option(help="cb-rlhf, safe-rlhf, parl or pebble.")] = "cb-rlhf",
+    algo: Annotated[str, typer.Option(
+        help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")] = "cb-rlhf",
     oracle: Annotated[bool, typer.Option(
         "--oracle/--human", help="Labels from the synthetic oracle, or from people in the "
                                  "browser.")] = True,
-    preset_name: Annotated[str, typer.Option("--preset", help="paper, demo or test.")] = "demo",
+    preset_name: Annotated[str, typer.Option("--preset", help="paper, medium, demo or test.")] = "demo",
     steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
     steps_per_iter: Annotated[int | None, typer.Option(help="Env steps per outer iteration.")] = None,
     labels_per_iter: Annotated[int | None, typer.Option(help="Pairs labelled per iteration.")] = None,

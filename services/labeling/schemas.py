@@ -72,7 +72,7 @@ ERROR_RESPONSES = {
 class Launch(Request):
     """Run the experiment on the configured Ray cluster (`cbrlhf run` as a Ray job)."""
 
-    preset: Literal["paper", "demo", "test"] = "demo"
+    preset: Literal["paper", "medium", "demo", "test"] = "demo"
     steps: int | None = Field(None, ge=1, le=10**9)
     steps_per_iter: int | None = Field(None, ge=1, le=10**9)
     labels_per_iter: int | None = Field(None, ge=1, le=100_000)

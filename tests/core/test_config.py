@@ -35,3 +35,21 @@ def test_validation_messages():
     cfg.upper.score_estimator = "magic"
     with pytest.raises(ConfigError, match="score_estimator"):
         cfg.validate()
+
+
+def test_every_preset_validates_and_medium_learns_past_the_demo():
+    from cbrlhf_core.config import PRESETS
+
+    for name in PRESETS:
+        preset(name).validate()
+    medium, paper = preset("medium"), preset("paper")
+    assert medium.total_steps >= 50_000 and medium.sac.target_update_every == 1
+    assert medium.iterations * medium.feedback.pairs_per_iter >= 500  # B-Pref's low end
+    assert paper.sac.target_update_every == 10  # appendix A.10, kept in the paper preset
+
+
+@pytest.mark.parametrize("override", ["lagrange.estimator=median", "lagrange.window_steps=0",
+                                      "upper.indirect_ratio_max=0"])
+def test_bad_dual_and_hypergradient_settings_are_refused(override):
+    with pytest.raises(ConfigError):
+        apply_overrides(preset("test"), [override]).validate()
