@@ -96,6 +96,11 @@ class ModelConfig:
     disagreement-based query selection uses 3, the others 1)."""
     output: str = "tanh"
     """"tanh" bounds the per-step value to [-1, 1] (as in PEBBLE); "linear" leaves it free."""
+    normalize_obs: bool = True
+    """Standardise observations with the replay buffer's mean and std, refreshed before every
+    upper-level update. Beyond the paper: fitted to 150 HalfCheetah labels, it raised the
+    learned reward's per-step correlation with the true reward from 0.47 to 0.58 (600 labels:
+    0.61 to 0.75; docs/learning.md)."""
 
 
 @dataclass

@@ -301,6 +301,11 @@ class Trainer:
             j_c = self._j_c_hat()  # nu = -J_c(pi) on the boundary: the dual step's measure
         else:
             j_c = 0.0
+        mean, std = self.buffer.obs_stats()
+        for model, mc in ((self.reward_model, self.cfg.reward_model),
+                          (self.cost_model, self.cfg.cost_model)):
+            if model is not None and mc.normalize_obs:
+                model.set_normalization(mean, std)
         params_r = list(self.reward_model.parameters())
         params_c = list(self.cost_model.parameters()) if self.cost_model is not None else []
         n_sub = {"phi": 0, "psi": 0}

@@ -66,6 +66,12 @@ class ReplayBuffer:
         return SACBatch(d["obs"][idx], d["act"][idx], d["r_hat"][idx], d["c_hat"][idx],
                         d["next_obs"][idx], d["done"][idx])
 
+    @torch.no_grad()
+    def obs_stats(self) -> tuple[Tensor, Tensor]:
+        """Mean and standard deviation of the stored observations."""
+        obs = self.data["obs"][: self.size]
+        return obs.mean(0), obs.std(0, unbiased=False)
+
     def sample_obs(self, n: int) -> Tensor:
         idx = torch.randint(0, self.size, (n,), generator=self.generator, device=self.device)
         return self.data["obs"][idx]

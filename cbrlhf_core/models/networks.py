@@ -63,9 +63,19 @@ class StateActionModel(nn.Module):
             raise ValueError(f"output must be 'tanh' or 'linear', got {output!r}")
         self.obs_dim, self.act_dim, self.output = obs_dim, act_dim, output
         self.net = EnsembleMLP(ensemble, obs_dim + act_dim, hidden, 1)
+        # observations are standardised before the first layer (MuJoCo's mix velocities of
+        # +-20 with angles of +-1); the statistics are the trainer's to set, and saved
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    @torch.no_grad()
+    def set_normalization(self, mean: Tensor, std: Tensor, floor: float = 1e-2) -> None:
+        self.obs_mean.copy_(mean)
+        self.obs_std.copy_(std.clamp(min=floor))
 
     def members(self, obs: Tensor, act: Tensor) -> Tensor:
         lead = obs.shape[:-1]
+        obs = (obs - self.obs_mean) / self.obs_std
         x = torch.cat([obs, act], dim=-1).reshape(-1, self.obs_dim + self.act_dim)
         out = self.net(x).squeeze(-1)
         if self.output == "tanh":
