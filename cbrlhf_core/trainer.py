@@ -290,8 +290,9 @@ class Trainer:
         eps_k = 1.0 / k**2
         window = self.labels
         if cfg.label_window > 0:
-            keep = self.label_iteration > k - cfg.label_window
-            window = self.labels.index(keep.nonzero().squeeze(-1))
+            keep = (self.label_iteration > k - cfg.label_window).nonzero().squeeze(-1)
+            if len(keep):  # no label arrived in the window (e.g. timeouts): use them all
+                window = self.labels.index(keep)
         use_hyper = self.spec.hypergradient and len(fresh) > 0
         if use_hyper and self.cost_model is not None:
             adv0, var0 = self.sac.cost_advantage(fresh.obs0, fresh.act0, cfg.action_samples)

@@ -200,3 +200,15 @@ def test_diagnostics_are_logged_every_iteration():
                 "upper/indirect_clipped"):
         assert key in m, key
     assert 0 <= m["diag/acc_z"] <= 1 and 0 <= m["diag/cost_sign_agreement"] <= 1
+
+
+def test_a_label_window_without_labels_falls_back_to_all_labels():
+    cfg = tiny("safe-rlhf")
+    cfg.upper.label_window = 1
+    trainer = Trainer(cfg, SyntheticOracle(seed=0))
+    trainer.outer_iteration(1)
+    empty = trainer.labels.index(torch.zeros(0, dtype=torch.int64))
+    # iteration 3 with no label of iterations > 2: the direct term reads all earlier labels
+    out = trainer._upper_update(3, empty)
+    trainer.close()
+    assert np.isfinite(out["upper/F"])
