@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-sac-learning lint clean
+.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-sac-learning bench-learning lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -58,6 +58,11 @@ bench-hypergrad: install
 bench-sac-learning: install
 	$(PY) -m pip install -q -e '.[dev,bench]'
 	$(PY) bench/sac_learning.py
+
+# Every algorithm and the upper bounds on the medium preset, HalfCheetah and Swimmer, 3 seeds
+# (~1.5 h on 2 cores; resumes); writes docs/results/learning-medium.md
+bench-learning: install
+	$(PY) bench/learning.py
 
 # Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
 bench-table1: install
