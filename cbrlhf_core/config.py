@@ -158,8 +158,15 @@ class FeedbackConfig:
     """Trajectory pairs sent for labelling every outer iteration."""
     clip_length: int = 50
     """Steps per clip (trajectory segment) shown to a labeller."""
-    clip_start_max: int = 200
-    """A clip of the current policy starts after a seeded 0..clip_start_max unrecorded steps."""
+    clip_start_max: int = -1
+    """A clip of the current policy starts after a seeded 0..clip_start_max unrecorded steps;
+    -1 = anywhere in the episode (episode_steps - clip_length). With 200 (the earlier
+    default) HalfCheetah's clips showed only the first 250 of 1,000 steps: the models never
+    saw the policy running at speed, where it violates (docs/learning.md)."""
+
+    def start_max(self, episode_steps: int) -> int:
+        return (episode_steps - self.clip_length if self.clip_start_max < 0
+                else self.clip_start_max)
     candidates_factor: int = 4
     """For disagreement-based selection: candidates sampled per selected pair."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
@@ -232,6 +239,8 @@ class ExperimentConfig:
                 f"steps_per_iter ({self.steps_per_iter}) exceeds total_steps "
                 f"({self.total_steps}): the run would have no complete outer iteration"
             )
+        if self.feedback.clip_start_max < -1:
+            raise ConfigError("feedback.clip_start_max must be >= 0, or -1 for the whole episode")
         if self.feedback.clip_length > self.episode_steps:
             raise ConfigError("feedback.clip_length must not exceed episode_steps")
         if self.upper.score_estimator not in SCORE_ESTIMATORS:

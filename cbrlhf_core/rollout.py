@@ -83,7 +83,8 @@ class LocalRollout:
         out = []
         for seed in seeds:
             gen = torch.Generator().manual_seed(int(seed))
-            skip = int(np.random.default_rng(int(seed)).integers(0, fb.clip_start_max + 1))
+            start_max = fb.start_max(self.cfg.episode_steps)
+            skip = int(np.random.default_rng(int(seed)).integers(0, start_max + 1))
 
             @torch.no_grad()
             def policy(obs, gen=gen):
