@@ -128,10 +128,15 @@ class UpperConfig:
     curvature_floor: float = 1e-6
     """Lower bound on d2G/dlambda2 before inverting it (logged when it binds)."""
     indirect_ratio_max: float = 1.0
-    """Bound on the path through lambda* of eq. 7-8, as a multiple of ||grad F|| (inf = the
-    paper's formula unbounded). Beyond the paper: its sampled estimate is a ratio of noisy
-    terms; unbounded it reached 8x-80x ||grad F|| on HalfCheetah and drove L_r and L_c up
-    within two iterations (docs/learning.md)."""
+    """Bound on the path through lambda* of eq. 7-8 (grad lambda* * dF/dlambda), summed over
+    the iteration's `steps_per_iter` steps, as a multiple of ||grad F|| of one step (inf = the
+    paper's formula unbounded). Algorithm 1 takes one hypergradient step per outer iteration;
+    here the direct term is fitted in many steps while the path through lambda* -- a
+    linearisation at the current policy, from one batch of fresh pairs -- is spread over them:
+    each step gets at most indirect_ratio_max / steps_per_iter of ||grad F||. Unbounded it
+    reached 8x (phi) and 320x (psi) ||grad F|| on HalfCheetah; bounded at 1x per step it
+    still pushed the same direction 100 times an iteration and L_r on fresh pairs rose to 10.5
+    (docs/learning.md)."""
     label_window: int = 0
     """Outer iterations of labels used by the direct term (0 = all labels so far)."""
 
@@ -309,9 +314,14 @@ def preset(name: str) -> ExperimentConfig:
         # One run of any algorithm in ~15 minutes on one core of a laptop-class CPU, long
         # enough that learning shows (ground-truth SAC passes 2,000 on HalfCheetah by 20k
         # steps); 600 labels, the low end of B-Pref's budgets. docs/learning.md.
+        # Fixed on seed 100 (HalfCheetah) before any reported seed ran: the upper level fits
+        # 100 steps an iteration at 1e-3 (50 steps at 3e-4 left the reward unable to drive
+        # HalfCheetah; docs/learning.md).
         cfg.total_steps = 60_000
         cfg.steps_per_iter = 5_000
         cfg.feedback.pairs_per_iter = 50
+        cfg.upper.steps_per_iter = 100
+        cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3
         cfg.eval.episodes = 10
         cfg.eval.every = 2
     elif name == "demo":

@@ -327,7 +327,9 @@ class Trainer:
                 if self.cost_model is not None:
                     hyper = combine(terms, eps=eps_k, curvature_floor=cfg.curvature_floor,
                                     lambda_capped=self.sac.lambda_capped,
-                                    indirect_ratio_max=cfg.indirect_ratio_max)
+                                    # over the iteration's steps, at most one step of
+                                    # the path through lambda*, as Algorithm 1 takes
+                                    indirect_ratio_max=cfg.indirect_ratio_max / cfg.steps_per_iter)
                     n_clipped += hyper.indirect_clipped
                     assign_flat_grad(params_r, hyper.g_phi)
                     assign_flat_grad(params_c, hyper.g_psi)
