@@ -31,3 +31,16 @@ def test_clips_record_states_and_are_deterministic():
     # the cost of the paper for Hopper reads the actions: it matches the recorded ones
     expected = np.maximum(0.0, np.abs(a.actions) - 0.75).sum(-1)
     np.testing.assert_allclose(a.costs, expected, rtol=1e-6)
+
+
+def test_clips_start_anywhere_in_the_episode_by_default():
+    cfg = preset("test")  # Swimmer never terminates: every start is kept
+    cfg.feedback.clip_start_max = -1
+    cfg.feedback.clip_length = 10
+    assert cfg.feedback.start_max(cfg.episode_steps) == cfg.episode_steps - 10
+    rollout = LocalRollout(cfg)
+    starts = [c.start_step for c in rollout(rollout.actor.state_dict(), 0, range(40))]
+    rollout.close()
+    assert 0 <= min(starts) and max(starts) <= cfg.episode_steps - 10
+    # spread over the episode, not bunched at its start (uniform: mean ~45, P(max < 60) tiny)
+    assert max(starts) > 60 and 20 < np.mean(starts) < 70
