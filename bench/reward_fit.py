@@ -27,7 +27,8 @@ from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.losses import log_likelihood
 from cbrlhf_core.models.networks import StateActionModel
-from cbrlhf_core.trainer import Trainer, pairs_to_batch
+from cbrlhf_core.queries import pairs_to_batch
+from cbrlhf_core.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIP = 50

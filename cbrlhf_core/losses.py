@@ -52,6 +52,11 @@ class PairBatch:
         return PairBatch(**{f.name: None if getattr(self, f.name) is None
                             else getattr(self, f.name)[idx] for f in fields(self)})
 
+    def concat(self, other: PairBatch) -> PairBatch:
+        return PairBatch(**{f.name: None if getattr(self, f.name) is None
+                            else torch.cat([getattr(self, f.name), getattr(other, f.name)])
+                            for f in fields(self)})
+
     def to(self, device) -> PairBatch:
         return PairBatch(**{f.name: None if getattr(self, f.name) is None
                             else getattr(self, f.name).to(device) for f in fields(self)})

@@ -3,10 +3,11 @@
 Each outer iteration k:
   1. inner loop: `steps_per_iter` env steps of Lagrangian SAC on r_phi - lambda c_psi, with
      projected dual steps on lambda (lines 4-6);
-  2. feedback: fresh clip pairs from the current policy (or, for PEBBLE and Safe RLHF, from the
-     replay buffer), labelled by the feedback source;
-  3. upper level: hypergradient steps (eq. 7-10, Proposition 1) with alpha_k, beta_k ~ 1/sqrt(k)
-     and eps_k = 1/k^2 -- or plain Bradley-Terry fits for the baselines without one;
+  2. feedback: the pairs the algorithm's query selector picks (cbrlhf_core.queries: fresh
+     clips of the current policy, or replay clips), labelled by the feedback source;
+  3. upper level: steps of the algorithm's upper-level gradient (cbrlhf_core.upper.steps: the
+     hypergradient of eq. 7-10 with Proposition 1, or plain Bradley-Terry fits) with
+     alpha_k, beta_k ~ 1/sqrt(k) and eps_k = 1/k^2;
   4. relabel the replay buffer, evaluate, log, checkpoint.
 The trainer knows neither Ray nor HTTP: services/ passes in a distributed rollout function and an
 HTTP feedback source with the same signatures as the in-process ones.
@@ -19,7 +20,7 @@ import json
 import math
 import random
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,19 +30,18 @@ from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import load_checkpoint, save_checkpoint
 from cbrlhf_core.config import ExperimentConfig, from_dict, to_dict
 from cbrlhf_core.data.replay import ReplayBuffer
-from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
 from cbrlhf_core.device import pick_device
 from cbrlhf_core.diagnostics import cost_agreement, label_accuracy, worst_clip_cost
 from cbrlhf_core.evaluation import run_episodes, summarize
-from cbrlhf_core.feedback.base import FeedbackSource, Label
-from cbrlhf_core.losses import PairBatch, log_likelihood
+from cbrlhf_core.feedback.base import FeedbackSource
+from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
+from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
 from cbrlhf_core.rollout import LocalRollout, make_experiment_env
-from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms
-from cbrlhf_core.upper.hypergradient import SUBDIFFERENTIAL, combine
+from cbrlhf_core.upper.steps import make_upper_step
 
-RolloutFn = Callable[[dict, int, Sequence[int]], list[Trajectory]]
+__all__ = ["Trainer", "knn_entropy_reward", "pairs_to_batch"]
 
 
 def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -> torch.Tensor:
@@ -52,48 +52,23 @@ def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -
     return torch.log(kth + 1.0)
 
 
-def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], length: int,
-                   device: torch.device) -> PairBatch:
-    """Pad clips to `length` (a step mask marks real steps) and encode labels with masks.
-    One row per label: a pair answered by several annotators counts once per answer."""
-    by_id = {p.pair_id: p for p in pairs}
-    kept = [(by_id[lab.pair_id], lab) for lab in labels if lab.pair_id in by_id and not lab.empty]
-    n = len(kept)
-    obs_dim = kept[0][0].tau0.obs.shape[-1] if kept else 1
-    act_dim = kept[0][0].tau0.actions.shape[-1] if kept else 1
-
-    def clips(side: int):
-        obs = np.zeros((n, length, obs_dim), np.float32)
-        act = np.zeros((n, length, act_dim), np.float32)
-        step = np.zeros((n, length), np.float32)
-        for i, (pair, _) in enumerate(kept):
-            tau = pair.tau1 if side else pair.tau0
-            t = min(len(tau), length)
-            obs[i, :t], act[i, :t], step[i, :t] = tau.obs[:t], tau.actions[:t], 1.0
-        return (torch.as_tensor(obs, device=device), torch.as_tensor(act, device=device),
-                torch.as_tensor(step, device=device))
-
-    def answers(name: str):
-        vals = [getattr(lab, name) for _, lab in kept]
-        y = torch.tensor([0.0 if v is None else float(v) for v in vals], device=device)
-        m = torch.tensor([0.0 if v is None else 1.0 for v in vals], device=device)
-        return y, m
-
-    obs0, act0, step0 = clips(0)
-    obs1, act1, step1 = clips(1)
-    (y_r, m_r), (y_c, m_c), (z0, m_z0), (z1, m_z1) = (answers(k) for k in ("y_r", "y_c", "z0", "z1"))
-    return PairBatch(obs0, act0, obs1, act1, y_r, m_r, y_c, m_c, z0, m_z0, z1, m_z1, step0, step1)
-
-
-def _cat_batches(a: PairBatch | None, b: PairBatch) -> PairBatch:
-    if a is None:
-        return b
-    return PairBatch(**{f.name: None if getattr(a, f.name) is None else
-                        torch.cat([getattr(a, f.name), getattr(b, f.name)])
-                        for f in dataclasses.fields(PairBatch)})
-
-
 class Trainer:
+    """One experiment: Algorithm 1 for the algorithm `cfg.algo` names.
+
+    Args:
+        cfg: the whole configuration (validated here).
+        feedback: labels pairs: the in-process synthetic oracle, or the HTTP source of the
+            labeling service (services/trainer/feedback.py).
+        rollout: clips of the current actor from (actor weights, policy version, seeds); the
+            default rolls them out in this process, services/ passes Ray workers.
+        out_dir: where metrics.jsonl and checkpoint.pt go after every outer iteration (none:
+            nothing is written).
+        on_iteration: called with each iteration's metrics (progress bars, the API).
+
+    `run()` runs the remaining iterations; `Trainer.resume(checkpoint, ...)` continues a run
+    exactly where its last checkpoint left it.
+    """
+
     def __init__(self, cfg: ExperimentConfig, feedback: FeedbackSource,
                  rollout: RolloutFn | None = None, out_dir: str | Path | None = None,
                  on_iteration: Callable[[dict], None] | None = None):
@@ -145,17 +120,27 @@ class Trainer:
         self.unsupervised_steps = (cfg.unsupervised_steps if cfg.unsupervised_steps >= 0 else
                                    (cfg.steps_per_iter // 2 if self.spec.unsupervised_pretrain
                                     else 0))
+        # the algorithm's two strategies: which pairs are labelled, and the upper-level step
+        self.queries = None
+        if self.spec.queries == "current-policy":
+            self.queries = CurrentPolicyQueries(cfg, self.rollout, self.sac.actor)
+        elif self.spec.queries in ("replay", "replay-disagreement"):
+            self.queries = ReplayQueries(cfg, self.buffer, self.rng, self.reward_model,
+                                         self.device, self.spec.queries == "replay-disagreement")
+        self.upper_step = None
+        if self.spec.upper_step != "none":
+            est = cfg.upper.score_estimator
+            self.upper_step = make_upper_step(
+                self.spec.upper_step, reward_model=self.reward_model,
+                cost_model=self.cost_model, sac=self.sac, cfg=cfg.upper, gamma=cfg.sac.gamma,
+                score_estimator=self.spec.score_estimator if est == "auto" else est,
+                j_c_hat=self._j_c_hat)
 
     # ------------------------------------------------------------------ helpers
     def _upper_optimizer(self, model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
         if self.cfg.upper.optimizer == "sgd":
             return torch.optim.SGD(model.parameters(), lr=lr)
         return torch.optim.Adam(model.parameters(), lr=lr)
-
-    @property
-    def score_estimator(self) -> str:
-        est = self.cfg.upper.score_estimator
-        return self.spec.score_estimator if est == "auto" else est
 
     def _step_values(self, obs: np.ndarray, action: np.ndarray, reward: float,
                      cost: float) -> tuple[float, float]:
@@ -252,121 +237,42 @@ class Trainer:
             out["lagrange/j_c_hat"] = float(np.mean(dual_jc))
         return out
 
-    # ------------------------------------------------------------------ 2. feedback
-    def _query_pairs(self, k: int) -> list[TrajectoryPair]:
-        cfg, n = self.cfg, self.cfg.feedback.pairs_per_iter
-        if self.spec.on_policy_queries:
-            base = cfg.seed * 1_000_003 + k * 10_007
-            trajs = self.rollout(self.sac.actor.state_dict(), k, [base + i for i in range(2 * n)])
-            return [TrajectoryPair(trajs[2 * i], trajs[2 * i + 1], k, f"{k}-{i}") for i in range(n)]
-        factor = cfg.feedback.candidates_factor if self.spec.disagreement_queries else 1
-        clips = self.buffer.segments(2 * n * factor, cfg.feedback.clip_length, self.rng,
-                                     cfg.env, k)
-        cands = [TrajectoryPair(clips[2 * i], clips[2 * i + 1], k, f"{k}-{i}")
-                 for i in range(n * factor)]
-        if factor == 1:
-            return cands
-        # PEBBLE: keep the pairs on which the reward ensemble disagrees most about P(tau1 > tau0)
-        # clips may be shorter than clip_length (early falls): pad, and mask the padding (the
-        # labels are placeholders: only the clips are read here)
-        batch = pairs_to_batch(cands, [Label(p.pair_id, None, None, None, -1) for p in cands],
-                               cfg.feedback.clip_length, self.device)
-        with torch.no_grad():
-            j0 = (self.reward_model.members(batch.obs0, batch.act0) * batch.step0).sum(-1)
-            j1 = (self.reward_model.members(batch.obs1, batch.act1) * batch.step1).sum(-1)
-            disagreement = torch.sigmoid(j1 - j0).std(0)
-        top = torch.argsort(disagreement, descending=True)[:n].tolist()
-        return [TrajectoryPair(cands[i].tau0, cands[i].tau1, k, f"{k}-{j}")
-                for j, i in enumerate(top)]
-
     # ------------------------------------------------------------------ 3. upper level
     def _upper_update(self, k: int, fresh: PairBatch) -> dict:
+        """`upper.steps_per_iter` steps of the algorithm's upper-level gradient
+        (self.upper_step) on minibatches of the labels, with alpha_k, beta_k = alpha_0/sqrt(k),
+        beta_0/sqrt(k) and eps_k = 1/k^2 (Theorem 1)."""
         cfg = self.cfg.upper
-        gamma = self.cfg.sac.gamma
         for opt, lr0 in ((self.reward_opt, cfg.reward_lr), (self.cost_opt, cfg.cost_lr)):
             if opt is not None:
                 for group in opt.param_groups:
-                    group["lr"] = lr0 / math.sqrt(k)  # alpha_k, beta_k ~ 1/sqrt(k) (Theorem 1)
-        eps_k = 1.0 / k**2
+                    group["lr"] = lr0 / math.sqrt(k)
         window = self.labels
         if cfg.label_window > 0:
             keep = (self.label_iteration > k - cfg.label_window).nonzero().squeeze(-1)
             if len(keep):  # no label arrived in the window (e.g. timeouts): use them all
                 window = self.labels.index(keep)
-        use_hyper = self.spec.hypergradient and len(fresh) > 0
-        if use_hyper and self.cost_model is not None:
-            adv0, var0 = self.sac.cost_advantage(fresh.obs0, fresh.act0, cfg.action_samples)
-            adv1, var1 = self.sac.cost_advantage(fresh.obs1, fresh.act1, cfg.action_samples)
-            fresh = dataclasses.replace(fresh, adv_c0=adv0 * fresh.step0, adv_c1=adv1 * fresh.step1,
-                                        var_qc0=var0 * fresh.step0, var_qc1=var1 * fresh.step1)
-            j_c = self._j_c_hat()  # nu = -J_c(pi) on the boundary: the dual step's measure
-        else:
-            j_c = 0.0
+        self.upper_step.prepare(fresh, eps=1.0 / k**2)
         mean, std = self.buffer.obs_stats()
         for model, mc in ((self.reward_model, self.cfg.reward_model),
                           (self.cost_model, self.cfg.cost_model)):
             if model is not None and mc.normalize_obs:
                 model.set_normalization(mean, std)
-        params_r = list(self.reward_model.parameters())
-        params_c = list(self.cost_model.parameters()) if self.cost_model is not None else []
-        n_sub = {"phi": 0, "psi": 0}
-        n_clipped = 0
-        last: dict = {}
+        optimizers = [opt for opt in (self.reward_opt, self.cost_opt) if opt is not None]
         sums: dict[str, float] = {}
         for _ in range(cfg.steps_per_iter):
             idx = torch.randint(0, len(window), (min(cfg.batch_pairs, len(window)),))
-            direct = window.index(idx)
-            self.reward_opt.zero_grad(set_to_none=True)
-            if self.cost_opt is not None:
-                self.cost_opt.zero_grad(set_to_none=True)
-            if use_hyper:
-                terms, stats = estimate_upper_terms(
-                    fresh, self.reward_model, self.cost_model, alpha=self.sac.alpha,
-                    lam=self.sac.lam, gamma=gamma, j_c=j_c,
-                    score_estimator=self.score_estimator, direct=direct)
-                if self.cost_model is not None:
-                    hyper = combine(terms, eps=eps_k, curvature_floor=cfg.curvature_floor,
-                                    lambda_capped=self.sac.lambda_capped,
-                                    # over the iteration's steps, at most one step of
-                                    # the path through lambda*, as Algorithm 1 takes
-                                    indirect_ratio_max=cfg.indirect_ratio_max / cfg.steps_per_iter)
-                    n_clipped += hyper.indirect_clipped
-                    assign_flat_grad(params_r, hyper.g_phi)
-                    assign_flat_grad(params_c, hyper.g_psi)
-                    n_sub["phi"] += hyper.branch_phi == SUBDIFFERENTIAL
-                    n_sub["psi"] += hyper.branch_psi == SUBDIFFERENTIAL
-                    last = {f"upper/norm_{n}": v for n, v in hyper.norms().items()}
-                    last.update({"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm()),
-                                 "upper/norm_grad_F_psi": float(terms.grad_F_psi.norm()),
-                                 "upper/grad_F_lambda": terms.grad_F_lambda,
-                                 "upper/d2G_dlambda2": terms.d2G_dlambda2,
-                                 "upper/nu": terms.nu,
-                                 "upper/kappa_phi": hyper.kappa_phi,
-                                 "upper/kappa_psi": hyper.kappa_psi,
-                                 "upper/curvature_floored": float(hyper.curvature_floored)})
-                else:  # PARL: reward only, the hypergradient is grad F through pi
-                    assign_flat_grad(params_r, terms.grad_F_phi)
-                    last = {"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm())}
-            else:
-                f, parts = log_likelihood(direct, self.reward_model, self.cost_model, gamma)
-                (-f.mean()).backward()
-                stats = {"F": float(-f.detach().mean()),
-                         "L_r": float(-parts["f_r"].detach().mean())}
-                if self.cost_model is not None:
-                    stats["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
-            self.reward_opt.step()
-            if self.cost_opt is not None:
-                self.cost_opt.step()
+            for opt in optimizers:
+                opt.zero_grad(set_to_none=True)
+            stats = self.upper_step.gradients(window.index(idx))
+            for opt in optimizers:
+                opt.step()
             for name, v in stats.items():
                 sums[name] = sums.get(name, 0.0) + v
         # losses averaged over the iteration's steps; norms and branch data from the last step
         out = {f"upper/{name}": v / cfg.steps_per_iter for name, v in sums.items()}
-        out.update(last)
-        out["upper/eps_k"] = eps_k
-        if use_hyper and self.cost_model is not None:
-            out["upper/subdifferential_phi"] = n_sub["phi"] / cfg.steps_per_iter
-            out["upper/subdifferential_psi"] = n_sub["psi"] / cfg.steps_per_iter
-            out["upper/indirect_clipped"] = n_clipped / cfg.steps_per_iter
+        out.update(self.upper_step.summary(cfg.steps_per_iter))
+        out["upper/eps_k"] = 1.0 / k**2
         return out
 
     # ------------------------------------------------------------------ the outer loop
@@ -375,7 +281,7 @@ class Trainer:
         metrics: dict = {"iteration": k}
         metrics.update(self._inner_loop(k))
         t_inner = time.perf_counter()
-        pairs = self._query_pairs(k) if self.spec.uses_labels else []
+        pairs = self.queries(k) if self.queries is not None else []
         labels = self.feedback.label(pairs, k) if pairs else []
         fresh = pairs_to_batch(pairs, labels, self.cfg.feedback.clip_length, self.device)
         self.labels_used += len(fresh)
@@ -383,7 +289,7 @@ class Trainer:
             # held-out accuracy: the models have not been fitted to these answers yet
             metrics.update(label_accuracy(fresh, self.reward_model, self.cost_model,
                                           self.cfg.sac.gamma))
-            self.labels = _cat_batches(self.labels, fresh)
+            self.labels = fresh if self.labels is None else self.labels.concat(fresh)
             self.label_iteration = torch.cat([self.label_iteration,
                                               torch.full((len(fresh),), k, dtype=torch.int64)])
         t_feedback = time.perf_counter()

@@ -20,14 +20,21 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class AlgorithmSpec:
+    """What distinguishes one algorithm: the trainer's loop is the same for all."""
+
     name: str
     learns_cost: bool
+    """Fits c_psi to y_c and z labels."""
     lagrangian: bool
-    on_policy_queries: bool
-    hypergradient: bool
+    """The lower level has the constraint: dual steps on lambda."""
+    queries: str
+    """Which pairs are labelled: "current-policy", "replay", "replay-disagreement" or "none"
+    (cbrlhf_core.queries)."""
+    upper_step: str
+    """The upper level's gradient: "bradley-terry", "hypergradient" or "none"
+    (cbrlhf_core.upper.steps)."""
     score_estimator: str = "lambda-only"
     """Estimator of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
-    disagreement_queries: bool = False
     default_ensemble: int = 1
     unsupervised_pretrain: bool = False
     ground_truth: bool = False
@@ -40,24 +47,23 @@ class AlgorithmSpec:
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
     "cb-rlhf": AlgorithmSpec("cb-rlhf", learns_cost=True, lagrangian=True,
-                             on_policy_queries=True, hypergradient=True),
+                             queries="current-policy", upper_step="hypergradient"),
     "safe-rlhf": AlgorithmSpec("safe-rlhf", learns_cost=True, lagrangian=True,
-                               on_policy_queries=False, hypergradient=False),
+                               queries="replay", upper_step="bradley-terry"),
     # PARL's hypergradient is the policy-dependence of F through phi. With a neural reward only
     # the Monte-Carlo successor estimator ("mc") provides it, and on the tabular check that
     # estimate is further from the exact hypergradient than leaving it out (relative error 1-3
     # vs 0.2-0.6, docs/hypergradient-estimators.md); on HalfCheetah it also stops the reward
     # from learning. So PARL drops it by default and keeps its other trait, labels on the
     # current policy; --set upper.score_estimator=mc restores it.
-    "parl": AlgorithmSpec("parl", learns_cost=False, lagrangian=False, on_policy_queries=True,
-                          hypergradient=True),
+    "parl": AlgorithmSpec("parl", learns_cost=False, lagrangian=False,
+                          queries="current-policy", upper_step="hypergradient"),
     "pebble": AlgorithmSpec("pebble", learns_cost=False, lagrangian=False,
-                            on_policy_queries=False, hypergradient=False,
-                            disagreement_queries=True, default_ensemble=3,
-                            unsupervised_pretrain=True),
-    "sac": AlgorithmSpec("sac", learns_cost=False, lagrangian=False, on_policy_queries=False,
-                         hypergradient=False, ground_truth=True),
-    "sac-lag": AlgorithmSpec("sac-lag", learns_cost=False, lagrangian=True,
-                             on_policy_queries=False, hypergradient=False, ground_truth=True),
+                            queries="replay-disagreement", upper_step="bradley-terry",
+                            default_ensemble=3, unsupervised_pretrain=True),
+    "sac": AlgorithmSpec("sac", learns_cost=False, lagrangian=False, queries="none",
+                         upper_step="none", ground_truth=True),
+    "sac-lag": AlgorithmSpec("sac-lag", learns_cost=False, lagrangian=True, queries="none",
+                             upper_step="none", ground_truth=True),
 }
 UPPER_BOUNDS = tuple(name for name, spec in ALGORITHMS.items() if spec.ground_truth)

@@ -34,6 +34,20 @@ _FLOAT_FIELDS = ("obs", "act", "next_obs", "done", "r_gt", "c_gt", "r_hat", "c_h
 
 
 class ReplayBuffer:
+    """A ring of the last `capacity` transitions, as torch tensors on `device`.
+
+    Args:
+        capacity: transitions kept; the oldest is overwritten first.
+        obs_dim, act_dim: observation and action sizes.
+        nq, nv: sizes of MuJoCo's qpos and qvel, stored so clips can be re-rendered.
+        device: where the tensors live.
+        seed: of the sampling generator (saved in state_dict for exact resume).
+
+    Columns: obs, act, next_obs, done, the simulator's r_gt and c_gt, the learned r_hat and
+    c_hat (relabelled whenever a model changes), qpos, qvel, and (episode, step) to cut clips
+    that stay inside one episode.
+    """
+
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, nq: int, nv: int,
                  device: torch.device | str = "cpu", seed: int = 0):
         self.capacity, self.device = capacity, torch.device(device)

@@ -111,6 +111,22 @@ class Actor(nn.Module):
 
 
 class LagrangianSAC:
+    """SAC on r - lambda * c with twin soft reward critics and a cost critic (one fused
+    ensemble), a learned temperature and the dual variable lambda.
+
+    Args:
+        obs_dim, act_dim: sizes of the task's observation and action vectors.
+        cfg: networks, optimiser and SAC settings (`SACConfig`).
+        lagrange: the dual step's settings (`LagrangeConfig`); lambda starts at `init`.
+        action_low, action_high: the action box the tanh-squashed policy is scaled to.
+        device: where the networks live.
+
+    `update(batch)` is one gradient step of critics, actor and temperature; its gradients are
+    written by hand for speed, and `tests/core/sac_reference.py` is the same update in plain
+    autograd -- read that one, the test checks they agree. `dual_update(j_c)` is the projected
+    dual step.
+    """
+
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, lagrange: LagrangeConfig,
                  action_low: np.ndarray, action_high: np.ndarray,
                  device: torch.device | str = "cpu"):

@@ -1,0 +1,108 @@
+"""Which clip pairs are sent for labelling each outer iteration (algorithm.md section 6).
+`AlgorithmSpec.queries` names one selector:
+
+- "current-policy": fresh clips of the current actor (CB-RLHF, PARL: the feedback the
+  hypergradient differentiates through);
+- "replay": clips drawn from the replay buffer (Safe RLHF);
+- "replay-disagreement": PEBBLE's -- `feedback.candidates_factor` times as many replay
+  candidates, keeping the pairs on which the reward ensemble disagrees most.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from cbrlhf_core.config import ExperimentConfig
+from cbrlhf_core.data.replay import ReplayBuffer
+from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
+from cbrlhf_core.feedback.base import Label
+from cbrlhf_core.losses import PairBatch
+
+RolloutFn = Callable[[dict, int, Sequence[int]], list[Trajectory]]
+QUERY_KINDS = ("current-policy", "replay", "replay-disagreement")
+
+
+def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], length: int,
+                   device: torch.device) -> PairBatch:
+    """Pad clips to `length` (a step mask marks real steps) and encode labels with masks.
+    One row per label: a pair answered by several annotators counts once per answer."""
+    by_id = {p.pair_id: p for p in pairs}
+    kept = [(by_id[lab.pair_id], lab) for lab in labels if lab.pair_id in by_id and not lab.empty]
+    n = len(kept)
+    obs_dim = kept[0][0].tau0.obs.shape[-1] if kept else 1
+    act_dim = kept[0][0].tau0.actions.shape[-1] if kept else 1
+
+    def clips(side: int):
+        obs = np.zeros((n, length, obs_dim), np.float32)
+        act = np.zeros((n, length, act_dim), np.float32)
+        step = np.zeros((n, length), np.float32)
+        for i, (pair, _) in enumerate(kept):
+            tau = pair.tau1 if side else pair.tau0
+            t = min(len(tau), length)
+            obs[i, :t], act[i, :t], step[i, :t] = tau.obs[:t], tau.actions[:t], 1.0
+        return (torch.as_tensor(obs, device=device), torch.as_tensor(act, device=device),
+                torch.as_tensor(step, device=device))
+
+    def answers(name: str):
+        vals = [getattr(lab, name) for _, lab in kept]
+        y = torch.tensor([0.0 if v is None else float(v) for v in vals], device=device)
+        m = torch.tensor([0.0 if v is None else 1.0 for v in vals], device=device)
+        return y, m
+
+    obs0, act0, step0 = clips(0)
+    obs1, act1, step1 = clips(1)
+    (y_r, m_r), (y_c, m_c), (z0, m_z0), (z1, m_z1) = (answers(k) for k in ("y_r", "y_c", "z0", "z1"))
+    return PairBatch(obs0, act0, obs1, act1, y_r, m_r, y_c, m_c, z0, m_z0, z1, m_z1, step0, step1)
+
+
+def _pair_up(clips: Sequence[Trajectory], k: int) -> list[TrajectoryPair]:
+    return [TrajectoryPair(clips[2 * i], clips[2 * i + 1], k, f"{k}-{i}")
+            for i in range(len(clips) // 2)]
+
+
+class CurrentPolicyQueries:
+    """2N fresh clips of the current actor, seeded by (seed, k) so a retried iteration asks
+    for the same clips."""
+
+    def __init__(self, cfg: ExperimentConfig, rollout: RolloutFn, actor: nn.Module):
+        self.cfg, self.rollout, self.actor = cfg, rollout, actor
+
+    def __call__(self, k: int) -> list[TrajectoryPair]:
+        n = self.cfg.feedback.pairs_per_iter
+        base = self.cfg.seed * 1_000_003 + k * 10_007
+        return _pair_up(self.rollout(self.actor.state_dict(), k,
+                                     [base + i for i in range(2 * n)]), k)
+
+
+class ReplayQueries:
+    """N pairs of replay clips; with `disagreement`, the N of `candidates_factor` x N
+    candidate pairs on which the reward ensemble's members disagree most about
+    P(tau1 > tau0) (PEBBLE)."""
+
+    def __init__(self, cfg: ExperimentConfig, buffer: ReplayBuffer, rng: np.random.Generator,
+                 reward_model: nn.Module | None, device: torch.device, disagreement: bool):
+        self.cfg, self.buffer, self.rng, self.device = cfg, buffer, rng, device
+        self.reward_model, self.disagreement = reward_model, disagreement
+
+    def __call__(self, k: int) -> list[TrajectoryPair]:
+        fb, n = self.cfg.feedback, self.cfg.feedback.pairs_per_iter
+        factor = fb.candidates_factor if self.disagreement else 1
+        cands = _pair_up(self.buffer.segments(2 * n * factor, fb.clip_length, self.rng,
+                                              self.cfg.env, k), k)
+        if factor == 1:
+            return cands
+        # clips may be shorter than clip_length (early falls): pad, and mask the padding (the
+        # labels are placeholders: only the clips are read here)
+        batch = pairs_to_batch(cands, [Label(p.pair_id, None, None, None, -1) for p in cands],
+                               fb.clip_length, self.device)
+        with torch.no_grad():
+            j0 = (self.reward_model.members(batch.obs0, batch.act0) * batch.step0).sum(-1)
+            j1 = (self.reward_model.members(batch.obs1, batch.act1) * batch.step1).sum(-1)
+            disagreement = torch.sigmoid(j1 - j0).std(0)
+        top = torch.argsort(disagreement, descending=True)[:n].tolist()
+        return [TrajectoryPair(cands[i].tau0, cands[i].tau1, k, f"{k}-{j}")
+                for j, i in enumerate(top)]

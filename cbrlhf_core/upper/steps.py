@@ -1,0 +1,127 @@
+"""The upper level's gradient, one strategy per kind (algorithm.md sections 3-4, 6).
+
+Each strategy fills the `.grad` of the reward and cost models' parameters for one upper-level
+step and reports what it measured; the trainer owns the loop around it (the step sizes
+alpha_k, beta_k, the label window, the optimisers). `AlgorithmSpec.upper_step` names one:
+
+- `BradleyTerryStep`: the direct gradient of F = L_r + L_c (eq. 3-5) on a minibatch of labels
+  -- PEBBLE and Safe RLHF;
+- `HypergradientStep`: F through the soft-optimal policy and, with a cost model, through the
+  dual solution lambda* (eq. 7-10 with Proposition 1), from the fresh pairs of the current
+  policy -- CB-RLHF, and PARL (no cost: no lambda, so H = grad F).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from torch import nn
+
+from cbrlhf_core.config import UpperConfig
+from cbrlhf_core.losses import PairBatch, log_likelihood
+from cbrlhf_core.lower.sac import LagrangianSAC
+from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms
+from cbrlhf_core.upper.hypergradient import SUBDIFFERENTIAL, combine
+
+
+class BradleyTerryStep:
+    """The direct gradient of F on the labelled minibatch."""
+
+    def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float):
+        self.reward_model, self.cost_model, self.gamma = reward_model, cost_model, gamma
+
+    def prepare(self, fresh: PairBatch, eps: float) -> None:
+        """Once per outer iteration, before the steps (nothing to prepare here)."""
+
+    def gradients(self, direct: PairBatch) -> dict[str, float]:
+        f, parts = log_likelihood(direct, self.reward_model, self.cost_model, self.gamma)
+        (-f.mean()).backward()
+        stats = {"F": float(-f.detach().mean()), "L_r": float(-parts["f_r"].detach().mean())}
+        if self.cost_model is not None:
+            stats["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
+        return stats
+
+    def summary(self, steps: int) -> dict[str, float]:
+        return {}
+
+
+class HypergradientStep:
+    """The hypergradient of F from the fresh pairs of the current policy; without fresh pairs
+    (every label timed out) there is nothing to differentiate through the policy, and the step
+    is the direct Bradley-Terry gradient."""
+
+    def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None,
+                 sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
+                 j_c_hat):
+        self.reward_model, self.cost_model, self.sac = reward_model, cost_model, sac
+        self.cfg, self.gamma, self.score_estimator = cfg, gamma, score_estimator
+        self.j_c_hat = j_c_hat  # () -> float: the dual step's measure of J_c(pi)
+        self.direct_only = BradleyTerryStep(reward_model, cost_model, gamma)
+        self.params_r = list(reward_model.parameters())
+        self.params_c = list(cost_model.parameters()) if cost_model is not None else []
+
+    def prepare(self, fresh: PairBatch, eps: float) -> None:
+        self.eps, self.last = eps, {}
+        self.counts = {"phi": 0, "psi": 0, "clipped": 0}
+        self.fresh = fresh if len(fresh) > 0 else None
+        self.j_c = 0.0
+        if self.fresh is not None and self.cost_model is not None:
+            samples = self.cfg.action_samples
+            adv0, var0 = self.sac.cost_advantage(fresh.obs0, fresh.act0, samples)
+            adv1, var1 = self.sac.cost_advantage(fresh.obs1, fresh.act1, samples)
+            self.fresh = dataclasses.replace(
+                fresh, adv_c0=adv0 * fresh.step0, adv_c1=adv1 * fresh.step1,
+                var_qc0=var0 * fresh.step0, var_qc1=var1 * fresh.step1)
+            self.j_c = self.j_c_hat()  # nu = -J_c(pi) on the boundary
+
+    def gradients(self, direct: PairBatch) -> dict[str, float]:
+        if self.fresh is None:
+            return self.direct_only.gradients(direct)
+        terms, stats = estimate_upper_terms(
+            self.fresh, self.reward_model, self.cost_model, alpha=self.sac.alpha,
+            lam=self.sac.lam, gamma=self.gamma, j_c=self.j_c,
+            score_estimator=self.score_estimator, direct=direct)
+        if self.cost_model is None:  # no constraint, no lambda*: H = grad F through pi
+            assign_flat_grad(self.params_r, terms.grad_F_phi)
+            self.last = {"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm())}
+            return stats
+        hyper = combine(terms, eps=self.eps, curvature_floor=self.cfg.curvature_floor,
+                        lambda_capped=self.sac.lambda_capped,
+                        # over the iteration's steps at most one step's worth of the path
+                        # through lambda*, as Algorithm 1 takes (algorithm.md section 8, D3)
+                        indirect_ratio_max=self.cfg.indirect_ratio_max / self.cfg.steps_per_iter)
+        assign_flat_grad(self.params_r, hyper.g_phi)
+        assign_flat_grad(self.params_c, hyper.g_psi)
+        self.counts["phi"] += hyper.branch_phi == SUBDIFFERENTIAL
+        self.counts["psi"] += hyper.branch_psi == SUBDIFFERENTIAL
+        self.counts["clipped"] += hyper.indirect_clipped
+        self.last = {f"upper/norm_{n}": v for n, v in hyper.norms().items()}
+        self.last.update({"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm()),
+                          "upper/norm_grad_F_psi": float(terms.grad_F_psi.norm()),
+                          "upper/grad_F_lambda": terms.grad_F_lambda,
+                          "upper/d2G_dlambda2": terms.d2G_dlambda2,
+                          "upper/nu": terms.nu,
+                          "upper/kappa_phi": hyper.kappa_phi,
+                          "upper/kappa_psi": hyper.kappa_psi,
+                          "upper/curvature_floored": float(hyper.curvature_floored)})
+        return stats
+
+    def summary(self, steps: int) -> dict[str, float]:
+        """Norms and branch data of the last step; the Proposition 1 branch shares."""
+        out = dict(self.last)
+        if self.fresh is not None and self.cost_model is not None:
+            out["upper/subdifferential_phi"] = self.counts["phi"] / steps
+            out["upper/subdifferential_psi"] = self.counts["psi"] / steps
+            out["upper/indirect_clipped"] = self.counts["clipped"] / steps
+        return out
+
+
+def make_upper_step(kind: str, *, reward_model: nn.Module, cost_model: nn.Module | None,
+                    sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
+                    j_c_hat) -> BradleyTerryStep | HypergradientStep:
+    if kind == "bradley-terry":
+        return BradleyTerryStep(reward_model, cost_model, gamma)
+    if kind == "hypergradient":
+        return HypergradientStep(reward_model, cost_model, sac, cfg, gamma, score_estimator,
+                                 j_c_hat)
+    raise ValueError(f"unknown upper-level step {kind!r}")
