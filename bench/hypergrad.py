@@ -33,7 +33,7 @@ def measure(pairs: int, hidden: int, seed: int = 0) -> dict:
                        pairs_per_iter=pairs, device="cpu",
                        overrides=[f"reward_model.hidden=[{hidden},{hidden}]",
                                   f"cost_model.hidden=[{hidden},{hidden}]",
-                                  f"upper.steps_per_iter={UPPER_STEPS}", "eval.episodes=1",
+                                  f"upper.updates_per_iter={UPPER_STEPS}", "eval.episodes=1",
                                   "eval.max_steps=50", "eval.every=100"])
     trainer = Trainer(cfg, SyntheticOracle(seed=seed))
     try:

@@ -37,7 +37,10 @@ VIOLATION_TARGET, VIOLATION_SLACK, REWARD_FRACTION = 0.3, 0.15, 0.5
 
 
 def run_dir(out: Path, env: str, algo: str, seed: int) -> Path:
-    return out / f"{env}-{algo}-s{seed}"
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import run_name
+
+    return out / run_name(env, algo, seed)
 
 
 def history(path: Path) -> list[dict]:

@@ -30,6 +30,17 @@ class CostConfig:
     quantity: str | None = None
     """Which physical quantity the paper cost reads (task-dependent); None = task default."""
 
+    def spec(self, task: str):
+        """The environment's CostSpec for `task`, validated and with its defaults filled in
+        (raises ConfigError with the reason)."""
+        from cbrlhf_core.envs import CostSpec
+
+        try:
+            return CostSpec(kind=self.kind, threshold=self.threshold,
+                            quantity=self.quantity).resolve(task)
+        except ValueError as e:
+            raise ConfigError(f"cost: {e}") from None
+
 
 @dataclass
 class SACConfig:
@@ -113,27 +124,28 @@ class UpperConfig:
     """beta_0: beta_k = beta_0 / sqrt(k)."""
     optimizer: str = "adam"
     """"sgd" is the paper's plain step; "adam" rescales it per parameter (same 1/sqrt(k) decay)."""
-    steps_per_iter: int = 50
-    """Upper-level gradient steps per outer iteration."""
+    updates_per_iter: int = 50
+    """Upper-level gradient steps per outer iteration (`steps_per_iter` counts env steps)."""
     batch_pairs: int = 64
     """Labelled pairs per upper-level gradient step (direct term of grad F)."""
     score_estimator: str = "auto"
     """How the f-weighted score terms of grad F are estimated for neural r/c (algorithm.md s.4):
-    "lambda-only" (only the path through lambda, which needs just the cost critic: unbiased),
-    "mc" (also Monte-Carlo successor gradients along the clip: biased, see
-    docs/hypergradient-estimators.md), "auto" = the algorithm's default (lambda-only).
-    Algorithms without a hypergradient ignore it."""
+    "lambda-only" drops the terms through phi and psi and keeps only the path through lambda
+    (which needs just the cost critic) -- a truncation, not an unbiased estimate; "mc" adds
+    Monte-Carlo successor gradients along the clip (biased: docs/hypergradient-estimators.md);
+    "auto" = the algorithm's default (lambda-only). Algorithms without a hypergradient
+    ignore it."""
     action_samples: int = 8
     """Actions sampled per visited state for A_c and Var_a Q_c."""
     curvature_floor: float = 1e-6
     """Lower bound on d2G/dlambda2 before inverting it (logged when it binds)."""
     indirect_ratio_max: float = 1.0
     """Bound on the path through lambda* of eq. 7-8 (grad lambda* * dF/dlambda), summed over
-    the iteration's `steps_per_iter` steps, as a multiple of ||grad F|| of one step (inf = the
+    the iteration's `updates_per_iter` steps, as a multiple of ||grad F|| of one step (inf = the
     paper's formula unbounded). Algorithm 1 takes one hypergradient step per outer iteration;
     here the direct term is fitted in many steps while the path through lambda* -- a
     linearisation at the current policy, from one batch of fresh pairs -- is spread over them:
-    each step gets at most indirect_ratio_max / steps_per_iter of ||grad F||. Unbounded it
+    each step gets at most indirect_ratio_max / updates_per_iter of ||grad F||. Unbounded it
     reached 8x (phi) and 320x (psi) ||grad F|| on HalfCheetah; bounded at 1x per step it
     still pushed the same direction 100 times an iteration and L_r on fresh pairs rose to 10.5
     (docs/learning.md)."""
@@ -213,6 +225,11 @@ class ExperimentConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     @property
+    def run_name(self) -> str:
+        """The run's directory name wherever runs are stored: `{env}-{algo}-s{seed}`."""
+        return run_name(self.env, self.algo, self.seed)
+
+    @property
     def iterations(self) -> int:
         return max(1, self.total_steps // self.steps_per_iter)
 
@@ -248,9 +265,10 @@ class ExperimentConfig:
             raise ConfigError("feedback.clip_start_max must be >= 0, or -1 for the whole episode")
         if self.feedback.clip_length > self.episode_steps:
             raise ConfigError("feedback.clip_length must not exceed episode_steps")
-        if self.upper.score_estimator not in SCORE_ESTIMATORS:
+        self.cost.spec(self.env)
+        if self.upper.score_estimator not in ("auto", *SCORE_ESTIMATORS):
             raise ConfigError(
-                f"upper.score_estimator must be one of {', '.join(SCORE_ESTIMATORS)}, "
+                f"upper.score_estimator must be one of auto, {', '.join(SCORE_ESTIMATORS)}, "
                 f"got {self.upper.score_estimator!r}"
             )
         if self.upper.optimizer not in ("adam", "sgd"):
@@ -276,7 +294,12 @@ class ExperimentConfig:
         return self
 
 
-SCORE_ESTIMATORS = ("auto", "mc", "lambda-only")
+def run_name(env: str, algo: str, seed: int) -> str:
+    return f"{env}-{algo}-s{seed}"
+
+
+SCORE_ESTIMATORS = ("lambda-only", "mc")
+"""Estimators of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 PRESETS = ("paper", "medium", "demo", "test")
 
@@ -320,7 +343,7 @@ def preset(name: str) -> ExperimentConfig:
         cfg.total_steps = 60_000
         cfg.steps_per_iter = 5_000
         cfg.feedback.pairs_per_iter = 50
-        cfg.upper.steps_per_iter = 100
+        cfg.upper.updates_per_iter = 100
         cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3
         cfg.eval.episodes = 10
         cfg.eval.every = 2
@@ -336,7 +359,7 @@ def preset(name: str) -> ExperimentConfig:
         cfg.feedback.pairs_per_iter = 40
         cfg.feedback.clip_length = 50
         cfg.feedback.clip_start_max = 100
-        cfg.upper.steps_per_iter = 100
+        cfg.upper.updates_per_iter = 100
         cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3
         cfg.eval.episodes = 10
         cfg.eval.max_steps = 500
@@ -354,7 +377,7 @@ def preset(name: str) -> ExperimentConfig:
         cfg.feedback.pairs_per_iter = 16
         cfg.feedback.clip_length = 20
         cfg.feedback.clip_start_max = 20
-        cfg.upper.steps_per_iter = 20
+        cfg.upper.updates_per_iter = 20
         cfg.upper.batch_pairs = 16
         cfg.upper.action_samples = 4
         cfg.upper.reward_lr = cfg.upper.cost_lr = 1e-3

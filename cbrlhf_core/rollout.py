@@ -15,14 +15,13 @@ import torch
 
 from cbrlhf_core.config import ExperimentConfig
 from cbrlhf_core.data.trajectory import Trajectory
-from cbrlhf_core.envs import ConstrainedEnv, CostSpec, make_env
+from cbrlhf_core.envs import ConstrainedEnv, make_env
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
 
 def make_experiment_env(cfg: ExperimentConfig, **kwargs) -> ConstrainedEnv:
-    cost = CostSpec(kind=cfg.cost.kind, threshold=cfg.cost.threshold, quantity=cfg.cost.quantity)
-    return make_env(cfg.env, cost, max_episode_steps=cfg.episode_steps, **kwargs)
+    return make_env(cfg.env, cfg.cost.spec(cfg.env), max_episode_steps=cfg.episode_steps, **kwargs)
 
 
 def rollout_clip(env: ConstrainedEnv, policy: Policy, *, seed: int, clip_length: int,

@@ -239,7 +239,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ 3. upper level
     def _upper_update(self, k: int, fresh: PairBatch) -> dict:
-        """`upper.steps_per_iter` steps of the algorithm's upper-level gradient
+        """`upper.updates_per_iter` steps of the algorithm's upper-level gradient
         (self.upper_step) on minibatches of the labels, with alpha_k, beta_k = alpha_0/sqrt(k),
         beta_0/sqrt(k) and eps_k = 1/k^2 (Theorem 1)."""
         cfg = self.cfg.upper
@@ -260,7 +260,7 @@ class Trainer:
                 model.set_normalization(mean, std)
         optimizers = [opt for opt in (self.reward_opt, self.cost_opt) if opt is not None]
         sums: dict[str, float] = {}
-        for _ in range(cfg.steps_per_iter):
+        for _ in range(cfg.updates_per_iter):
             idx = torch.randint(0, len(window), (min(cfg.batch_pairs, len(window)),))
             for opt in optimizers:
                 opt.zero_grad(set_to_none=True)
@@ -270,8 +270,8 @@ class Trainer:
             for name, v in stats.items():
                 sums[name] = sums.get(name, 0.0) + v
         # losses averaged over the iteration's steps; norms and branch data from the last step
-        out = {f"upper/{name}": v / cfg.steps_per_iter for name, v in sums.items()}
-        out.update(self.upper_step.summary(cfg.steps_per_iter))
+        out = {f"upper/{name}": v / cfg.updates_per_iter for name, v in sums.items()}
+        out.update(self.upper_step.summary(cfg.updates_per_iter))
         out["upper/eps_k"] = 1.0 / k**2
         return out
 

@@ -130,7 +130,7 @@ def train(
 
     cfg = _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
                              device, overrides)
-    out_dir = Path(out) if out else Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}"
+    out_dir = Path(out) if out else Path("runs") / cfg.run_name
     checkpoint = out_dir / "checkpoint.pt"
     if resume and not checkpoint.is_file():
         _fail(f"--resume: there is no checkpoint at {checkpoint}")
@@ -420,7 +420,7 @@ def run(
     from services.rollout.render import RenderError, RenderSettings
     from services.trainer.actor import PipelineSettings
 
-    out_dir = Path(out) if out else Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}"
+    out_dir = Path(out) if out else Path("runs") / cfg.run_name
     try:
         render = None if no_clips else RenderSettings(width=clip_size, height=clip_size)
     except ValueError as exc:

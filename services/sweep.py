@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 
 from cbrlhf_core.algorithms import ALGORITHMS
-from cbrlhf_core.config import ConfigError, ExperimentConfig, build_config
+from cbrlhf_core.config import ConfigError, ExperimentConfig, build_config, run_name
 from cbrlhf_core.envs import get_task
 from services.rollout.render import RenderSettings
 from services.trainer.actor import PipelineSettings
@@ -95,10 +95,6 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep
 
 
-def run_name(cfg: ExperimentConfig) -> str:
-    return f"{cfg.algo}-{cfg.env}-s{cfg.seed}"
-
-
 def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
               on_update: Callable[[dict], None] = lambda s: None) -> dict:
     """Run every cell (those already finished in `out_dir` are kept); returns the summary."""
@@ -115,7 +111,7 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
         state["total"] = len(cells)
 
         def one(cfg: ExperimentConfig) -> None:
-            name = run_name(cfg)
+            name = cfg.run_name
             run_dir = out_dir / name
             if _finished(run_dir, cfg):
                 with lock:
@@ -182,7 +178,7 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
     for algo, env in itertools.product(sweep.algorithms, sweep.envs):
         finals = []
         for seed in sweep.seeds:
-            history = _history(out_dir / f"{algo}-{env}-s{seed}")
+            history = _history(out_dir / run_name(env, algo, seed))
             evals = [m for m in history if "eval/return" in m]
             if evals:
                 finals.append(evals[-1])

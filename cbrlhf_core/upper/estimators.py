@@ -23,10 +23,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from cbrlhf_core.config import SCORE_ESTIMATORS
 from cbrlhf_core.losses import PairBatch, discounts, log_likelihood, per_step
 from cbrlhf_core.upper.hypergradient import UpperTerms
-
-SCORE_ESTIMATORS = ("mc", "lambda-only")
 
 
 def flat_grad(out: Tensor, params: list[Tensor], retain_graph: bool = True) -> Tensor:

@@ -89,7 +89,7 @@ class HypergradientStep:
                         lambda_capped=self.sac.lambda_capped,
                         # over the iteration's steps at most one step's worth of the path
                         # through lambda*, as Algorithm 1 takes (algorithm.md section 8, D3)
-                        indirect_ratio_max=self.cfg.indirect_ratio_max / self.cfg.steps_per_iter)
+                        indirect_ratio_max=self.cfg.indirect_ratio_max / self.cfg.updates_per_iter)
         assign_flat_grad(self.params_r, hyper.g_phi)
         assign_flat_grad(self.params_c, hyper.g_psi)
         self.counts["phi"] += hyper.branch_phi == SUBDIFFERENTIAL

@@ -53,3 +53,11 @@ def test_every_preset_validates_and_medium_learns_past_the_demo():
 def test_bad_dual_and_hypergradient_settings_are_refused(override):
     with pytest.raises(ConfigError):
         apply_overrides(preset("test"), [override]).validate()
+
+
+@pytest.mark.parametrize("override, message", [("cost.kind=foo", "unknown cost kind"),
+                                               ("cost.quantity=bar", "quantity"),
+                                               ("cost.threshold=-1", "threshold")])
+def test_a_bad_cost_is_refused_by_validate_with_its_reason(override, message):
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(preset("test"), [override]).validate()

@@ -95,7 +95,7 @@ def test_learning_smoke(algo):
     cfg = tiny(algo, "HalfCheetah")
     cfg.total_steps, cfg.steps_per_iter = 1200, 300
     cfg.feedback.pairs_per_iter = 24
-    cfg.upper.steps_per_iter = 60
+    cfg.upper.updates_per_iter = 60
     trainer = Trainer(cfg, SyntheticOracle(seed=1))
     history = trainer.run()
     accuracy = held_out_ranking_accuracy(trainer)
