@@ -19,6 +19,7 @@ from cbrlhf_core.envs.mujoco_tasks import CostSpec
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.feedback.oracle import trajectory_from_returns
 from services.labeling import schemas
+from services.labeling.acceptance import LeaseView, label_refusal
 from services.labeling.core.security import hash_token, new_token
 from services.labeling.models import (
     Annotator,
@@ -464,17 +465,10 @@ def submit_label(session: Session, who: Principal,
     leases = session.execute(select(Lease).where(Lease.query_id == query.id, Lease.active)
                              .order_by(Lease.id.desc())).scalars().all()
     mine = next((lease for lease in leases if lease.annotator_id == who.id), None)
-    problem = None
-    if query.status == "cancelled":
-        problem = f"query {query.id} was withdrawn by its trainer"
-    elif query.status == "complete":
-        problem = f"query {query.id} already has the {query.labels_wanted} label(s) it asked for"
-    elif not query.gold and not (mine is not None and mine.expires_at > now):
-        others = sum(1 for lease in leases if lease.annotator_id != who.id and lease.expires_at > now)
-        if query.labels_done + others >= query.labels_wanted:
-            why = "your lease expired and " if mine is not None else ""
-            problem = (f"query {query.id} is leased to another annotator ({why}it has no room "
-                       f"for another label)")
+    problem = label_refusal(
+        query_id=query.id, status=query.status, gold=query.gold, labels_done=query.labels_done,
+        labels_wanted=query.labels_wanted, annotator_id=who.id,
+        leases=[LeaseView(lease.annotator_id, lease.expires_at > now) for lease in leases])
     if problem is not None:
         return label_view(_settle(session, body, who, query, problem), query, who.name), False
     # Taking the experiment's next sequence number locks its row until commit, so labels of

@@ -25,6 +25,7 @@ from sqlalchemy import Engine
 from sqlmodel import Session
 
 from services.labeling import crud, db, schemas
+from services.labeling.acceptance import LeaseView, label_refusal
 from services.labeling.crud import Principal, ServiceError
 
 log = logging.getLogger("cbrlhf.labeling")
@@ -137,16 +138,14 @@ class LabelWriter:
             if row is None or not who.may_see(row[1]):
                 raise _Fallback  # the reference gives the 404
             qid, experiment_id, status, gold, done, wanted, iteration, policy_version, pair_key = row
-            if status != "pending":
-                raise _Fallback
             now = datetime.now(UTC)
             cur.execute(sql["leases"], (self._time(now), qid))
             leases = cur.fetchall()  # (id, annotator_id, live)
             mine = next((lease for lease in leases if lease[1] == who.id), None)
-            if not gold and not (mine is not None and mine[2]):
-                others = sum(1 for lease in leases if lease[1] != who.id and lease[2])
-                if done + others >= wanted:
-                    raise _Fallback
+            if label_refusal(query_id=qid, status=status, gold=bool(gold), labels_done=done,
+                             labels_wanted=wanted, annotator_id=who.id,
+                             leases=[LeaseView(a, bool(live)) for _, a, live in leases]):
+                raise _Fallback  # the reference path gives the 409, or the stored retry
             cur.execute(sql["seq"], (experiment_id,))
             seq = cur.fetchone()[0]
             created_at = self._time(now)
