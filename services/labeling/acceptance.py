@@ -1,5 +1,5 @@
 """Whether a label is accepted: one pure rule, read by both ways a label is stored -- the ORM
-reference path (`crud.submit_label`) and the group-commit fast path (`label_writer`) -- so
+reference path (`labels.submit_label`) and the group-commit fast path (`label_writer`) -- so
 that a refusal added here holds on both."""
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ once per label, and an idle service still commits each label at once.
 The common case (a fresh label for a query the caller holds, or may take) runs as six plain
 DB-API statements on one connection of the writer thread. Anything else (a retry, a second
 label, a lease held elsewhere, a finished or withdrawn query) is rolled back to its savepoint
-and decided after the commit by `crud.submit_label`, the reference implementation of the rules.
+and decided after the commit by `labels.submit_label`, the reference implementation of the rules.
 """
 
 from __future__ import annotations
@@ -24,9 +24,10 @@ from datetime import UTC, datetime
 from sqlalchemy import Engine
 from sqlmodel import Session
 
-from services.labeling import crud, db, schemas
+from services.labeling import db, labels, schemas
 from services.labeling.acceptance import LeaseView, label_refusal
-from services.labeling.crud import Principal, ServiceError
+from services.labeling.errors import ServiceError
+from services.labeling.principal import Principal
 
 log = logging.getLogger("cbrlhf.labeling")
 
@@ -43,7 +44,7 @@ class _Pending:
 
 
 class _Fallback(Exception):
-    """This label leaves the fast path: crud.submit_label decides it after the commit."""
+    """This label leaves the fast path: labels.submit_label decides it after the commit."""
 
 
 class LabelWriter:
@@ -183,7 +184,7 @@ class LabelWriter:
     def _decide_slowly(self, pending: _Pending):
         try:
             with Session(self.engine, expire_on_commit=False) as session:
-                return crud.submit_label(session, pending.who, pending.body)
+                return labels.submit_label(session, pending.who, pending.body)
         except ServiceError as exc:
             return exc
         except Exception as exc:

@@ -7,7 +7,7 @@ import shlex
 import time
 
 from services.labeling import schemas
-from services.labeling.crud import ServiceError
+from services.labeling.errors import ServiceError
 from services.labeling.models import Experiment, utcnow
 
 JOB_STATUS = {"PENDING": "pending", "RUNNING": "running", "SUCCEEDED": "finished",

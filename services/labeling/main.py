@@ -16,11 +16,11 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlmodel import Session
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.labeling import crud, db
+from services.labeling import db, identity
 from services.labeling.api.deps import PrincipalCache
 from services.labeling.api.routes import annotators, experiments, labels, queries, trajectories
 from services.labeling.core.config import Settings
-from services.labeling.crud import ServiceError
+from services.labeling.errors import ServiceError
 from services.labeling.label_writer import LabelWriter
 from services.labeling.schemas import ERROR_RESPONSES
 
@@ -52,9 +52,9 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
 
     db.upgrade(engine)
     with Session(engine) as session:
-        crud.ensure_token(session, admin_token)
+        identity.ensure_token(session, admin_token)
         for name, role, token in preset_tokens:
-            crud.ensure_token(session, token, name, role)
+            identity.ensure_token(session, token, name, role)
     settings.clip_dir.mkdir(parents=True, exist_ok=True)
 
     app = FastAPI(title="cbrlhf labeling service", version="1",

@@ -10,9 +10,9 @@ from datetime import timedelta
 import pytest
 from sqlmodel import Session
 
-from services.labeling import crud, db, schemas
+from services.labeling import db, labels, schemas
 from services.labeling.acceptance import LeaseView, label_refusal
-from services.labeling.crud import Principal, ServiceError
+from services.labeling.errors import ServiceError
 from services.labeling.label_writer import LabelWriter, _Fallback, _Pending
 from services.labeling.models import (
     Annotator,
@@ -22,6 +22,7 @@ from services.labeling.models import (
     TrajectoryRecord,
     utcnow,
 )
+from services.labeling.principal import Principal
 
 STATUSES = ("pending", "cancelled", "complete")
 LEASES = (None, "live", "expired")
@@ -81,11 +82,11 @@ def test_reference_path_fast_path_and_rule_agree(store, case):
     refusal = label_refusal(query_id=0, status=status, gold=gold, labels_done=done,
                             labels_wanted=wanted, annotator_id=me.id, leases=leases)
 
-    # the reference: crud.submit_label through the ORM
+    # the reference: labels.submit_label through the ORM
     ref_qid = make_query(engine, ids, case, "ref")
     with Session(engine, expire_on_commit=False) as s:
         try:
-            crud.submit_label(s, me, body_for(ref_qid, "ref"))
+            labels.submit_label(s, me, body_for(ref_qid, "ref"))
             reference = None
         except ServiceError as e:
             assert e.status == 409

@@ -9,7 +9,7 @@ import threading
 import time
 
 from services.labeling.api.deps import PrincipalCache
-from services.labeling.crud import Principal
+from services.labeling.principal import Principal
 
 
 class CountingCache(PrincipalCache):

@@ -17,10 +17,11 @@ from sqlalchemy import Engine
 from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
 
-from services.labeling import crud
+from services.labeling import identity
 from services.labeling.core.config import Settings
 from services.labeling.core.security import hash_token
-from services.labeling.crud import Principal, ServiceError
+from services.labeling.errors import ServiceError
+from services.labeling.principal import Principal
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -91,7 +92,7 @@ class PrincipalCache:
     @staticmethod
     def _load(engine: Engine, token: str) -> Principal | None:
         with Session(engine) as session:
-            return crud.principal_for_token(session, token)
+            return identity.principal_for_token(session, token)
 
     def clear(self) -> None:
         self._entries.clear()

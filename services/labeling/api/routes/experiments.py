@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 
-from services.labeling import crud, schemas
+from services.labeling import errors, experiments, identity, reports, schemas
 from services.labeling.api.deps import Admin, Anyone, IdPath, SessionDep, SettingsDep, Trainer
 from services.labeling.launcher import JobLauncher
 
@@ -22,25 +22,25 @@ def create_experiment(body: schemas.ExperimentCreate, request: Request, session:
     """An experiment; with `launch`, also submitted as a Ray job to the configured cluster
     (its status then follows the job: pending, running, finished or failed with the error)."""
     if body.launch is not None and not settings.ray_address:
-        raise crud.ServiceError(422, "this service has no Ray cluster to launch on; start it with "
+        raise errors.ServiceError(422, "this service has no Ray cluster to launch on; start it with "
                                      "CBRLHF_RAY_ADDRESS=http://<head>:8265")
-    exp = crud.create_experiment(session, body)
+    exp = experiments.create_experiment(session, body)
     if body.launch is not None:
-        token = crud.create_annotator(session, schemas.AnnotatorCreate(
+        token = identity.create_annotator(session, schemas.AnnotatorCreate(
             name=f"job-{exp.id}-{exp.name}"[:100], role="trainer")).token
         api_url = settings.public_url or str(request.base_url).rstrip("/")
         try:
             exp.job_id = launcher(request).submit(exp, body.launch, api_url, token,
                                                   settings.runs_dir)
             exp.status = "pending"
-        except crud.ServiceError as exc:
+        except errors.ServiceError as exc:
             exp.status, exp.error = "failed", exc.message
             session.add(exp)
             session.commit()
             raise
         session.add(exp)
         session.commit()
-    return crud.experiment_public(session, exp)
+    return experiments.experiment_public(session, exp)
 
 
 def launcher(request: Request) -> JobLauncher:
@@ -60,33 +60,33 @@ def _followed(request: Request, session, exp):
 
 @router.get("", response_model=list[schemas.ExperimentPublic])
 def list_experiments(request: Request, session: SessionDep, who: Anyone):
-    return [crud.experiment_public(session, _followed(request, session, e))
-            for e in crud.list_experiments(session, who)]
+    return [experiments.experiment_public(session, _followed(request, session, e))
+            for e in experiments.list_experiments(session, who)]
 
 
 @router.get("/{experiment_id}", response_model=schemas.ExperimentPublic)
 def get_experiment(experiment_id: IdPath, request: Request, session: SessionDep, who: Anyone):
-    exp = crud.get_experiment(session, experiment_id, who)
-    return crud.experiment_public(session, _followed(request, session, exp))
+    exp = experiments.get_experiment(session, experiment_id, who)
+    return experiments.experiment_public(session, _followed(request, session, exp))
 
 
 @router.patch("/{experiment_id}", response_model=schemas.ExperimentPublic)
 def update_experiment(experiment_id: IdPath, body: schemas.ExperimentUpdate, session: SessionDep,
                       _: Trainer):
-    return crud.experiment_public(session, crud.update_experiment(session, experiment_id, body))
+    return experiments.experiment_public(session, experiments.update_experiment(session, experiment_id, body))
 
 
 @router.post("/{experiment_id}/assignments", status_code=status.HTTP_204_NO_CONTENT)
 def assign_annotator(experiment_id: IdPath, body: schemas.Assign, request: Request,
                      session: SessionDep, _: Admin):
-    crud.assign(session, experiment_id, body.annotator_id)
+    experiments.assign(session, experiment_id, body.annotator_id)
     request.app.state.principals.clear()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.post("/{experiment_id}/metrics", response_model=schemas.Status)
 def post_metrics(experiment_id: IdPath, body: schemas.MetricBatch, session: SessionDep, _: Trainer):
-    n = crud.post_metrics(session, experiment_id, body)
+    n = reports.post_metrics(session, experiment_id, body)
     return schemas.Status(status=f"stored {n} metric value(s)")
 
 
@@ -94,18 +94,18 @@ def post_metrics(experiment_id: IdPath, body: schemas.MetricBatch, session: Sess
 def get_metrics(experiment_id: IdPath, session: SessionDep, _: Trainer,
                 since_iteration: Annotated[int, Query(ge=-1, le=2**31)] = -1,
                 name: Annotated[list[str] | None, Query(max_length=100)] = None):
-    return crud.get_metrics(session, experiment_id, since_iteration, name)
+    return reports.get_metrics(session, experiment_id, since_iteration, name)
 
 
 @router.get("/{experiment_id}/agreement", response_model=schemas.Agreement)
 def get_agreement(experiment_id: IdPath, session: SessionDep, _: Trainer):
-    return crud.agreement(session, experiment_id)
+    return reports.agreement(session, experiment_id)
 
 
 @router.get("/{experiment_id}/gold-scores", response_model=list[schemas.AnnotatorScore])
 def get_gold_scores(experiment_id: IdPath, session: SessionDep, _: Trainer):
     """Each annotator's accuracy per question on the gold pairs mixed into its stream."""
-    return crud.gold_scores(session, experiment_id)
+    return reports.gold_scores(session, experiment_id)
 
 
 @router.get("/{experiment_id}/labels/export",
@@ -113,7 +113,7 @@ def get_gold_scores(experiment_id: IdPath, session: SessionDep, _: Trainer):
 def export_labels(experiment_id: IdPath, session: SessionDep, _: Trainer,
                   format: Literal["csv", "jsonl"] = "csv"):
     """All labels of the experiment with provenance, as CSV or JSON Lines."""
-    rows = crud.export_rows(session, experiment_id)
+    rows = reports.export_rows(session, experiment_id)
     first = next(rows, None)  # raises 404 before the response starts
 
     def lines():
@@ -124,7 +124,7 @@ def export_labels(experiment_id: IdPath, session: SessionDep, _: Trainer,
                 yield json.dumps(row) + "\n"
             return
         buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=crud.EXPORT_COLUMNS, lineterminator="\n")
+        writer = csv.DictWriter(buf, fieldnames=reports.EXPORT_COLUMNS, lineterminator="\n")
         writer.writeheader()
         for row in ([first] if first else []):
             writer.writerow(row)

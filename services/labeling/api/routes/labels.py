@@ -5,7 +5,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import JSONResponse
 
-from services.labeling import crud, schemas
+from services.labeling import experiments, labels, schemas
 from services.labeling.api.deps import (
     Anyone,
     IdPath,
@@ -42,13 +42,13 @@ def labels_since(session: SessionDep, _: Trainer, experiment: IdQuery,
                  limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
                  include_gold: bool = False):
     """Labels of an experiment after the cursor `since`, in the order they were committed."""
-    crud.get_experiment(session, experiment)
-    rows = crud.labels_since(session, experiment, since, limit, include_gold)
+    experiments.get_experiment(session, experiment)
+    rows = labels.labels_since(session, experiment, since, limit, include_gold)
     cursor = rows[-1].seq if rows else since
-    return schemas.LabelPage(labels=crud.label_views(session, rows), cursor=cursor)
+    return schemas.LabelPage(labels=labels.label_views(session, rows), cursor=cursor)
 
 
 @router.get("/{label_id}", response_model=schemas.LabelPublic)
 def get_label(label_id: IdPath, session: SessionDep, who: Anyone):
     """A label; annotators and oracles may read only their own."""
-    return crud.label_views(session, [crud.get_label(session, label_id, who)])[0]
+    return labels.label_views(session, [labels.get_label(session, label_id, who)])[0]

@@ -4,7 +4,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response, status
 
-from services.labeling import crud, schemas
+from services.labeling import errors, experiments, models, query_queue, schemas
 from services.labeling.api.deps import IdPath, IdQuery, Insider, Labeller, SessionDep, SettingsDep, Trainer
 from services.labeling.core.security import sign_clip
 
@@ -15,21 +15,22 @@ RETRY_AFTER_S = 2.0
 @router.post("", response_model=list[schemas.QueryPublic], status_code=status.HTTP_201_CREATED)
 def create_queries(body: schemas.QueryBatch, session: SessionDep, _: Trainer):
     """Trajectory pairs to label. Idempotent by (experiment, pair_key)."""
-    return [row for row, _created in crud.create_queries(session, body)]
+    return [row for row, _created in query_queue.create_queries(session, body)]
 
 
 @router.get("", response_model=list[schemas.QueryPublic])
 def list_queries(session: SessionDep, _: Insider, experiment: IdQuery,
                  iteration: Annotated[int | None, Query(ge=0, le=2**31)] = None,
                  status: Literal["pending", "complete", "cancelled"] | None = None):
-    crud.get_experiment(session, experiment)
-    return crud.list_queries(session, experiment, iteration, status)
+    experiments.get_experiment(session, experiment)
+    return query_queue.list_queries(session, experiment, iteration, status)
 
 
 @router.post("/cancel", response_model=schemas.Status)
 def cancel_queries(body: schemas.QueryCancel, session: SessionDep, _: Trainer):
     """Withdraw pending queries (a trainer that stopped waiting for them)."""
-    return schemas.Status(status=f"cancelled {crud.cancel_queries(session, body.query_ids)} query(ies)")
+    n = query_queue.cancel_queries(session, body.query_ids)
+    return schemas.Status(status=f"cancelled {n} query(ies)")
 
 
 @router.get("/next", response_model=schemas.NextQuery)
@@ -37,15 +38,15 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
                experiment: Annotated[int | None, Query(ge=0, le=2**62)] = None):
     """Lease the next query to label (renewing this caller's own live lease first). When nothing
     is pending, `query` is null: ask again after `retry_after_s`."""
-    query, lease = crud.next_query(session, who, experiment, settings.lease_ttl_s)
-    remaining = crud.iteration_remaining(session, who, experiment)
+    query, lease = query_queue.next_query(session, who, experiment, settings.lease_ttl_s)
+    remaining = query_queue.iteration_remaining(session, who, experiment)
     if query is None:
         session.rollback()
         return schemas.NextQuery(query=None, iteration_remaining=remaining,
                                  retry_after_s=RETRY_AFTER_S)
-    exp = session.get(crud.Experiment, query.experiment_id)
-    t0 = session.get(crud.TrajectoryRecord, query.traj0_id)
-    t1 = session.get(crud.TrajectoryRecord, query.traj1_id)
+    exp = session.get(models.Experiment, query.experiment_id)
+    t0 = session.get(models.TrajectoryRecord, query.traj0_id)
+    t1 = session.get(models.TrajectoryRecord, query.traj1_id)
     clips = []
     for t in (t0, t1):
         url = None
@@ -72,6 +73,6 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
 @router.delete("/{query_id}/lease", status_code=status.HTTP_204_NO_CONTENT)
 def release_lease(query_id: IdPath, session: SessionDep, who: Labeller):
     """Give a leased query back without labelling it."""
-    if not crud.release_lease(session, who, query_id):
-        raise crud.ServiceError(404, f"you hold no lease on query {query_id}")
+    if not query_queue.release_lease(session, who, query_id):
+        raise errors.ServiceError(404, f"you hold no lease on query {query_id}")
     return Response(status_code=status.HTTP_204_NO_CONTENT)

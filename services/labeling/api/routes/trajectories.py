@@ -5,11 +5,12 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, File, Query, Request, Response, UploadFile, status
 from fastapi.responses import FileResponse
 
-from services.labeling import crud, schemas
+from services.labeling import errors, experiments, models, schemas
 from services.labeling.api.deps import Anyone, IdPath, SessionDep, SettingsDep, Trainer, optional_principal
 from services.labeling.clips import clip_path, store_clip
 from services.labeling.core.security import verify_clip
-from services.labeling.crud import Principal, ServiceError
+from services.labeling.errors import ServiceError
+from services.labeling.principal import Principal
 
 router = APIRouter(tags=["trajectories and clips"])
 PRIVATE_ROLES = ("admin", "trainer", "oracle")
@@ -21,18 +22,18 @@ PRIVATE_ROLES = ("admin", "trainer", "oracle")
                               "description": "Already registered with this content."}})
 def register_trajectory(body: schemas.TrajectoryCreate, session: SessionDep, response: Response,
                         _: Trainer):
-    rec, created = crud.register_trajectory(session, body)
+    rec, created = experiments.register_trajectory(session, body)
     if not created:
         response.status_code = status.HTTP_200_OK
-    return crud.trajectory_view(rec, private=True)
+    return experiments.trajectory_view(rec, private=True)
 
 
 @router.get("/trajectories/{trajectory_id}",
             response_model=schemas.TrajectoryPrivate | schemas.TrajectoryPublic)
 def get_trajectory(trajectory_id: IdPath, session: SessionDep, who: Anyone):
     """Ground truth (returns, per-step values, seed) only for admin, trainer and oracle."""
-    rec = crud.get_trajectory(session, trajectory_id, who)
-    return crud.trajectory_view(rec, private=who.role in PRIVATE_ROLES)
+    rec = experiments.get_trajectory(session, trajectory_id, who)
+    return experiments.trajectory_view(rec, private=who.role in PRIVATE_ROLES)
 
 
 @router.put("/trajectories/{trajectory_id}/clip", response_model=schemas.TrajectoryPrivate)
@@ -42,13 +43,13 @@ def upload_clip(trajectory_id: IdPath, request: Request, session: SessionDep, se
     length = request.headers.get("content-length")
     if length and length.isdigit() and int(length) > settings.max_clip_bytes + 65536:
         raise ServiceError(413, f"the clip is larger than the limit of {settings.max_clip_bytes} bytes")
-    rec = crud.get_trajectory(session, trajectory_id, who)
+    rec = experiments.get_trajectory(session, trajectory_id, who)
     rel, media, size = store_clip(settings.clip_dir, rec.experiment_id, rec.id, file.file,
                                   settings.max_clip_bytes)
     rec.clip_file, rec.clip_type, rec.clip_bytes = rel, media, size
     session.add(rec)
     session.commit()
-    return crud.trajectory_view(rec, private=True)
+    return experiments.trajectory_view(rec, private=True)
 
 
 @router.get("/clips/{trajectory_id}", response_class=FileResponse,
@@ -60,7 +61,7 @@ def get_clip(trajectory_id: IdPath, session: SessionDep, settings: SettingsDep,
              sig: str | None = None):
     """The clip, with HTTP range requests. Authorised by a bearer token or by the signature in
     the URL that `GET /queries/next` hands out (browsers send no header with <video src>)."""
-    rec = session.get(crud.TrajectoryRecord, trajectory_id)
+    rec = session.get(models.TrajectoryRecord, trajectory_id)
     signed = exp is not None and sig is not None and verify_clip(
         settings.signing_key, trajectory_id, exp, sig[:64])
     if not signed:
@@ -68,9 +69,9 @@ def get_clip(trajectory_id: IdPath, session: SessionDep, settings: SettingsDep,
             raise ServiceError(401, "this needs `Authorization: Bearer <token>` or a signed clip "
                                     "URL from GET /api/v1/queries/next (it may have expired)")
         if rec is None or not who.may_see(rec.experiment_id):
-            raise crud.not_found(f"clip {trajectory_id}")
+            raise errors.not_found(f"clip {trajectory_id}")
     if rec is None:
-        raise crud.not_found(f"clip {trajectory_id}")
+        raise errors.not_found(f"clip {trajectory_id}")
     if rec.clip_file is None:
         raise ServiceError(404, f"trajectory {trajectory_id} has no clip yet")
     path = clip_path(settings.clip_dir, rec.clip_file)

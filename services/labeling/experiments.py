@@ -1,0 +1,114 @@
+"""Experiments and their trajectories (clips are stored by services.labeling.clips)."""
+
+from __future__ import annotations
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import Session
+
+from services.labeling import schemas
+from services.labeling.errors import ServiceError, not_found
+from services.labeling.models import (
+    Annotator,
+    Assignment,
+    Experiment,
+    Query,
+    TrajectoryRecord,
+    utcnow,
+)
+from services.labeling.principal import Principal
+from services.labeling.task_text import describe
+
+
+# ------------------------------------------------------------------ experiments
+def get_experiment(session: Session, experiment_id: int, who: Principal | None = None) -> Experiment:
+    exp = session.get(Experiment, experiment_id)
+    if exp is None or (who is not None and not who.may_see(experiment_id)):
+        # an annotator learns nothing about experiments it is not assigned to
+        raise not_found(f"experiment {experiment_id}")
+    return exp
+
+
+def create_experiment(session: Session, body: schemas.ExperimentCreate) -> Experiment:
+    if session.execute(select(Experiment.id).where(Experiment.name == body.name)).first():
+        raise ServiceError(409, f"an experiment named {body.name!r} exists")
+    exp = Experiment(**body.model_dump(exclude={"launch"}), description=describe(body.env, body.config))
+    session.add(exp)
+    session.commit()
+    return exp
+
+
+def experiment_public(session: Session, exp: Experiment) -> schemas.ExperimentPublic:
+    pending = session.execute(select(func.count()).select_from(Query).where(
+        Query.experiment_id == exp.id, Query.status == "pending", Query.gold.is_(False))).one()[0]
+    iteration = session.execute(select(func.max(Query.iteration))
+                             .where(Query.experiment_id == exp.id)).one()[0]
+    return schemas.ExperimentPublic(**exp.model_dump(exclude={"label_seq"}),
+                                    labels_received=exp.label_seq, queries_pending=pending,
+                                    iteration=iteration)
+
+
+def list_experiments(session: Session, who: Principal) -> list[Experiment]:
+    stmt = select(Experiment).order_by(Experiment.id)
+    if who.experiments is not None:
+        stmt = stmt.where(Experiment.id.in_(who.experiments))
+    return list(session.execute(stmt).scalars())
+
+
+def update_experiment(session: Session, experiment_id: int,
+                      body: schemas.ExperimentUpdate) -> Experiment:
+    exp = get_experiment(session, experiment_id)
+    for key, value in body.model_dump(exclude_unset=True).items():
+        setattr(exp, key, value)
+    exp.updated_at = utcnow()
+    session.add(exp)
+    session.commit()
+    return exp
+
+
+# ------------------------------------------------------------------ trajectories
+_TRAJ_FIELDS = ("policy_version", "iteration", "seed", "length", "reward_return", "cost_return",
+                "rewards", "costs")
+
+
+def register_trajectory(session: Session, body: schemas.TrajectoryCreate) -> tuple[TrajectoryRecord, bool]:
+    """(record, created). The same key with the same content is the same trajectory."""
+    get_experiment(session, body.experiment_id)
+    old = session.execute(select(TrajectoryRecord).where(
+        TrajectoryRecord.experiment_id == body.experiment_id,
+        TrajectoryRecord.key == body.key)).scalars().first()
+    if old is not None:
+        if any(getattr(old, f) != getattr(body, f) for f in _TRAJ_FIELDS):
+            raise ServiceError(409, f"trajectory {body.key!r} is registered with other content")
+        return old, False
+    rec = TrajectoryRecord(**body.model_dump())
+    session.add(rec)
+    try:
+        session.commit()
+    except IntegrityError:  # a concurrent retry registered it first
+        session.rollback()
+        return register_trajectory(session, body)
+    return rec, True
+
+
+def get_trajectory(session: Session, trajectory_id: int, who: Principal) -> TrajectoryRecord:
+    rec = session.get(TrajectoryRecord, trajectory_id)
+    if rec is None or not who.may_see(rec.experiment_id):
+        raise not_found(f"trajectory {trajectory_id}")
+    return rec
+
+
+def trajectory_view(rec: TrajectoryRecord, private: bool):
+    data = rec.model_dump()
+    data["has_clip"] = rec.clip_file is not None
+    return (schemas.TrajectoryPrivate if private else schemas.TrajectoryPublic)(**data)
+
+
+def assign(session: Session, experiment_id: int, annotator_id: int) -> None:
+    get_experiment(session, experiment_id)
+    annotator = session.get(Annotator, annotator_id)
+    if annotator is None:
+        raise not_found(f"annotator {annotator_id}")
+    if session.get(Assignment, (annotator_id, experiment_id)) is None:
+        session.add(Assignment(annotator_id=annotator_id, experiment_id=experiment_id))
+        session.commit()
