@@ -6,7 +6,13 @@ const $ = (id) => document.getElementById(id);
 const CHARTS = [
   ["eval/return", "cumulative return"],
   ["eval/violation_rate", "violation rate"],
+  ["eval/reward_return", "true reward return"],
+  ["eval/cost_return", "true cost return"],
   ["lagrange/lambda", "lambda"],
+  ["diag/train_j_c_hat", "J_c of the dual step (learned cost; > 0: violating)"],
+  ["diag/cost_sign_agreement", "learned cost agrees with the true violations"],
+  ["diag/acc_y_r", "reward model: accuracy on fresh labels, before fitting"],
+  ["diag/acc_z", "cost model: z accuracy on fresh labels, before fitting"],
   ["upper/L_r", "reward loss L_r"],
   ["upper/L_c", "cost loss L_c"],
   ["upper/norm_grad_F_phi", "hypergradient: |grad F| (phi)"],
