@@ -105,12 +105,13 @@ def main() -> None:
     doc = Path(args.doc)
     doc.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(out / "table.png", doc.with_suffix(".png"))
-    labels = sweep.labels_per_iter * (sweep.steps // sweep.steps_per_iter) if sweep.steps else None
+    opts = sweep.options
+    labels = opts.labels_per_iter * (opts.steps // opts.steps_per_iter) if opts.steps else None
     lines = [f"# Table 1 on a small budget (`{args.config}`)", "",
-             f"Budget per run: {sweep.steps:,} env steps in outer iterations of "
-             f"{sweep.steps_per_iter:,}, {sweep.labels_per_iter} labelled pairs per iteration "
-             f"({labels} labels from the synthetic oracle), preset `{sweep.preset}` "
-             f"(SAC and the reward and cost models 64x64), overrides {sweep.set}; "
+             f"Budget per run: {opts.steps:,} env steps in outer iterations of "
+             f"{opts.steps_per_iter:,}, {opts.labels_per_iter} labelled pairs per iteration "
+             f"({labels} labels from the synthetic oracle), preset `{opts.preset}` "
+             f"(SAC and the reward and cost models 64x64), overrides {opts.overrides}; "
              f"{len(sweep.seeds)} seeds; the paper used 1M env steps per run. "
              "Each cell: final cumulative return (reward minus cost return) / violation rate, "
              "mean ± std over seeds; the paper's mean below it.", ""]

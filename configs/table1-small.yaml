@@ -10,7 +10,7 @@ seeds: [0, 1, 2]
 steps: 12000
 steps_per_iter: 4000
 labels_per_iter: 40
-set: ["eval.episodes=10"]
+overrides: ["eval.episodes=10"]
 concurrency: 2
 workers_per_run: 1
 cpus_per_worker: 0.5

@@ -10,6 +10,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cbrlhf_core.config import ExperimentConfig
+from services.cli_options import experiment_flags
+from services.run_options import ExperimentOptions
+
 app = typer.Typer(
     help="cbrlhf: constrained RL from human feedback (CB-RLHF and its baselines).",
     no_args_is_help=True,
@@ -18,6 +22,15 @@ app = typer.Typer(
 )
 console = Console()
 err_console = Console(stderr=True)
+
+
+def _progress():
+    """The one progress bar of every long command: what it counts, a bar, n/N, the time, and
+    a status line the command keeps current."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -101,22 +114,10 @@ def envs(
 
 
 @app.command()
+@experiment_flags(lambda message: _fail(message))
 def train(
-    env: Annotated[str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")] = (
-        "Swimmer"),
-    algo: Annotated[str, typer.Option(
-        help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")] = "cb-rlhf",
-    preset_name: Annotated[str, typer.Option(
-        "--preset", help="Starting configuration: paper, medium, demo or test.")] = "paper",
-    steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
-    steps_per_iter: Annotated[int | None, typer.Option(
-        help="Environment steps per outer iteration.")] = None,
-    labels_per_iter: Annotated[int | None, typer.Option(
-        help="Trajectory pairs labelled per outer iteration.")] = None,
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
-    overrides: Annotated[list[str] | None, typer.Option(
-        "--set", help="Any setting as key=value, e.g. --set sac.lr=3e-4 (repeatable).")] = None,
+    cfg: ExperimentConfig,
+    options: ExperimentOptions,
     out: Annotated[str | None, typer.Option(help="Run directory (metrics, checkpoint, plots).")] = (
         None),
     resume: Annotated[bool, typer.Option(
@@ -128,8 +129,6 @@ def train(
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.trainer import Trainer
 
-    cfg = _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
-                             device, overrides)
     out_dir = Path(out) if out else Path("runs") / cfg.run_name
     checkpoint = out_dir / "checkpoint.pt"
     if resume and not checkpoint.is_file():
@@ -137,11 +136,8 @@ def train(
     if not resume and (out_dir / "metrics.jsonl").exists():
         _fail(f"{out_dir} already holds a run; pass --resume to continue it or choose another --out")
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     oracle = SyntheticOracle(cfg.feedback.teacher, seed=cfg.seed)
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+    progress = _progress()
 
     def on_iteration(m: dict) -> None:
         status = (f"steps {m['env_steps']}  labels {m['labels/used']}  "
@@ -350,35 +346,14 @@ def oracle(
 
 
 # ------------------------------------------------------------------ the pipeline on Ray
-def _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
-                       device, overrides):
-    from cbrlhf_core.config import ConfigError, build_config
-
-    try:
-        return build_config(preset_name, env, algo, seed, steps=steps,
-                            steps_per_iter=steps_per_iter, pairs_per_iter=labels_per_iter,
-                            overrides=overrides or [], device=device)
-    except (ConfigError, ValueError) as exc:
-        _fail(str(exc))
-
-
 @app.command()
+@experiment_flags(lambda message: _fail(message))
 def run(
-    env: Annotated[str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")] = (
-        "Swimmer"),
-    algo: Annotated[str, typer.Option(
-        help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")] = "cb-rlhf",
+    cfg: ExperimentConfig,
+    options: ExperimentOptions,
     oracle: Annotated[bool, typer.Option(
         "--oracle/--human", help="Labels from the synthetic oracle, or from people in the "
                                  "browser.")] = True,
-    preset_name: Annotated[str, typer.Option("--preset", help="paper, medium, demo or test.")] = "demo",
-    steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
-    steps_per_iter: Annotated[int | None, typer.Option(help="Env steps per outer iteration.")] = None,
-    labels_per_iter: Annotated[int | None, typer.Option(help="Pairs labelled per iteration.")] = None,
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
-    overrides: Annotated[list[str] | None, typer.Option(
-        "--set", help="Any setting as key=value (repeatable).")] = None,
     ray_address: Annotated[str | None, typer.Option(
         help="Join this Ray cluster (default: start a local one).")] = None,
     api: Annotated[str | None, typer.Option(
@@ -402,8 +377,6 @@ def run(
         backend = configure_gl(gl)
     except ValueError as exc:
         _fail(str(exc))
-    cfg = _experiment_config(env, algo, preset_name, steps, steps_per_iter, labels_per_iter, seed,
-                             device, overrides)
     if api is not None and not token:
         _fail("--api needs --token (a trainer or admin token of that service)")
     if workers < 1:
@@ -412,8 +385,6 @@ def run(
         _fail("no off-screen OpenGL found for the clips: install libosmesa6 (CPU) or libegl1 "
               "(GPU), or pass --no-clips")
     from pathlib import Path
-
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from services.labeling.client import ApiError
     from services.pipeline import RunTarget, run_experiment
@@ -429,8 +400,7 @@ def run(
                                 gl=gl, label_timeout_s=label_timeout)
     target = RunTarget(ray_address=ray_address, api=api, token=token, human=not oracle,
                        teacher=cfg.feedback.teacher)
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+    progress = _progress()
     task = progress.add_task("outer iterations", total=cfg.iterations, status="starting")
 
     def on_start(h) -> None:
@@ -474,8 +444,6 @@ def sweep(
     import time
     from pathlib import Path
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from services.rollout.gl import configure_gl
     from services.sweep import SweepError, load_sweep, run_sweep
 
@@ -488,8 +456,7 @@ def sweep(
     cells = len(spec.configs())
     console.print(f"sweep {spec.name}: {len(spec.algorithms)} algorithms x {len(spec.envs)} envs x "
                   f"{len(spec.seeds)} seeds = {cells} runs, {spec.concurrency} at a time, in {out_dir}")
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+    progress = _progress()
     task = progress.add_task("runs", total=cells, status="")
 
     def on_update(state: dict) -> None:

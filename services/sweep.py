@@ -14,11 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from pydantic import ValidationError
 
 from cbrlhf_core.algorithms import ALGORITHMS
-from cbrlhf_core.config import ConfigError, ExperimentConfig, build_config, run_name
+from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
 from cbrlhf_core.envs import get_task
 from services.rollout.render import RenderSettings
+from services.run_options import ExperimentOptions
 from services.trainer.actor import PipelineSettings
 
 # Column order of the paper's Table 1.
@@ -35,11 +37,8 @@ class Sweep:
     algorithms: list[str]
     envs: list[str]
     seeds: list[int]
-    preset: str = "demo"
-    steps: int | None = None
-    steps_per_iter: int | None = None
-    labels_per_iter: int | None = None
-    set: list[str] = field(default_factory=list)
+    options: ExperimentOptions = field(default_factory=ExperimentOptions)
+    """preset, steps, steps_per_iter, labels_per_iter, overrides: the file's top-level keys."""
     concurrency: int = 2
     workers_per_run: int = 1
     cpus_per_worker: float = 0.5
@@ -49,9 +48,7 @@ class Sweep:
     label_timeout_s: float = 600.0
 
     def configs(self) -> list[ExperimentConfig]:
-        return [build_config(self.preset, env, algo, seed, steps=self.steps,
-                             steps_per_iter=self.steps_per_iter,
-                             pairs_per_iter=self.labels_per_iter, overrides=self.set)
+        return [self.options.config(env, algo, seed)
                 for algo, env, seed in itertools.product(self.algorithms, self.envs, self.seeds)]
 
     def pipeline(self) -> PipelineSettings:
@@ -72,11 +69,19 @@ def load_sweep(path: str | Path) -> Sweep:
         raise SweepError(f"{path} is not valid YAML: {exc}") from None
     if not isinstance(raw, dict):
         raise SweepError(f"{path} must hold a mapping (name:, algorithms:, envs:, seeds: ...)")
-    known = set(Sweep.__dataclass_fields__)
+    option_keys = set(ExperimentOptions.model_fields) - {"seed"}  # a sweep has `seeds`
+    known = (set(Sweep.__dataclass_fields__) - {"options"}) | option_keys
     unknown = set(raw) - known
     if unknown:
-        raise SweepError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}; "
+        hint = " (`set` is now `overrides`)" if "set" in unknown else ""
+        raise SweepError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}{hint}; "
                          f"known: {', '.join(sorted(known))}")
+    try:
+        raw["options"] = ExperimentOptions(**{k: raw.pop(k) for k in option_keys if k in raw})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise SweepError(f"{path}: {where}: {first['msg'].removeprefix('Value error, ')}") from None
     raw.setdefault("name", path.stem)
     for key in ("algorithms", "envs", "seeds"):
         if not isinstance(raw.get(key), list) or not raw[key]:

@@ -26,7 +26,7 @@ def test_bad_input_gives_a_message_not_a_traceback(tmp_path):
         (("train", "--algo", "ppo", "--preset", "test"), "unknown algorithm"),
         (("train", "--preset", "test", "--set", "sac.lr=fast"), "sac.lr expects float"),
         (("train", "--preset", "test", "--set", "sac.nope=1"), "unknown setting"),
-        (("train", "--preset", "test", "--steps", "0"), "total_steps must be positive"),
+        (("train", "--preset", "test", "--steps", "0"), "--steps: Input should be greater"),
         (("train", "--preset", "huge"), "unknown preset"),
         (("train", "--preset", "test", "--resume", "--out", str(tmp_path / "x")), "no checkpoint"),
     ]:

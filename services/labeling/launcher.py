@@ -15,18 +15,8 @@ JOB_STATUS = {"PENDING": "pending", "RUNNING": "running", "SUCCEEDED": "finished
 
 
 def command_line(exp: Experiment, launch: schemas.Launch, api_url: str, runs_dir: str) -> str:
-    args = ["cbrlhf", "run", "--api", api_url, "--env", exp.env, "--algo", exp.algorithm,
-            "--preset", launch.preset, "--seed", str(launch.seed), "--workers", str(launch.workers),
-            "--label-timeout", str(launch.label_timeout_s), "--out", f"{runs_dir}/{exp.name}"]
-    for flag, value in (("--steps", launch.steps), ("--steps-per-iter", launch.steps_per_iter),
-                        ("--labels-per-iter", launch.labels_per_iter)):
-        if value is not None:
-            args += [flag, str(value)]
-    if not launch.clips:
-        args.append("--no-clips")
-    for item in launch.overrides:
-        args += ["--set", item]
-    return shlex.join(args)
+    return shlex.join(["cbrlhf", "run", "--api", api_url, "--env", exp.env, "--algo",
+                       exp.algorithm, "--out", f"{runs_dir}/{exp.name}", *launch.to_args()])
 
 
 class JobLauncher:

@@ -1,0 +1,79 @@
+"""The experiment flags of `cbrlhf train` and `cbrlhf run`, made from ExperimentOptions
+(services/run_options.py): the options are declared there once, and this adapter turns the
+model's fields into typer options."""
+
+from __future__ import annotations
+
+import inspect
+import typing
+from collections.abc import Callable
+from typing import Annotated
+
+import typer
+from pydantic import ValidationError
+
+from services.run_options import ExperimentOptions
+
+
+def _flag(name: str, field) -> inspect.Parameter:
+    """A typer option for one field: --name (--set for the overrides)."""
+    help_text = field.description
+    if name == "overrides":
+        option = typer.Option("--set", help=help_text)
+        annotation, default = list[str] | None, None
+    else:
+        option = typer.Option(f"--{name.replace('_', '-')}", help=help_text)
+        annotation, default = field.annotation, field.default
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                             annotation=Annotated[annotation, option])
+
+
+# Flags every experiment command has beside ExperimentOptions: which task and algorithm
+# (a sweep's axes, an experiment record's fields) and where torch runs.
+COMMON_FLAGS = [
+    inspect.Parameter("env", inspect.Parameter.KEYWORD_ONLY, default="Swimmer", annotation=Annotated[
+        str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")]),
+    inspect.Parameter("algo", inspect.Parameter.KEYWORD_ONLY, default="cb-rlhf", annotation=Annotated[
+        str, typer.Option(help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")]),
+    inspect.Parameter("device", inspect.Parameter.KEYWORD_ONLY, default="auto", annotation=Annotated[
+        str, typer.Option(help="Where torch runs: auto (cuda when available), cpu or cuda.")]),
+]
+
+
+def experiment_flags(fail: Callable[[str], None]):
+    """Give a typer command the experiment flags (COMMON_FLAGS and ExperimentOptions'); it
+    receives `cfg`, the validated ExperimentConfig, and `options`. A value that cannot work
+    ends the command with `fail(message)`, never a traceback."""
+    from cbrlhf_core.config import ConfigError
+
+    def decorate(command):
+        signature = inspect.signature(command)
+        hints = typing.get_type_hints(command, include_extras=True)  # "from __future__" strings
+        own = [p.replace(annotation=hints.get(p.name, p.annotation),
+                         kind=inspect.Parameter.KEYWORD_ONLY)
+               for p in signature.parameters.values() if p.name not in ("cfg", "options")]
+        flags = COMMON_FLAGS + [_flag(n, f) for n, f in ExperimentOptions.model_fields.items()]
+
+        def wrapper(**kwargs):
+            values = {n: kwargs.pop(n) for n in ExperimentOptions.model_fields}
+            values["overrides"] = values["overrides"] or []
+            env, algo, device = (kwargs.pop(n) for n in ("env", "algo", "device"))
+            try:
+                options = ExperimentOptions(**values)
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                where = str(first["loc"][0]) if first["loc"] else "options"
+                flag = "--set" if where == "overrides" else f"--{where.replace('_', '-')}"
+                fail(f"{flag}: {first['msg'].removeprefix('Value error, ')}")
+            try:
+                cfg = options.config(env, algo, device=device)
+            except (ConfigError, ValueError) as exc:
+                fail(str(exc))
+            return command(cfg=cfg, options=options, **kwargs)
+
+        wrapper.__name__, wrapper.__doc__ = command.__name__, command.__doc__
+        wrapper.__signature__ = signature.replace(parameters=flags + own)
+        wrapper.__annotations__ = {p.name: p.annotation for p in flags + own}
+        return wrapper
+
+    return decorate

@@ -1,0 +1,64 @@
+"""The options of one experiment are declared once (services/run_options.py): the CLI's
+flags, the sweep file's keys, the launch body and the launcher's command line all agree."""
+
+import shlex
+
+import pytest
+import yaml
+from typer.main import get_command
+
+from services.cli import app
+from services.labeling import schemas
+from services.labeling.launcher import command_line
+from services.labeling.models import Experiment
+from services.run_options import ExperimentOptions
+from services.sweep import SweepError, load_sweep
+
+FLAGS = {"--env", "--algo", "--device", "--preset", "--steps", "--steps-per-iter",
+         "--labels-per-iter", "--seed", "--set"}
+
+
+def flags_of(name: str) -> set[str]:
+    command = get_command(app).commands[name]
+    return {opt for p in command.params for opt in p.opts}
+
+
+def test_train_and_run_share_the_experiment_flags_and_their_defaults():
+    assert FLAGS <= flags_of("train") and FLAGS <= flags_of("run")
+    defaults = {}
+    for name in ("train", "run"):
+        command = get_command(app).commands[name]
+        defaults[name] = {p.name: p.default for p in command.params if p.opts[0] in FLAGS}
+    assert defaults["train"] == defaults["run"] and defaults["train"]["preset"] == "demo"
+
+
+def test_the_launcher_command_line_parses_back_into_the_same_options():
+    launch = schemas.Launch(preset="test", steps=400, labels_per_iter=4, seed=3, workers=1,
+                            clips=False, overrides=["sac.lr=3e-4", "eval.episodes=2"])
+    exp = Experiment(id=1, name="x", env="Swimmer", algorithm="pebble")
+    args = shlex.split(command_line(exp, launch, "http://127.0.0.1:1", "/tmp/runs"))
+    assert args[:2] == ["cbrlhf", "run"] and "--no-clips" in args
+    parsed = get_command(app).commands["run"].make_context("run", args[2:])
+    back = ExperimentOptions(**{k: parsed.params[k] for k in ExperimentOptions.model_fields})
+    assert back == ExperimentOptions(**launch.model_dump(include=set(ExperimentOptions.model_fields)))
+    assert parsed.params["algo"] == "pebble" and parsed.params["workers"] == 1
+
+
+def test_a_sweep_file_holds_the_same_options(tmp_path):
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump({"algorithms": ["sac"], "envs": ["Swimmer"], "seeds": [0, 1],
+                                    "preset": "test", "steps": 400,
+                                    "overrides": ["eval.episodes=2"]}))
+    sweep = load_sweep(path)
+    assert sweep.options == ExperimentOptions(preset="test", steps=400,
+                                              overrides=["eval.episodes=2"])
+    assert [c.seed for c in sweep.configs()] == [0, 1]
+    assert all(c.eval.episodes == 2 and c.total_steps == 400 for c in sweep.configs())
+    path.write_text(yaml.safe_dump({"algorithms": ["sac"], "envs": ["Swimmer"], "seeds": [0],
+                                    "set": ["eval.episodes=2"]}))
+    with pytest.raises(SweepError, match="`set` is now `overrides`"):
+        load_sweep(path)
+    path.write_text(yaml.safe_dump({"algorithms": ["sac"], "envs": ["Swimmer"], "seeds": [0],
+                                    "preset": "huge"}))
+    with pytest.raises(SweepError, match="unknown preset 'huge'"):
+        load_sweep(path)
