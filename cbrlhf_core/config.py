@@ -200,7 +200,7 @@ class EvalConfig:
 @dataclass
 class ExperimentConfig:
     env: str = "Swimmer"
-    algo: str = "cb-rlhf"
+    algorithm: str = "cb-rlhf"
     seed: int = 0
     total_steps: int = 100_000
     """Environment steps of the lower level over the whole run."""
@@ -227,7 +227,7 @@ class ExperimentConfig:
     @property
     def run_name(self) -> str:
         """The run's directory name wherever runs are stored: `{env}-{algo}-s{seed}`."""
-        return run_name(self.env, self.algo, self.seed)
+        return run_name(self.env, self.algorithm, self.seed)
 
     @property
     def iterations(self) -> int:
@@ -236,9 +236,9 @@ class ExperimentConfig:
     def validate(self) -> ExperimentConfig:
         from cbrlhf_core.algorithms import ALGORITHMS
 
-        if self.algo not in ALGORITHMS:
+        if self.algorithm not in ALGORITHMS:
             raise ConfigError(
-                f"unknown algorithm {self.algo!r}; choose one of {', '.join(ALGORITHMS)}"
+                f"unknown algorithm {self.algorithm!r}; choose one of {', '.join(ALGORITHMS)}"
             )
         positive = {
             "total_steps": self.total_steps,
@@ -313,7 +313,7 @@ def build_config(preset_name: str, env: str, algo: str, seed: int = 0, *,
     from cbrlhf_core.envs import get_task
 
     cfg = preset(preset_name)
-    cfg.env, cfg.algo, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
+    cfg.env, cfg.algorithm, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
     if steps is not None:
         cfg.total_steps = steps
     if steps_per_iter is not None:
@@ -393,6 +393,8 @@ def to_dict(cfg: Any) -> dict:
 
 
 def from_dict(data: dict) -> ExperimentConfig:
+    if "algo" in data and "algorithm" not in data:  # checkpoints written before the rename
+        data = {("algorithm" if k == "algo" else k): v for k, v in data.items()}
     cfg = ExperimentConfig()
     _fill(cfg, data, prefix="")
     return cfg

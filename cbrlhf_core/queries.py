@@ -30,8 +30,8 @@ def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], len
                    device: torch.device) -> PairBatch:
     """Pad clips to `length` (a step mask marks real steps) and encode labels with masks.
     One row per label: a pair answered by several annotators counts once per answer."""
-    by_id = {p.pair_id: p for p in pairs}
-    kept = [(by_id[lab.pair_id], lab) for lab in labels if lab.pair_id in by_id and not lab.empty]
+    by_id = {p.pair_key: p for p in pairs}
+    kept = [(by_id[lab.pair_key], lab) for lab in labels if lab.pair_key in by_id and not lab.empty]
     n = len(kept)
     obs_dim = kept[0][0].tau0.obs.shape[-1] if kept else 1
     act_dim = kept[0][0].tau0.actions.shape[-1] if kept else 1
@@ -97,7 +97,7 @@ class ReplayQueries:
             return cands
         # clips may be shorter than clip_length (early falls): pad, and mask the padding (the
         # labels are placeholders: only the clips are read here)
-        batch = pairs_to_batch(cands, [Label(p.pair_id, None, None, None, -1) for p in cands],
+        batch = pairs_to_batch(cands, [Label(p.pair_key, None, None, None, -1) for p in cands],
                                fb.clip_length, self.device)
         with torch.no_grad():
             j0 = (self.reward_model.members(batch.obs0, batch.act0) * batch.step0).sum(-1)

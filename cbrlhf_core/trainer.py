@@ -53,7 +53,7 @@ def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -
 
 
 class Trainer:
-    """One experiment: Algorithm 1 for the algorithm `cfg.algo` names.
+    """One experiment: Algorithm 1 for the algorithm `cfg.algorithm` names.
 
     Args:
         cfg: the whole configuration (validated here).
@@ -73,7 +73,7 @@ class Trainer:
                  rollout: RolloutFn | None = None, out_dir: str | Path | None = None,
                  on_iteration: Callable[[dict], None] | None = None):
         self.cfg = cfg.validate()
-        self.spec = ALGORITHMS[cfg.algo]
+        self.spec = ALGORITHMS[cfg.algorithm]
         self.feedback = feedback
         self.out_dir = Path(out_dir) if out_dir else None
         self.on_iteration = on_iteration

@@ -150,7 +150,7 @@ def train(
         trainer = Trainer.resume(checkpoint, oracle, out_dir=out_dir, on_iteration=on_iteration)
     else:
         trainer = Trainer(cfg, oracle, out_dir=out_dir, on_iteration=on_iteration)
-    console.print(f"{cfg.algo} on {cfg.env}: {cfg.iterations} outer iterations of "
+    console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations of "
                   f"{cfg.steps_per_iter} env steps, {cfg.feedback.pairs_per_iter} pairs each; "
                   f"device {trainer.device}; run directory {out_dir}")
     with progress:
@@ -165,13 +165,13 @@ def _print_results(history: list[dict], cfg, out_dir, extra: str) -> None:
     """The results table, the plots, and where everything is."""
     from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
 
-    table = Table(title=f"{cfg.algo} on {cfg.env} (seed {cfg.seed})")
+    table = Table(title=f"{cfg.algorithm} on {cfg.env} (seed {cfg.seed})")
     for _, name, _ in SUMMARY_COLUMNS:
         table.add_column(name, justify="right")
     for row in summary_rows(history):
         table.add_row(*row)
     console.print(table)
-    plot = write_plots(history, out_dir, title=f"{cfg.algo} on {cfg.env}")
+    plot = write_plots(history, out_dir, title=f"{cfg.algorithm} on {cfg.env}")
     console.print(f"metrics: {out_dir / 'metrics.jsonl'}  {extra}"
                   + (f"  plots: {plot}" if plot else ""))
 
@@ -404,7 +404,7 @@ def run(
     task = progress.add_task("outer iterations", total=cfg.iterations, status="starting")
 
     def on_start(h) -> None:
-        console.print(f"{cfg.algo} on {cfg.env}: {cfg.iterations} outer iterations, "
+        console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations, "
                       f"{cfg.feedback.pairs_per_iter} pairs each; labeling service {h.url} "
                       f"(experiment {h.experiment_id}); run directory {out_dir}")
         if h.annotator_token:

@@ -33,8 +33,10 @@ def _flag(name: str, field) -> inspect.Parameter:
 COMMON_FLAGS = [
     inspect.Parameter("env", inspect.Parameter.KEYWORD_ONLY, default="Swimmer", annotation=Annotated[
         str, typer.Option(help="Task: Walker2d, HalfCheetah, Hopper or Swimmer.")]),
-    inspect.Parameter("algo", inspect.Parameter.KEYWORD_ONLY, default="cb-rlhf", annotation=Annotated[
-        str, typer.Option(help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")]),
+    inspect.Parameter("algorithm", inspect.Parameter.KEYWORD_ONLY, default="cb-rlhf",
+                      annotation=Annotated[str, typer.Option(
+                          "--algorithm", "--algo",
+                          help="cb-rlhf, safe-rlhf, parl, pebble; the upper bounds sac, sac-lag.")]),
     inspect.Parameter("device", inspect.Parameter.KEYWORD_ONLY, default="auto", annotation=Annotated[
         str, typer.Option(help="Where torch runs: auto (cuda when available), cpu or cuda.")]),
 ]
@@ -57,7 +59,7 @@ def experiment_flags(fail: Callable[[str], None]):
         def wrapper(**kwargs):
             values = {n: kwargs.pop(n) for n in ExperimentOptions.model_fields}
             values["overrides"] = values["overrides"] or []
-            env, algo, device = (kwargs.pop(n) for n in ("env", "algo", "device"))
+            env, algorithm, device = (kwargs.pop(n) for n in ("env", "algorithm", "device"))
             try:
                 options = ExperimentOptions(**values)
             except ValidationError as exc:
@@ -66,7 +68,7 @@ def experiment_flags(fail: Callable[[str], None]):
                 flag = "--set" if where == "overrides" else f"--{where.replace('_', '-')}"
                 fail(f"{flag}: {first['msg'].removeprefix('Value error, ')}")
             try:
-                cfg = options.config(env, algo, device=device)
+                cfg = options.config(env, algorithm, device=device)
             except (ConfigError, ValueError) as exc:
                 fail(str(exc))
             return command(cfg=cfg, options=options, **kwargs)

@@ -85,7 +85,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
         me = boss.me()
         if me["role"] == "admin":
             admin_token = admin_token or target.token
-        exp = boss.find_or_create_experiment(out_dir.name, cfg.env, cfg.algo, json_safe(to_dict(cfg)),
+        exp = boss.find_or_create_experiment(out_dir.name, cfg.env, cfg.algorithm, json_safe(to_dict(cfg)),
                                              labels_per_query=settings.labels_per_query or 1)
         if admin_token:
             trainer_token = _token(boss, f"trainer-{exp['id']}", "trainer", [])

@@ -71,4 +71,4 @@ class TrajectoryPair:
     tau0: Trajectory
     tau1: Trajectory
     iteration: int
-    pair_id: str
+    pair_key: str

@@ -20,7 +20,7 @@ class Label:
     """Answers for one pair. y_r: 0 (tau0 better), 1 (tau1 better), 0.5 (equal), None (skip).
     y_c: 1 (tau0 SAFER), 0 (tau1 safer), 0.5, None. z0/z1: 1 violates, -1 does not, None."""
 
-    pair_id: str
+    pair_key: str
     y_r: float | None
     y_c: float | None
     z0: int | None

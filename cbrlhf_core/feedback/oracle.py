@@ -62,16 +62,16 @@ class SyntheticOracle:
         # y_c = 1 means tau0 is safer: "prefer" on negated costs ranks the safer clip higher,
         # and _prefer returns 1 when its second argument wins, so pass tau0 second.
         y_c = self._prefer(-c1, -c0, rng, allow_skip=False)  # skip is about uninformative rewards
-        return Label(pair.pair_id, y_r, y_c, self._violation(pair.tau0, rng),
+        return Label(pair.pair_key, y_r, y_c, self._violation(pair.tau0, rng),
                      self._violation(pair.tau1, rng), annotator="oracle")
 
-    def rng_for(self, pair_id: str) -> np.random.Generator:
+    def rng_for(self, pair_key: str) -> np.random.Generator:
         """Noise drawn from (seed, pair id) alone, so a pair gets the same answers whichever
         process labels it and in whatever order: the in-process and the HTTP oracle agree."""
-        return np.random.default_rng([self.seed, zlib.crc32(pair_id.encode()), 7])
+        return np.random.default_rng([self.seed, zlib.crc32(pair_key.encode()), 7])
 
     def label(self, pairs: Sequence[TrajectoryPair], iteration: int) -> list[Label]:
-        return [self.label_pair(p, self.rng_for(p.pair_id)) for p in pairs]
+        return [self.label_pair(p, self.rng_for(p.pair_key)) for p in pairs]
 
 
 # Named teachers for the command line (B-Pref's defaults where it has them; thresholds are

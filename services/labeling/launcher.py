@@ -15,7 +15,7 @@ JOB_STATUS = {"PENDING": "pending", "RUNNING": "running", "SUCCEEDED": "finished
 
 
 def command_line(exp: Experiment, launch: schemas.Launch, api_url: str, runs_dir: str) -> str:
-    return shlex.join(["cbrlhf", "run", "--api", api_url, "--env", exp.env, "--algo",
+    return shlex.join(["cbrlhf", "run", "--api", api_url, "--env", exp.env, "--algorithm",
                        exp.algorithm, "--out", f"{runs_dir}/{exp.name}", *launch.to_args()])
 
 

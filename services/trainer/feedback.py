@@ -68,7 +68,7 @@ class HttpFeedbackSource:
             return []
         started = time.monotonic()
         trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
-        keys = [f"{p.pair_id}/{side}" for p in pairs for side in (0, 1)]
+        keys = [f"{p.pair_key}/{side}" for p in pairs for side in (0, 1)]
         records = [self._register(tau, key, iteration) for tau, key in zip(trajectories, keys)]
         t_register = time.monotonic()
         self._upload_clips(records, trajectories)
@@ -77,7 +77,7 @@ class HttpFeedbackSource:
         for i, p in enumerate(pairs):
             t0, t1 = records[2 * i]["id"], records[2 * i + 1]["id"]
             q = {"experiment_id": self.experiment_id, "iteration": iteration,
-                 "pair_key": p.pair_id, "traj0_id": t0, "traj1_id": t1}
+                 "pair_key": p.pair_key, "traj0_id": t0, "traj1_id": t1}
             if self.labels_per_query is not None:
                 q["labels_wanted"] = self.labels_per_query
             queries.append(q)

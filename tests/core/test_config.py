@@ -5,10 +5,10 @@ from cbrlhf_core.config import ConfigError, apply_overrides, from_dict, preset, 
 
 def test_overrides_reach_nested_fields_with_types():
     cfg = apply_overrides(preset("test"), ["sac.lr=3e-4", "feedback.teacher.mistake=0.1",
-                                           "sac.hidden=64,64", "algo=parl",
+                                           "sac.hidden=64,64", "algorithm=parl",
                                            "cost.threshold=none", "sac.learn_temperature=false"])
     assert cfg.sac.lr == 3e-4 and cfg.feedback.teacher.mistake == 0.1
-    assert cfg.sac.hidden == (64, 64) and cfg.algo == "parl"
+    assert cfg.sac.hidden == (64, 64) and cfg.algorithm == "parl"
     assert cfg.cost.threshold is None and cfg.sac.learn_temperature is False
 
 

@@ -16,8 +16,8 @@ def clip(rewards, costs):
                       policy_version=0)
 
 
-def pair(r0, c0, r1, c1, pair_id="p"):
-    return TrajectoryPair(clip(r0, c0), clip(r1, c1), iteration=1, pair_id=pair_id)
+def pair(r0, c0, r1, c1, pair_key="p"):
+    return TrajectoryPair(clip(r0, c0), clip(r1, c1), iteration=1, pair_key=pair_key)
 
 
 def test_paper_rule():
@@ -50,14 +50,14 @@ def test_equal_and_skip_thresholds():
 
 def test_stochastic_teacher_follows_bradley_terry():
     oracle = SyntheticOracle(TeacherConfig(beta=1.0), seed=3)
-    labs = oracle.label([pair([0.0], [0], [1.0], [0], pair_id=f"p{i}") for i in range(4000)], 1)
+    labs = oracle.label([pair([0.0], [0], [1.0], [0], pair_key=f"p{i}") for i in range(4000)], 1)
     share = np.mean([lab.y_r for lab in labs])
     assert share == pytest.approx(1 / (1 + np.exp(-1.0)), abs=0.03)
 
 
 def test_noise_depends_on_the_pair_not_the_order():
     oracle = SyntheticOracle(TeacherConfig(beta=0.5, mistake=0.2), seed=5)
-    pairs = [pair([0.0], [0.3], [1.0], [0.1], pair_id=f"p{i}") for i in range(50)]
+    pairs = [pair([0.0], [0.3], [1.0], [0.1], pair_key=f"p{i}") for i in range(50)]
     forward = oracle.label(pairs, 1)
     backward = oracle.label(pairs[::-1], 2)[::-1]
     assert forward == backward

@@ -15,7 +15,7 @@ from cbrlhf_core.trainer import Trainer
 
 def tiny(algo: str, env: str = "Swimmer"):
     cfg = preset("test")
-    cfg.algo, cfg.env = algo, env
+    cfg.algorithm, cfg.env = algo, env
     return cfg
 
 

@@ -16,7 +16,7 @@ from services.trainer.feedback import HttpFeedbackSource
 def train_over_http(url: str, admin: LabelingClient, cfg: ExperimentConfig, name: str,
                     started: Callable[[int], None] | None = None) -> tuple[list[dict], int]:
     """(history, experiment id); `started(experiment id)` is called once the oracle runs."""
-    exp = admin.create_experiment(name, cfg.env, cfg.algo)["id"]
+    exp = admin.create_experiment(name, cfg.env, cfg.algorithm)["id"]
     trainer_client = LabelingClient(url, admin.create_annotator(f"{name}-trainer", "trainer")["token"])
     oracle_client = LabelingClient(url, admin.create_annotator(f"{name}-oracle", "oracle")["token"])
     stop = threading.Event()

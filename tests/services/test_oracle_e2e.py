@@ -62,8 +62,8 @@ def test_http_oracle_gives_the_core_oracles_labels(server):
 
     teacher = teacher_from_names(["stochastic", "mistake"])
     expected = SyntheticOracle(teacher, seed=3).label(pairs, 1)
-    strip = [(lab.pair_id, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in got]
-    assert strip == [(lab.pair_id, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in expected]
+    strip = [(lab.pair_key, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in got]
+    assert strip == [(lab.pair_key, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in expected]
     assert len({(lab.y_r, lab.y_c) for lab in got}) > 1 and {-1, 1} <= {lab.z0 for lab in got}
     assert {k: source.last_round[k] for k in ("wanted", "received", "timed_out")} == {
         "wanted": 40, "received": 40, "timed_out": False}
@@ -100,9 +100,9 @@ def test_concurrent_annotators_never_share_a_query(server):
     pairs = random_pairs(n, 1, np.random.default_rng(1))
     queries = []
     for p in pairs:
-        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_id}/0"))["id"]
-        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_id}/1"))["id"]
-        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_id,
+        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_key}/0"))["id"]
+        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_key}/1"))["id"]
+        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_key,
                         "traj0_id": t0, "traj1_id": t1})
     trainer.create_queries(queries)
     clients = [LabelingClient(server, admin.create_annotator(f"o{i}", "oracle")["token"])

@@ -14,7 +14,7 @@ from services.labeling.models import Experiment
 from services.run_options import ExperimentOptions
 from services.sweep import SweepError, load_sweep
 
-FLAGS = {"--env", "--algo", "--device", "--preset", "--steps", "--steps-per-iter",
+FLAGS = {"--env", "--algorithm", "--algo", "--device", "--preset", "--steps", "--steps-per-iter",
          "--labels-per-iter", "--seed", "--set"}
 
 
@@ -41,7 +41,7 @@ def test_the_launcher_command_line_parses_back_into_the_same_options():
     parsed = get_command(app).commands["run"].make_context("run", args[2:])
     back = ExperimentOptions(**{k: parsed.params[k] for k in ExperimentOptions.model_fields})
     assert back == ExperimentOptions(**launch.model_dump(include=set(ExperimentOptions.model_fields)))
-    assert parsed.params["algo"] == "pebble" and parsed.params["workers"] == 1
+    assert parsed.params["algorithm"] == "pebble" and parsed.params["workers"] == 1
 
 
 def test_a_sweep_file_holds_the_same_options(tmp_path):
