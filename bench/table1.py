@@ -106,10 +106,10 @@ def main() -> None:
     doc.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(out / "table.png", doc.with_suffix(".png"))
     opts = sweep.options
-    labels = opts.labels_per_iter * (opts.steps // opts.steps_per_iter) if opts.steps else None
+    labels = opts.pairs_per_iter * (opts.steps // opts.steps_per_iter) if opts.steps else None
     lines = [f"# Table 1 on a small budget (`{args.config}`)", "",
              f"Budget per run: {opts.steps:,} env steps in outer iterations of "
-             f"{opts.steps_per_iter:,}, {opts.labels_per_iter} labelled pairs per iteration "
+             f"{opts.steps_per_iter:,}, {opts.pairs_per_iter} labelled pairs per iteration "
              f"({labels} labels from the synthetic oracle), preset `{opts.preset}` "
              f"(SAC and the reward and cost models 64x64), overrides {opts.overrides}; "
              f"{len(sweep.seeds)} seeds; the paper used 1M env steps per run. "

@@ -9,7 +9,7 @@ envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
 seeds: [0, 1, 2]
 steps: 12000
 steps_per_iter: 4000
-labels_per_iter: 40
+pairs_per_iter: 40
 overrides: ["eval.episodes=10"]
 concurrency: 2
 workers_per_run: 1

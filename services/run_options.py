@@ -28,7 +28,7 @@ class ExperimentOptions(BaseModel):
     steps: int | None = Field(None, ge=1, le=10**9, description="Total environment steps.")
     steps_per_iter: int | None = Field(None, ge=1, le=10**9,
                                        description="Environment steps per outer iteration.")
-    labels_per_iter: int | None = Field(None, ge=1, le=100_000,
+    pairs_per_iter: int | None = Field(None, ge=1, le=100_000,
                                         description="Pairs labelled per outer iteration.")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Random seed.")
     overrides: list[Override] = Field(
@@ -47,7 +47,7 @@ class ExperimentOptions(BaseModel):
         """The validated configuration (raises ConfigError or ValueError with a message)."""
         return build_config(self.preset, env, algo, self.seed if seed is None else seed,
                             steps=self.steps, steps_per_iter=self.steps_per_iter,
-                            pairs_per_iter=self.labels_per_iter, overrides=self.overrides,
+                            pairs_per_iter=self.pairs_per_iter, overrides=self.overrides,
                             device=device)
 
     def to_args(self) -> list[str]:

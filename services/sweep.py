@@ -38,7 +38,7 @@ class Sweep:
     envs: list[str]
     seeds: list[int]
     options: ExperimentOptions = field(default_factory=ExperimentOptions)
-    """preset, steps, steps_per_iter, labels_per_iter, overrides: the file's top-level keys."""
+    """preset, steps, steps_per_iter, pairs_per_iter, overrides: the file's top-level keys."""
     concurrency: int = 2
     workers_per_run: int = 1
     cpus_per_worker: float = 0.5

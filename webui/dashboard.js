@@ -117,7 +117,7 @@ async function create(event) {
   const body = { name: f.get("name"), env: f.get("env"), algorithm: f.get("algorithm") };
   if (f.get("launch")) {
     body.launch = { preset: f.get("preset") };
-    for (const k of ["steps", "labels_per_iter"]) if (f.get(k)) body.launch[k] = Number(f.get(k));
+    for (const k of ["steps", "pairs_per_iter"]) if (f.get(k)) body.launch[k] = Number(f.get(k));
   }
   try {
     const exp = await Api.call("POST", "/experiments", body);

@@ -137,7 +137,7 @@ def test_compose_without_containers(tmp_path):
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         trainer = subprocess.run(
             [str(BIN / "cbrlhf"), "run", "--ray-address", cluster.address, "--api", api,
-             "--preset", "test", "--steps", "200", "--labels-per-iter", "4", "--workers", "2",
+             "--preset", "test", "--steps", "200", "--pairs-per-iter", "4", "--workers", "2",
              "--no-clips", "--out", str(tmp_path / "runs" / "compose")],
             env={**env, "CBRLHF_TOKEN": SECRETS["CBRLHF_TRAINER_TOKEN"]}, capture_output=True,
             text=True, timeout=600)

@@ -62,7 +62,7 @@ def wait_for(url: str, exp_id: int, states: set[str], timeout_s: float = 420) ->
 def test_launched_experiments_follow_their_ray_job(cluster_and_service):
     url, tmp = cluster_and_service
     body = {"name": "launched", "env": "Swimmer", "algorithm": "cb-rlhf",
-            "launch": {"preset": "test", "steps": 200, "labels_per_iter": 4, "workers": 1,
+            "launch": {"preset": "test", "steps": 200, "pairs_per_iter": 4, "workers": 1,
                        "clips": False}}
     r = httpx.post(url + "/api/v1/experiments", headers=H, json=body, timeout=60)
     assert r.status_code == 201, r.text

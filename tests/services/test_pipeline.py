@@ -97,7 +97,7 @@ def _db(path: Path):
 def test_cbrlhf_run_end_to_end(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run([CBRLHF, "run", "--preset", "test", "--steps", "400",
-                           "--labels-per-iter", "6", "--out", str(out), "--clip-size", "128"],
+                           "--pairs-per-iter", "6", "--out", str(out), "--clip-size", "128"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "cb-rlhf on Swimmer (seed 0)" in proc.stdout
@@ -176,7 +176,7 @@ def test_two_node_cluster_on_loopback(tmp_path):
             ray.shutdown()
         out = tmp_path / "run"
         proc = subprocess.run([CBRLHF, "run", "--ray-address", cluster.address, "--preset", "test",
-                               "--steps", "200", "--labels-per-iter", "4", "--out", str(out),
+                               "--steps", "200", "--pairs-per-iter", "4", "--out", str(out),
                                "--clip-size", "64"], capture_output=True, text=True, timeout=600,
                               env=cluster.env)
         assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -189,7 +189,7 @@ def test_two_node_cluster_on_loopback(tmp_path):
 def test_sweep_runs_a_grid_and_writes_the_table(tmp_path):
     spec = tmp_path / "tiny.yaml"
     spec.write_text("name: tiny\npreset: test\nalgorithms: [cb-rlhf, pebble]\nenvs: [Swimmer]\n"
-                    "seeds: [0, 1]\nsteps: 200\nlabels_per_iter: 4\nconcurrency: 2\n")
+                    "seeds: [0, 1]\nsteps: 200\npairs_per_iter: 4\nconcurrency: 2\n")
     out = tmp_path / "sweep"
     proc = subprocess.run([CBRLHF, "sweep", str(spec), "--out", str(out)], capture_output=True,
                           text=True, timeout=600)

@@ -15,7 +15,7 @@ from services.run_options import ExperimentOptions
 from services.sweep import SweepError, load_sweep
 
 FLAGS = {"--env", "--algorithm", "--algo", "--device", "--preset", "--steps", "--steps-per-iter",
-         "--labels-per-iter", "--seed", "--set"}
+         "--pairs-per-iter", "--seed", "--set"}
 
 
 def flags_of(name: str) -> set[str]:
@@ -33,7 +33,7 @@ def test_train_and_run_share_the_experiment_flags_and_their_defaults():
 
 
 def test_the_launcher_command_line_parses_back_into_the_same_options():
-    launch = schemas.Launch(preset="test", steps=400, labels_per_iter=4, seed=3, workers=1,
+    launch = schemas.Launch(preset="test", steps=400, pairs_per_iter=4, seed=3, workers=1,
                             clips=False, overrides=["sac.lr=3e-4", "eval.episodes=2"])
     exp = Experiment(id=1, name="x", env="Swimmer", algorithm="pebble")
     args = shlex.split(command_line(exp, launch, "http://127.0.0.1:1", "/tmp/runs"))
