@@ -18,6 +18,18 @@ from cbrlhf_core.config import PRESETS, ExperimentConfig, build_config
 Override = Annotated[str, Field(max_length=200, pattern=r"^[A-Za-z0-9_.]+=[^\s;&|`$]*$")]
 
 
+def one_of(kind: str, choices):
+    """A field validator: the value must be one of `choices` ("unknown preset 'x'; choose
+    one of ...")."""
+
+    def check(v: str) -> str:
+        if v not in choices:
+            raise ValueError(f"unknown {kind} {v!r}; choose one of {', '.join(choices)}")
+        return v
+
+    return check
+
+
 class ExperimentOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -35,12 +47,7 @@ class ExperimentOptions(BaseModel):
         default_factory=list, max_length=100,
         description="Any setting as key=value, e.g. sac.lr=3e-4 (the flag --set, repeatable).")
 
-    @field_validator("preset")
-    @classmethod
-    def _known_preset(cls, v: str) -> str:
-        if v not in PRESETS:
-            raise ValueError(f"unknown preset {v!r}; choose one of {', '.join(PRESETS)}")
-        return v
+    _known_preset = field_validator("preset")(one_of("preset", PRESETS))
 
     def config(self, env: str, algo: str, seed: int | None = None,
                device: str = "auto") -> ExperimentConfig:

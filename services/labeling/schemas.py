@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.envs.mujoco_tasks import TASKS
 from services.labeling.core.security import ROLES
-from services.run_options import ExperimentOptions
+from services.run_options import ExperimentOptions, one_of
 
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:@ -]*$")]
 Key = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:/-]+$")]
@@ -96,19 +96,8 @@ class ExperimentCreate(Request):
     launch: Launch | None = Field(None, description="Also start it on the Ray cluster the "
                                                     "service is configured with.")
 
-    @field_validator("env")
-    @classmethod
-    def _known_env(cls, v: str) -> str:
-        if v not in TASKS:
-            raise ValueError(f"unknown env {v!r}; choose one of {', '.join(TASKS)}")
-        return v
-
-    @field_validator("algorithm")
-    @classmethod
-    def _known_algorithm(cls, v: str) -> str:
-        if v not in ALGORITHMS:
-            raise ValueError(f"unknown algorithm {v!r}; choose one of {', '.join(ALGORITHMS)}")
-        return v
+    _known_env = field_validator("env")(one_of("env", TASKS))
+    _known_algorithm = field_validator("algorithm")(one_of("algorithm", ALGORITHMS))
 
 
 class ExperimentUpdate(Request):
