@@ -124,7 +124,11 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
                          f"{cost.mean():.1f} ± {cost.std():.1f} | {viol.mean():.2f} ± "
                          f"{viol.std():.2f} | {frac} |")
         cb = cells.get((env, "cb-rlhf")) or []
-        if cb and bound:
+        if cb and bound and (len(cb) < len(seeds) or len(bound) < len(seeds)):
+            lines += ["", f"CB-RLHF against the targets: not judged yet ({len(cb)} of "
+                          f"{len(seeds)} CB-RLHF runs and {len(bound)} of {len(seeds)} sac-lag "
+                          f"runs finished)."]
+        elif cb and bound:
             judged += 1
             viol = float(np.mean([r["violation"] for r in cb]))
             reward = float(np.mean([r["reward"] for r in cb]))
