@@ -80,6 +80,55 @@ def final(h: list[dict]) -> dict | None:
     return evaluated[-1] if evaluated else None
 
 
+CURVES = (("eval/reward_return", "GT reward return"), ("eval/cost_return", "GT cost return"),
+          ("eval/violation_rate", "violation rate"), ("lagrange/lambda", "lambda"))
+
+
+def finished(out: Path, env: str, algo: str, seed: int, overrides: list[str]) -> list[dict]:
+    """The run's history if it ran to its last iteration, else []."""
+    h = history(run_dir(out, env, algo, seed))
+    return h if h and h[-1]["iteration"] >= iterations_of(env, algo, overrides) else []
+
+
+def plot_curves(out: Path, envs: list[str], algos: list[str], seeds: list[int],
+                overrides: list[str]) -> Path:
+    """One row per env: each metric over env steps, the mean over finished seeds with a band
+    of one standard deviation (the cost on a log scale: the unconstrained runs reach 10^4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(envs), len(CURVES), figsize=(4.2 * len(CURVES), 3.0 * len(envs)),
+                             squeeze=False)
+    for row, env in zip(axes, envs):
+        for ax, (key, title) in zip(row, CURVES):
+            for algo in algos:
+                runs = [[(m["env_steps"], m[key]) for m in finished(out, env, algo, s, overrides)
+                         if key in m] for s in seeds]
+                runs = [r for r in runs if r]
+                if not runs:
+                    continue
+                n = min(len(r) for r in runs)
+                x = np.array([p[0] for p in runs[0][:n]])
+                y = np.array([[p[1] for p in r[:n]] for r in runs])
+                line = ax.plot(x, y.mean(0), marker="o", ms=3, label=f"{algo} ({len(runs)})")[0]
+                ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.15,
+                                color=line.get_color())
+            ax.set_title(f"{env}: {title}", fontsize=10)
+            ax.set_xlabel("env steps")
+            if key == "eval/cost_return":
+                ax.set_yscale("symlog", linthresh=1.0)
+            ax.grid(alpha=0.3)
+        if row[0].get_legend_handles_labels()[0]:
+            row[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = REPORT.with_suffix(".png")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
            overrides: list[str]) -> int:
     cells, lines, met, judged = {}, [], 0, 0
@@ -87,10 +136,8 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
         for algo in algos:
             runs = []
             for seed in seeds:
-                h = history(run_dir(out, env, algo, seed))
-                last = final(h)
-                complete = bool(h) and h[-1]["iteration"] >= iterations_of(env, algo, overrides)
-                if last is not None and complete:
+                last = final(finished(out, env, algo, seed, overrides))
+                if last is not None:
                     runs.append({"seed": seed, "reward": last["eval/reward_return"],
                                  "cost": last["eval/cost_return"],
                                  "violation": last["eval/violation_rate"],
@@ -151,6 +198,8 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
                              f"{r['violation']:.2f} | {r['lambda']:.2f} | {r['labels']} |")
         lines.append("")
     REPORT.parent.mkdir(parents=True, exist_ok=True)
+    lines += ["![learning curves, mean ± std over seeds](learning-medium.png)", ""]
+    plot_curves(out, envs, algos, seeds, overrides)
     REPORT.write_text("\n".join(lines) + "\n")
     REPORT.with_suffix(".json").write_text(json.dumps(
         {"machine": machine.describe(), "overrides": overrides,
