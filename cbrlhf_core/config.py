@@ -195,6 +195,9 @@ class EvalConfig:
     max_steps: int = 1000
     every: int = 1
     """Evaluate every this many outer iterations (the last iteration is always evaluated)."""
+    sampled: bool = True
+    """Also evaluate the policy by sampling its actions, as the paper does (`eval_sampled/*`);
+    `eval/*` is the deterministic policy (the mean action), which the tables show."""
 
 
 @dataclass

@@ -86,6 +86,7 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)
 
         self.env = make_experiment_env(cfg)
+        self.eval_env = make_experiment_env(cfg)  # evaluation never touches the training episode
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
         nq, nv = (len(x) for x in self.env.get_state())
@@ -303,7 +304,7 @@ class Trainer:
             metrics["diag/train_j_c_hat"] = self._j_c_hat()
             metrics["diag/train_j_c_gt"] = self._j_c_hat("c_gt")  # the same measure, true cost
         if k % self.cfg.eval.every == 0 or k == self.cfg.iterations:
-            metrics.update(self._evaluate())
+            metrics.update(self._evaluate(k))
         metrics.update({"time/inner_s": t_inner - t0, "time/feedback_s": t_feedback - t_inner,
                         "time/upper_s": t_upper - t_feedback,
                         "time/iteration_s": time.perf_counter() - t0})
@@ -318,16 +319,30 @@ class Trainer:
             self.on_iteration(metrics)
         return metrics
 
-    def _evaluate(self) -> dict:
-        episodes = run_episodes(
-            self.env, lambda o: self.sac.act(o, deterministic=True), self.cfg.eval.episodes,
-            self.cfg.eval.max_steps, seed=10_000_019 + self.cfg.seed)
+    def _evaluate(self, k: int) -> dict:
+        """The deterministic policy (`eval/*`) and, with `eval.sampled`, the sampled one
+        (`eval_sampled/*`), on the same evaluation seeds; the sampled actions come from a
+        generator of their own, so evaluating never shifts the training's random numbers."""
+        ev, seed = self.cfg.eval, 10_000_019 + self.cfg.seed
+        actor = self.sac.actor
+        episodes = run_episodes(self.eval_env, lambda o: self.sac.act(o, deterministic=True),
+                                ev.episodes, ev.max_steps, seed=seed)
         out = summarize(episodes)
         if self.cost_model is not None:
             learned = [worst_clip_cost(self.cost_model, e.obs, e.actions,
                                        self.cfg.feedback.clip_length, self.cfg.sac.gamma,
                                        self.device) for e in episodes]
             out.update(cost_agreement(np.asarray(learned), np.asarray([e.cost for e in episodes])))
+        if ev.sampled:
+            gen = torch.Generator(device=self.device).manual_seed(seed + k)
+
+            @torch.no_grad()
+            def sampled(obs):
+                o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+                return actor.sample(o, generator=gen)[0][0].cpu().numpy()
+
+            runs = run_episodes(self.eval_env, sampled, ev.episodes, ev.max_steps, seed=seed)
+            out.update({k.replace("eval/", "eval_sampled/"): v for k, v in summarize(runs).items()})
         return out
 
     def run(self) -> list[dict]:
@@ -337,6 +352,7 @@ class Trainer:
 
     def close(self) -> None:
         self.env.close()
+        self.eval_env.close()
         closer = getattr(self.rollout, "close", None)
         if closer is not None:
             closer()

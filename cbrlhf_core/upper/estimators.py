@@ -45,6 +45,14 @@ def assign_flat_grad(params: list[Tensor], flat: Tensor) -> None:
         offset += n
 
 
+def loss_stats(f: Tensor, parts: dict[str, Tensor], with_cost: bool) -> dict[str, float]:
+    """F, L_r (eq. 3) and L_c (eq. 4) of one batch, as logged."""
+    out = {"F": float(-f.detach().mean()), "L_r": float(-parts["f_r"].detach().mean())}
+    if with_cost:
+        out["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
+    return out
+
+
 def _successor_weights(T: int, gamma: float, like: Tensor) -> Tensor:
     """w_t = sum_{h<=t} gamma^(t-h): how often step t's reward gradient enters sum_h M(s_h,a_h)."""
     t = torch.arange(T, dtype=like.dtype, device=like.device)
@@ -82,11 +90,12 @@ def estimate_upper_terms(
     like = onpolicy.y_r
 
     f_on, parts = log_likelihood(onpolicy, reward_model, cost_model, gamma)
-    f_direct = f_on if direct is None else log_likelihood(direct, reward_model, cost_model, gamma)[0]
+    f_direct, parts_direct = ((f_on, parts) if direct is None else
+                              log_likelihood(direct, reward_model, cost_model, gamma))
     surrogate = -f_direct.mean()
-    stats = {"F": float(-f_direct.detach().mean()), "L_r": float(-parts["f_r"].detach().mean())}
-    if cost_model is not None:
-        stats["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
+    # each loss on a stated batch: the direct term's minibatch, and the fresh pairs ("_fresh")
+    stats = {**loss_stats(f_direct, parts_direct, cost_model is not None),
+             **{f"{k}_fresh": v for k, v in loss_stats(f_on, parts, cost_model is not None).items()}}
 
     has_critic = onpolicy.adv_c0 is not None
     grad_F_lambda = 0.0

@@ -4,6 +4,9 @@ Each strategy fills the `.grad` of the reward and cost models' parameters for on
 step and reports what it measured; the trainer owns the loop around it (the step sizes
 alpha_k, beta_k, the label window, the optimisers). `AlgorithmSpec.upper_step` names one:
 
+Every step logs F, L_r and L_c on the labelled minibatch of its direct term; the hypergradient
+also logs them on the iteration's fresh pairs (`F_fresh`, `L_r_fresh`, `L_c_fresh`).
+
 - `BradleyTerryStep`: the direct gradient of F = L_r + L_c (eq. 3-5) on a minibatch of labels
   -- PEBBLE and Safe RLHF;
 - `HypergradientStep`: F through the soft-optimal policy and, with a cost model, through the
@@ -20,7 +23,7 @@ from torch import nn
 from cbrlhf_core.config import UpperConfig
 from cbrlhf_core.losses import PairBatch, log_likelihood
 from cbrlhf_core.lower.sac import LagrangianSAC
-from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms
+from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms, loss_stats
 from cbrlhf_core.upper.hypergradient import SUBDIFFERENTIAL, combine
 
 
@@ -36,10 +39,7 @@ class BradleyTerryStep:
     def gradients(self, direct: PairBatch) -> dict[str, float]:
         f, parts = log_likelihood(direct, self.reward_model, self.cost_model, self.gamma)
         (-f.mean()).backward()
-        stats = {"F": float(-f.detach().mean()), "L_r": float(-parts["f_r"].detach().mean())}
-        if self.cost_model is not None:
-            stats["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
-        return stats
+        return loss_stats(f, parts, self.cost_model is not None)
 
     def summary(self, steps: int) -> dict[str, float]:
         return {}

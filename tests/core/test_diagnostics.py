@@ -77,3 +77,22 @@ def test_recent_clip_costs_stay_inside_episodes_and_take_the_worst_window():
     worst, _, steps = buf.recent_clip_costs(3, length=2, gamma=1.0)
     assert worst.tolist() == pytest.approx([-2.0]) and steps.tolist() == [3]
     assert math.isclose(float(buf.recent_clip_costs(0, 2, 1.0)[0].numel()), 0)
+
+
+def test_upper_losses_are_logged_on_the_batch_their_name_says():
+    from cbrlhf_core.losses import log_likelihood
+    from cbrlhf_core.models.networks import StateActionModel
+    from cbrlhf_core.upper.estimators import estimate_upper_terms
+
+    torch.manual_seed(0)
+    reward, cost = StateActionModel(1, 1, (8,)), StateActionModel(1, 1, (8,))
+    direct = batch_of([2.0, -1.0], [-3.0, 1.0], y_r=[0, 1], y_c=[0, 1], z0=[1, -1], z1=[-1, 1])
+    fresh = batch_of([0.5, 4.0, -2.0], [1.0, -4.0, 2.0], y_r=[1, 0, 0], y_c=[1, 1, 0],
+                     z0=[1, 1, -1], z1=[-1, 1, 1])
+    _, stats = estimate_upper_terms(fresh, reward, cost, alpha=0.2, lam=0.0, gamma=0.99, j_c=-1.0,
+                                    score_estimator="lambda-only", direct=direct)
+    for batch, suffix in ((direct, ""), (fresh, "_fresh")):
+        f, parts = log_likelihood(batch, reward, cost, 0.99)
+        assert stats[f"F{suffix}"] == pytest.approx(float(-f.mean()))
+        assert stats[f"L_r{suffix}"] == pytest.approx(float(-parts["f_r"].mean()))
+        assert stats[f"L_c{suffix}"] == pytest.approx(float(-(parts["f_c"] + parts["f_z"]).mean()))

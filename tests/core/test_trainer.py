@@ -212,3 +212,21 @@ def test_a_label_window_without_labels_falls_back_to_all_labels():
     out = trainer._upper_update(3, empty)
     trainer.close()
     assert np.isfinite(out["upper/F"])
+
+
+def test_evaluation_reports_both_policies_and_never_shifts_training():
+    runs = {}
+    for sampled in (False, True):
+        cfg = tiny("safe-rlhf")
+        cfg.eval.sampled = sampled
+        trainer = Trainer(cfg, SyntheticOracle(seed=0))
+        runs[sampled] = drop_times(trainer.run())
+        assert trainer.eval_env is not trainer.env
+        trainer.close()
+    last = runs[True][-1]
+    for key in ("return", "violation_rate", "reward_return", "cost_return"):
+        assert f"eval_sampled/{key}" in last and f"eval/{key}" in last
+    assert not any(k.startswith("eval_sampled/") for k in runs[False][-1])
+    # the sampled evaluation draws from a generator of its own: training is unchanged
+    same = [{k: v for k, v in m.items() if not k.startswith("eval_sampled/")} for m in runs[True]]
+    assert same == runs[False]
