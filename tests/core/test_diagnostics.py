@@ -92,7 +92,8 @@ def test_upper_losses_are_logged_on_the_batch_their_name_says():
     _, stats = estimate_upper_terms(fresh, reward, cost, alpha=0.2, lam=0.0, gamma=0.99, j_c=-1.0,
                                     score_estimator="lambda-only", direct=direct)
     for batch, suffix in ((direct, ""), (fresh, "_fresh")):
-        f, parts = log_likelihood(batch, reward, cost, 0.99)
+        with torch.no_grad():
+            f, parts = log_likelihood(batch, reward, cost, 0.99)
         assert stats[f"F{suffix}"] == pytest.approx(float(-f.mean()))
         assert stats[f"L_r{suffix}"] == pytest.approx(float(-parts["f_r"].mean()))
         assert stats[f"L_c{suffix}"] == pytest.approx(float(-(parts["f_c"] + parts["f_z"]).mean()))
