@@ -3,11 +3,13 @@ preset, several seeds, in-process runs of `cbrlhf train` (no Ray, no HTTP), and 
 
     python bench/learning.py [--envs HalfCheetah Swimmer --seeds 0 1 2
                               --algos sac-lag cb-rlhf safe-rlhf pebble --jobs 2
-                              --out runs/learning-medium] [--report-only]
+                              --out bench/results/learning-medium] [--report-only]
 
 Each run has its own directory OUT/<env>-<algo>-s<seed> with metrics.jsonl and a checkpoint
 after every outer iteration; an interrupted benchmark started again resumes each unfinished run
-from its checkpoint and skips finished ones, so nothing done is redone. Runs go in the order
+from its checkpoint and skips finished ones, so nothing done is redone. The metrics of finished
+runs are kept in the repository (the checkpoints are not), so a fresh clone reports them and
+runs only what is missing. Runs go in the order
 given (envs, then seeds, then algorithms), so the first cells to finish are complete rows.
 
 The report, docs/results/learning-medium.md (and .json beside it), is made from the run
@@ -62,7 +64,9 @@ def one_run(out: Path, env: str, algo: str, seed: int, overrides: list[str]) -> 
     done = history(path)
     if done and done[-1]["iteration"] >= iterations_of(env, algo, overrides):
         return f"{path.name}: finished before"
-    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algo", algo, "--preset",
+    if done and not (path / "checkpoint.pt").exists():  # a partial run without its checkpoint
+        (path / "metrics.jsonl").unlink()  # (e.g. a fresh clone) starts over
+    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", algo, "--preset",
            PRESET, "--seed", str(seed), "--out", str(path), "--set", "torch_threads=1"]
     for item in overrides:
         cmd += ["--set", item]
@@ -220,7 +224,9 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="a setting for every run, key=value (repeatable)")
-    parser.add_argument("--out", type=Path, default=ROOT / "runs/learning-medium")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/learning-medium",
+                        help="run directories; their metrics.jsonl are kept in the repository, "
+                             "their checkpoints are not")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
     if not args.report_only:
