@@ -79,6 +79,27 @@ def one_run(out: Path, env: str, algo: str, seed: int, overrides: list[str]) -> 
     return f"{path.name}: {'finished' if rc == 0 else f'failed (exit {rc}, see train.log)'}"
 
 
+def sampled_eval(path: Path) -> dict | None:
+    """The final policy of a finished run evaluated by sampling its actions, as the paper
+    evaluates (eval_sampled/*), from its checkpoint; kept in OUT/<run>/eval_sampled.json."""
+    kept = path / "eval_sampled.json"
+    if kept.exists():
+        return json.loads(kept.read_text())
+    if not (path / "checkpoint.pt").exists():
+        return None
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.feedback import SyntheticOracle
+    from cbrlhf_core.trainer import Trainer
+
+    trainer = Trainer.resume(path / "checkpoint.pt", SyntheticOracle())
+    trainer.cfg.eval.sampled = True
+    out = {k: v for k, v in trainer._evaluate(trainer.iteration).items()
+           if k.startswith("eval_sampled/")}
+    trainer.close()
+    kept.write_text(json.dumps(out))
+    return out
+
+
 def final(h: list[dict]) -> dict | None:
     evaluated = [m for m in h if "eval/reward_return" in m]
     return evaluated[-1] if evaluated else None
@@ -142,11 +163,16 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
             for seed in seeds:
                 last = final(finished(out, env, algo, seed, overrides))
                 if last is not None:
+                    if "eval_sampled/reward_return" not in last:  # runs from before it was logged
+                        last = {**last, **(sampled_eval(run_dir(out, env, algo, seed)) or {})}
                     runs.append({"seed": seed, "reward": last["eval/reward_return"],
                                  "cost": last["eval/cost_return"],
                                  "violation": last["eval/violation_rate"],
                                  "lambda": last.get("lagrange/lambda", 0.0),
                                  "labels": last.get("labels/used", 0),
+                                 "sampled_reward": last.get("eval_sampled/reward_return"),
+                                 "sampled_cost": last.get("eval_sampled/cost_return"),
+                                 "sampled_violation": last.get("eval_sampled/violation_rate"),
                                  "env_steps": last["env_steps"]})
             cells[(env, algo)] = runs
     lines += ["# Learning on the `medium` preset", "",
@@ -195,13 +221,32 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
                           f"GT reward {reward:.0f} against 50 % of sac-lag's "
                           f"{REWARD_FRACTION * bound_reward:.0f} "
                           f"({'met' if reward_ok else 'not met'})."]
-        lines += ["", "Every run (final evaluation):", "",
-                  "| algorithm | seed | GT reward | GT cost | violation | lambda | labels |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        sampled = [(algo, [r for r in cells[(env, algo)] if r["sampled_reward"] is not None])
+                   for algo in algos]
+        if any(runs for _, runs in sampled):
+            lines += ["", "The same final policies evaluated by sampling their actions (the "
+                          "paper's evaluation):", "",
+                      "| algorithm | runs | GT reward return | GT cost return | violation rate |",
+                      "| --- | --- | --- | --- | --- |"]
+            for algo, runs in sampled:
+                if runs:
+                    rew, cost, viol = (np.array([r[f"sampled_{k}"] for r in runs])
+                                       for k in ("reward", "cost", "violation"))
+                    lines.append(f"| {algo} | {len(runs)} | {rew.mean():.0f} ± {rew.std():.0f} | "
+                                 f"{cost.mean():.1f} ± {cost.std():.1f} | {viol.mean():.2f} ± "
+                                 f"{viol.std():.2f} |")
+        lines += ["", "Every run (final evaluation; deterministic, then sampled):", "",
+                  "| algorithm | seed | GT reward | GT cost | violation | lambda | labels | "
+                  "sampled: reward / cost / violation |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for algo in algos:
             for r in cells[(env, algo)]:
+                extra = ("–" if r["sampled_reward"] is None else
+                         f"{r['sampled_reward']:.0f} / {r['sampled_cost']:.1f} / "
+                         f"{r['sampled_violation']:.2f}")
                 lines.append(f"| {algo} | {r['seed']} | {r['reward']:.0f} | {r['cost']:.1f} | "
-                             f"{r['violation']:.2f} | {r['lambda']:.2f} | {r['labels']} |")
+                             f"{r['violation']:.2f} | {r['lambda']:.2f} | {r['labels']} | "
+                             f"{extra} |")
         lines.append("")
     REPORT.parent.mkdir(parents=True, exist_ok=True)
     lines += ["![learning curves, mean ± std over seeds](learning-medium.png)", ""]

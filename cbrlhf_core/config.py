@@ -395,9 +395,16 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# settings renamed since checkpoints were first written: (section, old, new)
+_RENAMED = ((None, "algo", "algorithm"), ("upper", "steps_per_iter", "updates_per_iter"))
+
+
 def from_dict(data: dict) -> ExperimentConfig:
-    if "algo" in data and "algorithm" not in data:  # checkpoints written before the rename
-        data = {("algorithm" if k == "algo" else k): v for k, v in data.items()}
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for section, old, new in _RENAMED:  # so that older checkpoints still load
+        where = data if section is None else data.get(section)
+        if isinstance(where, dict) and old in where and new not in where:
+            where[new] = where.pop(old)
     cfg = ExperimentConfig()
     _fill(cfg, data, prefix="")
     return cfg

@@ -61,3 +61,11 @@ def test_bad_dual_and_hypergradient_settings_are_refused(override):
 def test_a_bad_cost_is_refused_by_validate_with_its_reason(override, message):
     with pytest.raises(ConfigError, match=message):
         apply_overrides(preset("test"), [override]).validate()
+
+
+def test_a_configuration_saved_before_the_renames_still_loads():
+    old = to_dict(preset("test"))
+    old["algo"] = old.pop("algorithm")
+    old["upper"]["steps_per_iter"] = old["upper"].pop("updates_per_iter")
+    cfg = from_dict(old)
+    assert cfg.algorithm == "cb-rlhf" and cfg.upper.updates_per_iter == preset("test").upper.updates_per_iter
