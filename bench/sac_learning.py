@@ -2,7 +2,7 @@
 algorithm: lambda = 0, ground-truth reward) and SB3's SAC with identical hyperparameters, on
 HalfCheetah and Hopper, 3 seeds each, in one run.
 
-    python bench/sac_learning.py [--steps 30000 --seeds 0 1 2 --envs HalfCheetah Hopper
+    python bench/sac_learning.py [--steps 20000 --seeds 0 1 2 --envs HalfCheetah Hopper
                                   --jobs 2 --out bench/results/sac_learning]
 
 Hyperparameters (both): 256x256 networks, lr 1e-3, batch 100, gamma 0.99, tau 0.005, target
@@ -90,7 +90,7 @@ def one_run(impl: str, env: str, seed: int, steps: int, out: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=30_000)
+    parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--envs", nargs="+", default=["HalfCheetah", "Hopper"])
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time (one core each)")
