@@ -54,7 +54,7 @@ bench-hypergrad: install
 	$(PY) bench/hypergrad.py
 
 # Learning parity of our SAC with Stable-Baselines3's (HalfCheetah, Hopper, 3 seeds each,
-# ~25 min on 2 cores; resumes an interrupted run)
+# ~15 min on 2 cores at 20k steps; resumes an interrupted run)
 bench-sac-learning: install
 	$(PY) -m pip install -q -e '.[dev,bench]'
 	$(PY) bench/sac_learning.py
