@@ -59,8 +59,3 @@ def summarize(episodes: list[Episode]) -> dict[str, float]:
         "eval/episode_length": float(np.mean([e.length for e in episodes])),
         "eval/episodes": float(len(episodes)),
     }
-
-
-def evaluate(env: ConstrainedEnv, policy: Policy, episodes: int, max_steps: int,
-             seed: int) -> dict[str, float]:
-    return summarize(run_episodes(env, policy, episodes, max_steps, seed))

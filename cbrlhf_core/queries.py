@@ -23,7 +23,6 @@ from cbrlhf_core.feedback.base import Label
 from cbrlhf_core.losses import PairBatch
 
 RolloutFn = Callable[[dict, int, Sequence[int]], list[Trajectory]]
-QUERY_KINDS = ("current-policy", "replay", "replay-disagreement")
 
 
 def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], length: int,

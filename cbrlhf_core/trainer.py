@@ -41,8 +41,6 @@ from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, 
 from cbrlhf_core.rollout import LocalRollout, make_experiment_env
 from cbrlhf_core.upper.steps import make_upper_step
 
-__all__ = ["Trainer", "knn_entropy_reward", "pairs_to_batch"]
-
 
 def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -> torch.Tensor:
     """PEBBLE's unsupervised reward: log distance to the k-th nearest stored state (a particle
@@ -179,8 +177,7 @@ class Trainer:
         """sum_{h<L} gamma^h: J_c of an L-step clip over it is a per-step cost."""
         if self.cfg.lagrange.estimator == "critic":
             return 1.0  # the critic's J_c is not a clip's: the dual step takes it as it is
-        g, length = self.cfg.sac.gamma, self.cfg.feedback.clip_length
-        return float(length) if g == 1.0 else (1 - g**length) / (1 - g)
+        return sum(self.cfg.sac.gamma**h for h in range(self.cfg.feedback.clip_length))
 
     @property
     def _dual_active(self) -> bool:

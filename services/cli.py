@@ -114,7 +114,7 @@ def envs(
 
 
 @app.command()
-@experiment_flags(lambda message: _fail(message))
+@experiment_flags(_fail)
 def train(
     cfg: ExperimentConfig,
     options: ExperimentOptions,
@@ -347,7 +347,7 @@ def oracle(
 
 # ------------------------------------------------------------------ the pipeline on Ray
 @app.command()
-@experiment_flags(lambda message: _fail(message))
+@experiment_flags(_fail)
 def run(
     cfg: ExperimentConfig,
     options: ExperimentOptions,

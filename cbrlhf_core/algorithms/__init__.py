@@ -66,4 +66,3 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "sac-lag": AlgorithmSpec("sac-lag", learns_cost=False, lagrangian=True, queries="none",
                              upper_step="none", ground_truth=True),
 }
-UPPER_BOUNDS = tuple(name for name, spec in ALGORITHMS.items() if spec.ground_truth)

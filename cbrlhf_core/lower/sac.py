@@ -233,13 +233,6 @@ class LagrangianSAC:
         a, _ = self.actor.sample(o)
         return self.q_values(self.critic, o, a)[COST].view(samples, -1).mean(0)
 
-    @torch.no_grad()
-    def dual_step(self, start_obs: Tensor) -> float:
-        """The dual step with J_c_hat from the cost critic at `start_obs`; returns J_c_hat."""
-        j_c = float(self.cost_value(start_obs).mean())
-        self.dual_update(j_c)
-        return j_c
-
     def dual_update(self, j_c: float) -> None:
         """lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max): a projected step on the dual,
         dG/dlambda = -J_c(pi) (Danskin)."""

@@ -43,22 +43,25 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
 
 def test_dual_step_moves_lambda_with_the_sign_of_the_cost():
     cfg = tiny("cb-rlhf")
+    cfg.lagrange.estimator = "critic"  # J_c_hat from the cost critic at start states
     trainer = Trainer(cfg, SyntheticOracle())
+    trainer.start_obs = [np.zeros(8, np.float32)] * 8
     sac = trainer.sac
-    start = torch.zeros(8, 8)
-    with torch.no_grad():
-        sac.critic.layers[-1].bias[COST].fill_(5.0)  # Q_c > 0: the constraint is violated
-        sac.critic.layers[-1].weight[COST].zero_()
+
+    def step_with_critic_bias(bias: float) -> float:
+        with torch.no_grad():
+            sac.critic.layers[-1].bias[COST].fill_(bias)
+            sac.critic.layers[-1].weight[COST].zero_()
+        j_c = trainer._j_c_hat()
+        sac.dual_update(j_c / trainer._clip_discount_mass)  # 1 for the critic
+        return j_c
+
     sac.lam = 0.0
-    assert sac.dual_step(start) == pytest.approx(5.0)
+    assert step_with_critic_bias(5.0) == pytest.approx(5.0)  # Q_c > 0: violated
     assert sac.lam == pytest.approx(cfg.lagrange.lr * 5.0)
-    with torch.no_grad():
-        sac.critic.layers[-1].bias[COST].fill_(-100.0)  # strictly feasible: lambda goes to 0
-    sac.dual_step(start)
+    step_with_critic_bias(-100.0)  # strictly feasible: lambda goes to 0
     assert sac.lam == 0.0
-    with torch.no_grad():
-        sac.critic.layers[-1].bias[COST].fill_(1e9)
-    sac.dual_step(start)
+    step_with_critic_bias(1e9)
     assert sac.lam == cfg.lagrange.lambda_max and sac.lambda_capped
     trainer.close()
 
