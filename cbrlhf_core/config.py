@@ -110,8 +110,8 @@ class ModelConfig:
     normalize_obs: bool = True
     """Standardise observations with the replay buffer's mean and std, refreshed before every
     upper-level update. Beyond the paper: fitted to 150 HalfCheetah labels, it raised the
-    learned reward's per-step correlation with the true reward from 0.47 to 0.58 (600 labels:
-    0.61 to 0.75; docs/learning.md)."""
+    learned reward's per-step correlation with the true reward from 0.25 to 0.63 (600 labels:
+    0.56 to 0.65; `python bench/reward_fit.py`, docs/learning.md)."""
 
 
 @dataclass
