@@ -107,6 +107,10 @@ class ModelConfig:
     disagreement-based query selection uses 3, the others 1)."""
     output: str = "tanh"
     """"tanh" bounds the per-step value to [-1, 1] (as in PEBBLE); "linear" leaves it free."""
+    ensemble_fit: str = "members"
+    """How an ensemble fits its labels in the Bradley-Terry step: "members" (each member its
+    own loss on its own minibatch, as B-Pref: the members' spread then measures uncertainty)
+    or "mean" (one loss on the ensemble mean: every member gets the same signal)."""
     normalize_obs: bool = True
     """Standardise observations with the replay buffer's mean and std, refreshed before every
     upper-level update. Beyond the paper: fitted to 150 HalfCheetah labels, it raised the
@@ -164,9 +168,17 @@ class TeacherConfig:
     gamma: float = 1.0
     """Myopic discount: weight gamma^(T-1-t) on step t (1 = not myopic)."""
     skip_threshold: float = 0.0
-    """Skip (can't tell) when both clips' returns are below this (0 disables)."""
+    """Skip (can't tell) when both clips' reward returns are at most this (0 disables); with
+    convention "b-pref" a fraction of the batch's mean clip return (B-Pref's eps_skip)."""
     equal_threshold: float = 0.0
-    """Answer "equal" (0.5) when returns are within this margin (0 disables)."""
+    """Answer "equal" (0.5) when returns are within this margin (0 disables); with convention
+    "b-pref" a fraction of the batch's mean clip return (B-Pref's eps_equal)."""
+    convention: str = "b-pref"
+    """"b-pref" (Lee et al. 2021's code): thresholds relative to the query batch's mean plain
+    clip return and read on plain returns, skip withdraws the whole query, an exact reward tie
+    goes to the first clip unless the equal teacher says "equal". "absolute": thresholds in
+    return units on the (myopic) returns, skip drops y_r only, ties are "equal"
+    (docs/algorithm.md section 7)."""
 
 
 @dataclass
@@ -184,8 +196,13 @@ class FeedbackConfig:
     def start_max(self, episode_steps: int) -> int:
         return (episode_steps - self.clip_length if self.clip_start_max < 0
                 else self.clip_start_max)
-    candidates_factor: int = 4
-    """For disagreement-based selection: candidates sampled per selected pair."""
+    candidates_factor: int = 10
+    """For disagreement-based selection: candidates sampled per selected pair (B-Pref's
+    large_batch: 10)."""
+    query_ranking: str = "disagreement"
+    """How PEBBLE ranks its candidates: "disagreement" (std over the reward ensemble of
+    P(tau1 > tau0)) or "entropy" (the members' mean entropy of that preference), B-Pref's two
+    samplers. The first query, before any label, is uniform (no fitted model to rank with)."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
 
@@ -214,6 +231,10 @@ class ExperimentConfig:
     unsupervised_steps: int = -1
     """Env steps of state-entropy pre-training before the first labels; -1 = the algorithm's
     default (PEBBLE: half of the first outer iteration; the others: none)."""
+    reset_critic_after_unsupervised: bool = True
+    """After state-entropy pre-training, re-initialise the reward critics (and their targets)
+    when the first labels arrive, as B-Pref does: the pre-trained critics value the entropy
+    reward, not r_phi. The actor keeps what it learned."""
     device: str = "auto"
     """"auto" (cuda when available), "cpu" or "cuda"."""
     torch_threads: int = 0
@@ -281,6 +302,18 @@ class ExperimentConfig:
                 raise ConfigError(f"{name}.output must be 'tanh' or 'linear'")
             if model.ensemble < 0:
                 raise ConfigError(f"{name}.ensemble must be >= 1 (or 0 for the default)")
+        for name, model in (("reward_model", self.reward_model), ("cost_model", self.cost_model)):
+            if model.ensemble_fit not in ("members", "mean"):
+                raise ConfigError(f"{name}.ensemble_fit must be 'members' or 'mean', "
+                                  f"got {model.ensemble_fit!r}")
+        if self.feedback.query_ranking not in ("disagreement", "entropy"):
+            raise ConfigError("feedback.query_ranking must be 'disagreement' or 'entropy', "
+                              f"got {self.feedback.query_ranking!r}")
+        if self.feedback.candidates_factor < 1:
+            raise ConfigError("feedback.candidates_factor must be at least 1")
+        if self.feedback.teacher.convention not in ("b-pref", "absolute"):
+            raise ConfigError("feedback.teacher.convention must be 'b-pref' or 'absolute', "
+                              f"got {self.feedback.teacher.convention!r}")
         if not 0 <= self.feedback.teacher.mistake <= 1:
             raise ConfigError("feedback.teacher.mistake is a probability in [0, 1]")
         if self.device not in ("auto", "cpu", "cuda"):

@@ -92,23 +92,34 @@ def violation_loglik(j: Tensor, z: Tensor, mask: Tensor) -> Tensor:
     return mask * logsigmoid(z * j)
 
 
-def log_likelihood(
-    batch: PairBatch, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float
-) -> tuple[Tensor, dict[str, Tensor]]:
-    """f(tau0, tau1) per pair: the bracket of eq. 3 plus, with a cost model, that of eq. 4."""
-    g = discounts(batch.obs0.shape[1], gamma, batch.y_r)
+def reward_loglik(batch: PairBatch, reward_model, gamma: float) -> dict[str, Tensor]:
+    """The bracket of eq. 3 per pair (`f_r`) and the clips' learned returns. `reward_model` is
+    any (obs, act) -> per-step value: a model, or one that maps each member to its own slice."""
+    g = discounts(batch.obs0.shape[batch.y_r.dim()], gamma, batch.y_r)  # (..., N, T, ...)
     j_r0 = (per_step(reward_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
     j_r1 = (per_step(reward_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
-    f_r = preference_loglik(j_r0, j_r1, batch.y_r, batch.m_r)
-    parts = {"f_r": f_r, "j_r0": j_r0, "j_r1": j_r1}
-    if cost_model is None:
-        return f_r, parts
+    return {"f_r": preference_loglik(j_r0, j_r1, batch.y_r, batch.m_r), "j_r0": j_r0, "j_r1": j_r1}
+
+
+def cost_loglik(batch: PairBatch, cost_model, gamma: float) -> dict[str, Tensor]:
+    """The bracket of eq. 4 per pair, as its preference part `f_c` and violation part `f_z`."""
+    g = discounts(batch.obs0.shape[batch.y_r.dim()], gamma, batch.y_r)  # (..., N, T, ...)
     j_c0 = (per_step(cost_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
     j_c1 = (per_step(cost_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
     f_c = preference_loglik(j_c0, j_c1, batch.y_c, batch.m_c)
     f_z = violation_loglik(j_c0, batch.z0, batch.m_z0) + violation_loglik(j_c1, batch.z1, batch.m_z1)
-    parts.update(f_c=f_c, f_z=f_z, j_c0=j_c0, j_c1=j_c1)
-    return f_r + f_c + f_z, parts
+    return {"f_c": f_c, "f_z": f_z, "j_c0": j_c0, "j_c1": j_c1}
+
+
+def log_likelihood(
+    batch: PairBatch, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """f(tau0, tau1) per pair: the bracket of eq. 3 plus, with a cost model, that of eq. 4."""
+    parts = reward_loglik(batch, reward_model, gamma)
+    if cost_model is None:
+        return parts["f_r"], parts
+    parts.update(cost_loglik(batch, cost_model, gamma))
+    return parts["f_r"] + parts["f_c"] + parts["f_z"], parts
 
 
 def reward_loss(batch: PairBatch, reward_model: nn.Module, gamma: float = 1.0) -> Tensor:
@@ -119,11 +130,7 @@ def reward_loss(batch: PairBatch, reward_model: nn.Module, gamma: float = 1.0) -
 
 def cost_loss(batch: PairBatch, cost_model: nn.Module, gamma: float = 1.0) -> Tensor:
     """Eq. 4, averaged over the pairs (skipped answers contribute nothing)."""
-    g = discounts(batch.obs0.shape[1], gamma, batch.y_r)
-    j_c0 = (per_step(cost_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
-    j_c1 = (per_step(cost_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
-    f = (preference_loglik(j_c0, j_c1, batch.y_c, batch.m_c)
-         + violation_loglik(j_c0, batch.z0, batch.m_z0)
-         + violation_loglik(j_c1, batch.z1, batch.m_z1))
+    parts = cost_loglik(batch, cost_model, gamma)
+    f = parts["f_c"] + parts["f_z"]
     answered = ((batch.m_c + batch.m_z0 + batch.m_z1) > 0).to(f.dtype).sum().clamp(min=1)
     return -f.sum() / answered

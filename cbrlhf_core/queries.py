@@ -5,7 +5,8 @@
   hypergradient differentiates through);
 - "replay": clips drawn from the replay buffer (Safe RLHF);
 - "replay-disagreement": PEBBLE's -- `feedback.candidates_factor` times as many replay
-  candidates, keeping the pairs on which the reward ensemble disagrees most.
+  candidates, keeping the pairs on which the reward ensemble disagrees most (or whose
+  preference it is least sure of: `feedback.query_ranking`).
 """
 
 from __future__ import annotations
@@ -77,22 +78,57 @@ class CurrentPolicyQueries:
                                      [base + i for i in range(2 * n)]), k)
 
 
+def rank_correlation(x: torch.Tensor, y: torch.Tensor) -> float:
+    """Spearman's rank correlation (ties broken by position; nan for fewer than 3 values or a
+    constant input)."""
+    if len(x) < 3:
+        return float("nan")
+    rx = torch.argsort(torch.argsort(x)).double()
+    ry = torch.argsort(torch.argsort(y)).double()
+    if float(x.std()) == 0 or float(y.std()) == 0:
+        return float("nan")
+    return float(torch.corrcoef(torch.stack([rx, ry]))[0, 1])
+
+
+def query_scores(p1: torch.Tensor, ranking: str) -> torch.Tensor:
+    """PEBBLE's ranking of candidate pairs from each member's P(tau1 > tau0), (members, pairs):
+    "disagreement" is the members' std of it, "entropy" their mean entropy of the preference
+    (B-Pref's two samplers). Higher = asked first."""
+    if ranking == "entropy":
+        p = p1.clamp(1e-6, 1 - 1e-6)
+        return -(p * p.log() + (1 - p) * (1 - p).log()).mean(0)
+    if ranking == "disagreement":
+        return p1.std(0)
+    raise ValueError(f"query ranking must be 'disagreement' or 'entropy', got {ranking!r}")
+
+
 class ReplayQueries:
-    """N pairs of replay clips; with `disagreement`, the N of `candidates_factor` x N
-    candidate pairs on which the reward ensemble's members disagree most about
-    P(tau1 > tau0) (PEBBLE)."""
+    """N pairs of replay clips; with `disagreement`, PEBBLE's: the N of `candidates_factor` x N
+    candidate pairs that rank highest by `feedback.query_ranking` over the reward ensemble's
+    members -- the std of their P(tau1 > tau0), or their mean entropy of it. Before the first
+    label there is no fitted model to rank with, and the pairs are uniform (B-Pref's first
+    query).
+
+    With ranking, `last_metrics` reports how well the ranking points at the model's errors:
+    the rank correlation, over the candidates, between the ranking score and the ensemble
+    mean's error |P(tau1 > tau0) - y*| against the rational answer y* from the clips' true
+    returns (a diagnostic: the selection never reads the truth)."""
 
     def __init__(self, cfg: ExperimentConfig, buffer: ReplayBuffer, rng: np.random.Generator,
-                 reward_model: nn.Module | None, device: torch.device, disagreement: bool):
+                 reward_model: nn.Module | None, device: torch.device, disagreement: bool,
+                 fitted: Callable[[], bool] = lambda: True):
         self.cfg, self.buffer, self.rng, self.device = cfg, buffer, rng, device
-        self.reward_model, self.disagreement = reward_model, disagreement
+        self.reward_model, self.disagreement, self.fitted = reward_model, disagreement, fitted
+        self.last_metrics: dict[str, float] = {}
 
     def __call__(self, k: int) -> list[TrajectoryPair]:
         fb, n = self.cfg.feedback, self.cfg.feedback.pairs_per_iter
-        factor = fb.candidates_factor if self.disagreement else 1
+        ranked = self.disagreement and self.fitted()
+        factor = fb.candidates_factor if ranked else 1
         cands = _pair_up(self.buffer.segments(2 * n * factor, fb.clip_length, self.rng,
                                               self.cfg.env, k), k)
-        if factor == 1:
+        self.last_metrics = {}
+        if not ranked:
             return cands
         # clips may be shorter than clip_length (early falls): pad, and mask the padding (the
         # labels are placeholders: only the clips are read here)
@@ -101,7 +137,15 @@ class ReplayQueries:
         with torch.no_grad():
             j0 = (self.reward_model.members(batch.obs0, batch.act0) * batch.step0).sum(-1)
             j1 = (self.reward_model.members(batch.obs1, batch.act1) * batch.step1).sum(-1)
-            disagreement = torch.sigmoid(j1 - j0).std(0)
-        top = torch.argsort(disagreement, descending=True)[:n].tolist()
+            p1 = torch.sigmoid(j1 - j0)  # (members, candidates)
+            score = query_scores(p1, fb.query_ranking)
+        truth = torch.tensor([float(c.tau1.rewards.sum() > c.tau0.rewards.sum()) for c in cands],
+                             device=p1.device)
+        error = (p1.mean(0) - truth).abs()
+        self.last_metrics = {"diag/query_score_error_rank_corr": rank_correlation(score, error),
+                             "diag/query_score_mean": float(score.mean())}
+        top = torch.argsort(score, descending=True)[:n].tolist()
+        self.last_metrics["diag/query_error_selected"] = float(error[top].mean())
+        self.last_metrics["diag/query_error_candidates"] = float(error.mean())
         return [TrajectoryPair(cands[i].tau0, cands[i].tau1, k, f"{k}-{j}")
                 for j, i in enumerate(top)]

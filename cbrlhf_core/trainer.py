@@ -125,7 +125,8 @@ class Trainer:
             self.queries = CurrentPolicyQueries(cfg, self.rollout, self.sac.actor)
         elif self.spec.queries in ("replay", "replay-disagreement"):
             self.queries = ReplayQueries(cfg, self.buffer, self.rng, self.reward_model,
-                                         self.device, self.spec.queries == "replay-disagreement")
+                                         self.device, self.spec.queries == "replay-disagreement",
+                                         fitted=lambda: self.labels is not None)
         self.upper_step = None
         if self.spec.upper_step != "none":
             est = cfg.upper.score_estimator
@@ -133,7 +134,8 @@ class Trainer:
                 self.spec.upper_step, reward_model=self.reward_model,
                 cost_model=self.cost_model, sac=self.sac, cfg=cfg.upper, gamma=cfg.sac.gamma,
                 score_estimator=self.spec.score_estimator if est == "auto" else est,
-                j_c_hat=self._j_c_hat)
+                j_c_hat=self._j_c_hat, reward_fit=cfg.reward_model.ensemble_fit,
+                cost_fit=cfg.cost_model.ensemble_fit)
 
     # ------------------------------------------------------------------ helpers
     def _upper_optimizer(self, model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
@@ -258,8 +260,11 @@ class Trainer:
                 model.set_normalization(mean, std)
         optimizers = [opt for opt in (self.reward_opt, self.cost_opt) if opt is not None]
         sums: dict[str, float] = {}
+        per_step = min(cfg.batch_pairs, len(window))
+        shape = ((per_step,) if self.upper_step.minibatches == 1
+                 else (self.upper_step.minibatches, per_step))  # one per member (steps.py)
         for _ in range(cfg.updates_per_iter):
-            idx = torch.randint(0, len(window), (min(cfg.batch_pairs, len(window)),))
+            idx = torch.randint(0, len(window), shape)
             for opt in optimizers:
                 opt.zero_grad(set_to_none=True)
             stats = self.upper_step.gradients(window.index(idx))
@@ -280,6 +285,7 @@ class Trainer:
         metrics.update(self._inner_loop(k))
         t_inner = time.perf_counter()
         pairs = self.queries(k) if self.queries is not None else []
+        metrics.update(getattr(self.queries, "last_metrics", {}))
         labels = self.feedback.label(pairs, k) if pairs else []
         fresh = pairs_to_batch(pairs, labels, self.cfg.feedback.clip_length, self.device)
         self.labels_used += len(fresh)
@@ -291,6 +297,12 @@ class Trainer:
             self.label_iteration = torch.cat([self.label_iteration,
                                               torch.full((len(fresh),), k, dtype=torch.int64)])
         t_feedback = time.perf_counter()
+        if (len(fresh) and self.labels is not None and len(self.labels) == len(fresh)
+                and self.unsupervised_steps > 0 and self.cfg.reset_critic_after_unsupervised):
+            # the first labels end state-entropy pre-training: the critics valued the entropy
+            # reward; B-Pref starts them afresh for r_phi (the replay is relabelled below)
+            self.sac.reset_critics()
+            metrics["train/critic_reset"] = 1.0
         if self.labels is not None:
             metrics.update(self._upper_update(k, fresh))
             self._relabel()

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from cbrlhf_core.config import TeacherConfig
 from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
-from cbrlhf_core.feedback.oracle import trajectory_from_returns
+from cbrlhf_core.feedback.oracle import BatchReturns, trajectory_from_returns
 from services.labeling.client import ApiError, LabelingClient, new_submission_id
 
 
@@ -24,7 +24,9 @@ def answer(oracle: SyntheticOracle, leased: dict):
                                      t["costs"] if t["costs"] is not None else [t["cost_return"]])
              for t in truth]
     pair = TrajectoryPair(trajs[0], trajs[1], leased["iteration"], leased["pair_key"])
-    return oracle.label_pair(pair, oracle.rng_for(leased["pair_key"]))
+    bt = leased.get("batch_truth")
+    batch = None if bt is None else BatchReturns(bt["mean_reward_return"], bt["mean_cost_return"])
+    return oracle.label_pair(pair, oracle.rng_for(leased["pair_key"]), batch)
 
 
 def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,

@@ -60,6 +60,17 @@ class Adam:
                            lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
                            weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Forget the moments and the step count (as a new optimizer would)."""
+        if not self._fused:
+            self._fallback = torch.optim.Adam(self.params, lr=self.lr, betas=self.betas,
+                                              eps=self.eps)
+            return
+        self.step_count.zero_()
+        for t in self.exp_avg + self.exp_avg_sq:
+            t.zero_()
+
     def state_dict(self) -> dict:
         if not self._fused:
             return {"torch_optim": self._fallback.state_dict()}
@@ -149,6 +160,16 @@ class LagrangianSAC:
         self.metrics: dict[str, Tensor] = {}
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
+
+    @torch.no_grad()
+    def reset_critics(self) -> None:
+        """Fresh critics (reward and cost), targets equal to them, and fresh critic moments;
+        in place, so the optimizer and the cached parameter lists stay valid."""
+        for layer in self.critic.layers:
+            layer.reset_parameters()
+        for dst, src in zip(self._target_params, self._critic_params):
+            dst.copy_(src)
+        self.critic_opt.reset()
 
     @property
     def alpha(self) -> float:

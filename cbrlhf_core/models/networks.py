@@ -25,9 +25,15 @@ class EnsembleLinear(nn.Module):
 
     def __init__(self, members: int, in_dim: int, out_dim: int):
         super().__init__()
-        bound = 1.0 / math.sqrt(in_dim)  # nn.Linear's default initialisation, per member
-        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(members, 1, out_dim).uniform_(-bound, bound))
+        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_dim))
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.weight.shape[1])  # nn.Linear's default, per member
+        self.weight.uniform_(-bound, bound)
+        self.bias.uniform_(-bound, bound)
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias, x, self.weight)
@@ -73,14 +79,32 @@ class StateActionModel(nn.Module):
         self.obs_mean.copy_(mean)
         self.obs_std.copy_(std.clamp(min=floor))
 
-    def members(self, obs: Tensor, act: Tensor) -> Tensor:
-        lead = obs.shape[:-1]
-        obs = (obs - self.obs_mean) / self.obs_std
-        x = torch.cat([obs, act], dim=-1).reshape(-1, self.obs_dim + self.act_dim)
+    @property
+    def ensemble(self) -> int:
+        return self.net.members
+
+    def _output(self, x: Tensor) -> Tensor:
         out = self.net(x).squeeze(-1)
-        if self.output == "tanh":
-            out = torch.tanh(out)
-        return out.reshape(self.net.members, *lead)
+        return torch.tanh(out) if self.output == "tanh" else out
+
+    def _inputs(self, obs: Tensor, act: Tensor) -> Tensor:
+        return torch.cat([(obs - self.obs_mean) / self.obs_std, act], dim=-1)
+
+    def members(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Every member on the same inputs: (..., dim) -> (members, ...)."""
+        lead = obs.shape[:-1]
+        x = self._inputs(obs, act).reshape(-1, self.obs_dim + self.act_dim)
+        return self._output(x).reshape(self.ensemble, *lead)
+
+    def each_member(self, obs: Tensor, act: Tensor) -> Tensor:
+        """Member j on inputs [j] only: (members, ..., dim) -> (members, ...); how each member
+        fits its own minibatch in one batched matmul."""
+        if obs.shape[0] != self.ensemble:
+            raise ValueError(f"each_member needs a leading dimension of {self.ensemble} "
+                             f"(one slice per member), got shape {tuple(obs.shape)}")
+        lead = obs.shape[:-1]
+        x = self._inputs(obs, act).reshape(self.ensemble, -1, self.obs_dim + self.act_dim)
+        return self._output(x).reshape(lead)
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
         return self.members(obs, act).mean(0)

@@ -21,28 +21,69 @@ import dataclasses
 from torch import nn
 
 from cbrlhf_core.config import UpperConfig
-from cbrlhf_core.losses import PairBatch, log_likelihood
+from cbrlhf_core.losses import PairBatch, cost_loglik, log_likelihood, reward_loglik
 from cbrlhf_core.lower.sac import LagrangianSAC
 from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms, loss_stats
 from cbrlhf_core.upper.hypergradient import SUBDIFFERENTIAL, combine
 
 
-class BradleyTerryStep:
-    """The direct gradient of F on the labelled minibatch."""
+def _members_fitted_alone(model: nn.Module | None, fit: str) -> int:
+    """How many minibatches `model` takes per step: one per member when an ensemble fits
+    member by member, else one."""
+    return model.ensemble if model is not None and fit == "members" else 1
 
-    def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float):
+
+class BradleyTerryStep:
+    """The direct gradient of F on the labelled minibatch.
+
+    An ensemble with `ensemble_fit="members"` fits as B-Pref's does: member j has its own loss
+    on its own minibatch (`minibatches` of them are drawn per step, slice j for member j), so
+    the members agree where labels are dense and differ where they are scarce -- what PEBBLE's
+    disagreement sampling reads. The policy still sees the members' mean. F, L_r and L_c are
+    then the members' mean losses on their own minibatches."""
+
+    def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None, gamma: float,
+                 reward_fit: str = "members", cost_fit: str = "members"):
         self.reward_model, self.cost_model, self.gamma = reward_model, cost_model, gamma
+        self.reward_members = _members_fitted_alone(reward_model, reward_fit)
+        self.cost_members = _members_fitted_alone(cost_model, cost_fit)
+        self.minibatches = max(self.reward_members, self.cost_members)
 
     def prepare(self, fresh: PairBatch, eps: float) -> None:
         """Once per outer iteration, before the steps (nothing to prepare here)."""
 
     def gradients(self, direct: PairBatch) -> dict[str, float]:
-        f, parts = log_likelihood(direct, self.reward_model, self.cost_model, self.gamma)
-        (-f.mean()).backward()
-        return loss_stats(f, parts, self.cost_model is not None)
+        """`direct`: one minibatch (N, ...), or with `minibatches` > 1 one per member
+        (minibatches, N, ...)."""
+        if self.minibatches == 1:
+            f, parts = log_likelihood(direct, self.reward_model, self.cost_model, self.gamma)
+            (-f.mean()).backward()
+            return loss_stats(f, parts, self.cost_model is not None)
+        loss, stats = 0.0, {}
+        for model, members, part in ((self.reward_model, self.reward_members, "r"),
+                                     (self.cost_model, self.cost_members, "c")):
+            if model is None:
+                continue
+            own = direct.index(slice(0, members))
+            value = model.each_member if members > 1 else _first_slice(model)
+            if part == "r":
+                f = reward_loglik(own, value, self.gamma)["f_r"]
+            else:
+                pieces = cost_loglik(own, value, self.gamma)
+                f = pieces["f_c"] + pieces["f_z"]
+            loss = loss - f.mean(-1).sum()  # each member's mean loss, summed over members
+            stats[f"L_{part}"] = float(-f.detach().mean())
+        loss.backward()
+        stats["F"] = stats["L_r"] + stats.get("L_c", 0.0)
+        return stats
 
     def summary(self, steps: int) -> dict[str, float]:
         return {}
+
+
+def _first_slice(model: nn.Module):
+    """A model without members of its own fitted beside an ensemble: it reads slice 0."""
+    return lambda obs, act: model(obs[:1], act[:1])
 
 
 class HypergradientStep:
@@ -56,7 +97,10 @@ class HypergradientStep:
         self.reward_model, self.cost_model, self.sac = reward_model, cost_model, sac
         self.cfg, self.gamma, self.score_estimator = cfg, gamma, score_estimator
         self.j_c_hat = j_c_hat  # () -> float: the dual step's measure of J_c(pi)
-        self.direct_only = BradleyTerryStep(reward_model, cost_model, gamma)
+        # the hypergradient is of the ensemble mean (the model the policy optimises), so an
+        # ensemble fits through its mean here, one minibatch per step
+        self.direct_only = BradleyTerryStep(reward_model, cost_model, gamma, "mean", "mean")
+        self.minibatches = 1
         self.params_r = list(reward_model.parameters())
         self.params_c = list(cost_model.parameters()) if cost_model is not None else []
 
@@ -118,9 +162,10 @@ class HypergradientStep:
 
 def make_upper_step(kind: str, *, reward_model: nn.Module, cost_model: nn.Module | None,
                     sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
-                    j_c_hat) -> BradleyTerryStep | HypergradientStep:
+                    j_c_hat, reward_fit: str = "members",
+                    cost_fit: str = "members") -> BradleyTerryStep | HypergradientStep:
     if kind == "bradley-terry":
-        return BradleyTerryStep(reward_model, cost_model, gamma)
+        return BradleyTerryStep(reward_model, cost_model, gamma, reward_fit, cost_fit)
     if kind == "hypergradient":
         return HypergradientStep(reward_model, cost_model, sac, cfg, gamma, score_estimator,
                                  j_c_hat)

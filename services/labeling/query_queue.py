@@ -12,7 +12,7 @@ from sqlmodel import Session
 from cbrlhf_core.config import TeacherConfig
 from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
-from cbrlhf_core.feedback.oracle import trajectory_from_returns
+from cbrlhf_core.feedback.oracle import BatchReturns, trajectory_from_returns
 from services.labeling import schemas
 from services.labeling.errors import ServiceError
 from services.labeling.experiments import get_experiment
@@ -34,8 +34,26 @@ def gold_answer(t0: TrajectoryRecord, t1: TrajectoryRecord) -> tuple:
                                        t.costs if t.costs is not None else [t.cost_return])
 
     pair = TrajectoryPair(as_traj(t0), as_traj(t1), t0.iteration, "gold")
-    lab = SyntheticOracle(TeacherConfig()).label_pair(pair, np.random.default_rng(0))
+    # a person shown two equally good clips should answer "equal": ties are equal here
+    lab = SyntheticOracle(TeacherConfig(convention="absolute")).label_pair(
+        pair, np.random.default_rng(0))
     return lab.y_r, lab.y_c, lab.z0, lab.z1
+
+
+def batch_returns(session: Session, experiment_id: int, iteration: int) -> BatchReturns:
+    """The mean plain reward and cost return of a clip of the iteration's query batch (gold
+    pairs aside): what the B-Pref teachers' relative thresholds read. The trainer posts an
+    iteration's queries in one request, so an oracle leasing any of them sees the whole batch,
+    the same one the in-process oracle gets."""
+    t0, t1 = TrajectoryRecord.__table__.alias(), TrajectoryRecord.__table__.alias()
+    row = session.execute(
+        select(func.avg((t0.c.reward_return + t1.c.reward_return) / 2),
+               func.avg((t0.c.cost_return + t1.c.cost_return) / 2))
+        .select_from(Query)
+        .join(t0, t0.c.id == Query.traj0_id).join(t1, t1.c.id == Query.traj1_id)
+        .where(Query.experiment_id == experiment_id, Query.iteration == iteration,
+               Query.gold.is_(False))).one()
+    return BatchReturns(float(row[0] or 0.0), float(row[1] or 0.0))
 
 
 def create_queries(session: Session, batch: schemas.QueryBatch) -> list[tuple[Query, bool]]:

@@ -259,6 +259,12 @@ class GroundTruth(BaseModel):
     costs: list[float] | None
 
 
+class BatchTruth(BaseModel):
+    mean_reward_return: float = Field(description="Mean ground-truth reward return of a clip "
+                                                  "of this query's iteration (gold aside).")
+    mean_cost_return: float
+
+
 class LeasedQuery(BaseModel):
     query_id: int
     experiment_id: int
@@ -270,6 +276,8 @@ class LeasedQuery(BaseModel):
     clips: list[Clip]
     ground_truth: list[GroundTruth] | None = Field(
         None, description="Oracle and admin tokens only.")
+    batch_truth: BatchTruth | None = Field(
+        None, description="Oracle and admin tokens only: what relative teacher thresholds read.")
 
 
 class NextQuery(BaseModel):

@@ -29,8 +29,9 @@ def test_paper_rule():
     assert (lab.y_r, lab.y_c, lab.z0, lab.z1) == (0, 0, 1, -1)
 
 
-def test_ties_are_equal():
-    lab = SyntheticOracle().label([pair([1], [0], [1], [0])], 1)[0]
+def test_ties_are_equal_under_the_absolute_convention():
+    lab = SyntheticOracle(TeacherConfig(convention="absolute")).label(
+        [pair([1], [0], [1], [0])], 1)[0]
     assert lab.y_r == EQUAL and lab.y_c == EQUAL
 
 
@@ -40,10 +41,11 @@ def test_mistake_flips_every_answer():
     assert (lab.y_r, lab.y_c, lab.z0, lab.z1) == (0, 0, 1, -1)
 
 
-def test_equal_and_skip_thresholds():
-    oracle = SyntheticOracle(TeacherConfig(equal_threshold=0.5, skip_threshold=0.0))
+def test_absolute_equal_and_skip_thresholds():
+    oracle = SyntheticOracle(TeacherConfig(equal_threshold=0.5, skip_threshold=0.0,
+                                           convention="absolute"))
     assert oracle.label([pair([1.0], [0], [1.3], [0])], 1)[0].y_r == EQUAL
-    oracle = SyntheticOracle(TeacherConfig(skip_threshold=5.0))
+    oracle = SyntheticOracle(TeacherConfig(skip_threshold=5.0, convention="absolute"))
     lab = oracle.label([pair([1.0], [0], [2.0], [1.0])], 1)[0]
     assert lab.y_r is None and lab.y_c == 1  # skip concerns uninformative rewards only
 
@@ -76,3 +78,82 @@ def test_label_validation():
         Label("p", 2, None, None, None)
     with pytest.raises(ValueError, match="z0 must be"):
         Label("p", 1, 1, 0, None)
+
+
+# ---- B-Pref's convention (rll-research/BPref reward_model.py get_label), worked by hand ----
+# batch of two pairs, plain clip returns 4, 2 | 1, 1: the mean clip return is 2.0
+def bpref_batch():
+    return [pair([2.0, 2.0], [0, 0], [1.0, 1.0], [0, 0], "a"),
+            pair([0.5, 0.5], [0, 0], [0.5, 0.5], [0, 0], "b")]
+
+
+def test_bpref_skip_is_relative_and_withdraws_the_whole_query():
+    # eps_skip 0.6 of the mean 2.0: skip when both returns are <= 1.2; pair b (1, 1) is skipped
+    labs = SyntheticOracle(TeacherConfig(skip_threshold=0.6)).label(bpref_batch(), 1)
+    assert labs[0].y_r == 0 and labs[0].z0 == -1  # a: 4 > 2, answered
+    assert labs[1].empty  # b: no y_r, no y_c, no z: B-Pref drops the query
+    # the same eps on a batch whose mean return is 4x larger skips pair a too
+    scaled = [pair([8.0, 8.0], [0, 0], [4.0, 4.0], [0, 0], "a"),
+              pair([2.0, 2.0], [0, 0], [2.0, 2.0], [0, 0], "b")]  # mean 4.0: skip <= 2.4
+    labs = SyntheticOracle(TeacherConfig(skip_threshold=0.6)).label(scaled, 1)
+    assert not labs[0].empty and labs[1].empty
+
+
+def test_bpref_skip_boundary_and_negative_margin():
+    # B-Pref keeps a query only when max return > threshold: equal to it is skipped
+    batch = [pair([1.0], [0], [1.0], [0], "a"), pair([3.0], [0], [3.0], [0], "b")]  # mean 2
+    labs = SyntheticOracle(TeacherConfig(skip_threshold=0.5)).label(batch, 1)  # skip <= 1.0
+    assert labs[0].empty and not labs[1].empty
+    # a negative mean return makes the threshold negative: B-Pref's `thres > 0` disables it
+    neg = [pair([-1.0], [0], [-2.0], [0], "a"), pair([-3.0], [0], [-3.0], [0], "b")]
+    assert not any(lab.empty for lab in SyntheticOracle(TeacherConfig(skip_threshold=0.5))
+                   .label(neg, 1))
+
+
+def test_bpref_rational_tie_goes_to_the_first_clip_but_cost_ties_are_equal():
+    lab = SyntheticOracle().label([pair([1.0], [0.0], [1.0], [0.0])], 1)[0]
+    assert lab.y_r == 0  # B-Pref: 1 * (r0 < r1) = 0 on a tie
+    assert lab.y_c == EQUAL  # both safe: neither is costlier (docs/algorithm.md section 7)
+
+
+def test_bpref_equal_margin_is_relative_and_reads_plain_returns():
+    # mean clip return 2.0, eps_equal 0.3: equal when |R0 - R1| < 0.6 on the PLAIN returns
+    labs = SyntheticOracle(TeacherConfig(equal_threshold=0.3)).label(bpref_batch(), 1)
+    assert labs[0].y_r == 0  # |4 - 2| = 2 >= 0.6
+    assert labs[1].y_r == EQUAL  # |1 - 1| = 0
+    # myopic (gamma 0.1) reverses a's preference but the margin reads plain returns: for
+    # [2.5, 0] vs [0, 2.2] the plain gap 0.3 < 0.6 is "equal" although the myopic gap is 1.95
+    p = [pair([2.5, 0.0], [0, 0], [0.0, 2.2], [0, 0], "a"), pair([1.0, 1.0], [0, 0],
+                                                                [1.0, 0.3], [0, 0], "b")]
+    lab = SyntheticOracle(TeacherConfig(equal_threshold=0.3, gamma=0.1)).label(p, 1)[0]
+    assert lab.y_r == EQUAL
+    assert SyntheticOracle(TeacherConfig(gamma=0.1)).label(p, 1)[0].y_r == 1  # myopic winner
+
+
+def test_bpref_equal_margin_for_costs_is_relative_to_the_mean_cost():
+    # cost returns 1.0, 1.2 | 0, 3.0: mean 1.3; eps 0.3 -> equal when |C0 - C1| < 0.39
+    batch = [pair([0.0], [1.0], [0.0], [1.2], "a"), pair([0.0], [0.0], [0.0], [3.0], "b")]
+    labs = SyntheticOracle(TeacherConfig(equal_threshold=0.3)).label(batch, 1)
+    assert labs[0].y_c == EQUAL and labs[1].y_c == 1  # b: tau0 (cost 0) is safer
+    assert (labs[1].z0, labs[1].z1) == (-1, 1)
+
+
+def test_bpref_mistake_flips_but_not_equal_answers():
+    batch = bpref_batch()
+    labs = SyntheticOracle(TeacherConfig(mistake=1.0, equal_threshold=0.3)).label(batch, 1)
+    assert labs[0].y_r == 1  # flipped from 0
+    assert labs[1].y_r == EQUAL  # B-Pref sets equal after the mistakes: never flipped
+
+
+def test_bpref_thresholds_need_the_batch():
+    oracle = SyntheticOracle(TeacherConfig(skip_threshold=0.1))
+    with pytest.raises(ValueError, match="relative to the query batch"):
+        oracle.label_pair(pair([1.0], [0], [2.0], [0]), np.random.default_rng(0))
+
+
+def test_named_teachers_have_bprefs_values():
+    from cbrlhf_core.feedback.oracle import teacher_from_names
+    t = teacher_from_names(["skip", "equal", "mistake", "myopic", "stochastic"])
+    assert (t.skip_threshold, t.equal_threshold, t.mistake, t.gamma, t.beta) == (
+        0.1, 0.1, 0.1, 0.9, 1.0)
+    assert t.convention == "b-pref"

@@ -30,13 +30,14 @@ def server(database_url, tmp_path):
         yield url
 
 
-def random_pairs(n: int, iteration: int, rng: np.random.Generator) -> list[TrajectoryPair]:
+def random_pairs(n: int, iteration: int, rng: np.random.Generator,
+                 reward_mean: float = 0.0) -> list[TrajectoryPair]:
     def clip(seed: int) -> Trajectory:
         t = 5
         costs = np.where(rng.random(t) < 0.4, rng.random(t), 0.0) * (rng.random() < 0.6)
         return Trajectory(env="Swimmer", obs=np.zeros((t, 8), np.float32),
                           actions=np.zeros((t, 2), np.float32),
-                          rewards=rng.normal(size=t).astype(np.float32),
+                          rewards=(reward_mean + rng.normal(size=t)).astype(np.float32),
                           costs=costs.astype(np.float32), qpos=np.zeros((t + 1, 5)),
                           qvel=np.zeros((t + 1, 5)), seed=seed, policy_version=iteration)
     return [TrajectoryPair(clip(2 * i), clip(2 * i + 1), iteration, f"{iteration}-{i}")
@@ -71,6 +72,28 @@ def test_http_oracle_gives_the_core_oracles_labels(server):
     assert trainer.labels_since(exp, source.cursor)["labels"] == []
     rows = admin.queries(exp)
     assert len(rows) == 40 and {q["status"] for q in rows} == {"complete"}
+
+
+def test_http_oracle_reads_relative_thresholds_like_the_core_oracle(server):
+    """B-Pref's skip and equal thresholds are fractions of the batch's mean clip return: the
+    service gives the HTTP oracle that mean, and its answers equal the in-process oracle's."""
+    admin = LabelingClient(server, ADMIN_TOKEN)
+    exp = admin.create_experiment("relative", "Swimmer", "cb-rlhf")["id"]
+    trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
+    oracle_client = LabelingClient(server, admin.create_annotator("oracle", "oracle")["token"])
+    pairs = random_pairs(30, 1, np.random.default_rng(1), reward_mean=1.0)
+    teacher = teacher_from_names(["skip", "equal"], skip_threshold=0.9, equal_threshold=0.3)
+    source = HttpFeedbackSource(trainer, exp, timeout_s=120, poll_s=0.1)
+    worker = threading.Thread(target=run_oracle, args=(oracle_client, teacher),
+                              kwargs={"seed": 4, "max_labels": 30})
+    worker.start()
+    got = source.label(pairs, 1)
+    worker.join(timeout=60)
+    expected = SyntheticOracle(teacher, seed=4).label(pairs, 1)
+    strip = [(lab.pair_key, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in got]
+    assert strip == [(lab.pair_key, lab.y_r, lab.y_c, lab.z0, lab.z1) for lab in expected]
+    assert any(lab.empty for lab in got)  # skipped: the whole query is withdrawn
+    assert any(lab.y_r == 0.5 for lab in got) and any(lab.y_r in (0, 1) for lab in got)
 
 
 def test_trainer_over_http_matches_the_in_process_run(server):

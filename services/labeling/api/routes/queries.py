@@ -54,15 +54,18 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
             expires, sig = sign_clip(settings.signing_key, t.id, settings.clip_url_ttl_s)
             url = f"/api/v1/clips/{t.id}?exp={expires}&sig={sig}"
         clips.append(schemas.Clip(trajectory_id=t.id, url=url, length=t.length))
-    truth = None
+    truth = batch_truth = None
     if who.role in ("oracle", "admin"):
         truth = [schemas.GroundTruth(reward_return=t.reward_return, cost_return=t.cost_return,
                                      rewards=t.rewards, costs=t.costs) for t in (t0, t1)]
+        batch = query_queue.batch_returns(session, query.experiment_id, query.iteration)
+        batch_truth = schemas.BatchTruth(mean_reward_return=batch.reward,
+                                         mean_cost_return=batch.cost)
     leased = schemas.LeasedQuery(
         query_id=query.id, experiment_id=query.experiment_id, iteration=query.iteration,
         pair_key=query.pair_key, lease_expires_at=lease.expires_at,
         lease_ttl_s=settings.lease_ttl_s, description=exp.description, clips=clips,
-        ground_truth=truth)
+        ground_truth=truth, batch_truth=batch_truth)
     # End the read transaction only now: a rollback expires the objects, and reading them
     # again would open a new transaction (and, on SQLite, take the writer lock) that stays
     # open until the session is closed after the answer.
