@@ -12,6 +12,7 @@ steps_per_iter: 4000
 pairs_per_iter: 40
 overrides: ["eval.episodes=10"]
 concurrency: 2
-workers_per_run: 1
-cpus_per_worker: 0.5
-clips: false
+pipeline:
+  workers: 1
+  cpus_per_worker: 0.5
+  clips: false

@@ -7,6 +7,7 @@ algorithms: [pebble, safe-rlhf, parl, cb-rlhf]
 envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
 seeds: [0, 1, 2, 3, 4]
 concurrency: 16
-workers_per_run: 2
-cpus_per_worker: 1
-clips: false          # the synthetic oracle reads the ground truth; no one watches the clips
+pipeline:             # how each run uses the cluster (services/run_options.py PipelineOptions)
+  workers: 2
+  cpus_per_worker: 1
+  clips: false        # the synthetic oracle reads the ground truth; no one watches the clips

@@ -12,7 +12,7 @@ from rich.table import Table
 
 from cbrlhf_core.config import ExperimentConfig
 from services.cli_options import experiment_flags
-from services.run_options import ExperimentOptions
+from services.run_options import ExperimentOptions, PipelineOptions
 
 app = typer.Typer(
     help="cbrlhf: constrained RL from human feedback (CB-RLHF and its baselines).",
@@ -361,43 +361,29 @@ def run(
     token: Annotated[str | None, typer.Option(
         help="With --api: a trainer or admin token.", envvar="CBRLHF_TOKEN")] = None,
     out: Annotated[str | None, typer.Option(help="Run directory.")] = None,
-    workers: Annotated[int, typer.Option(help="Rollout workers.")] = 2,
-    cpus_per_worker: Annotated[float, typer.Option(help="Ray CPUs per rollout worker.")] = 0.5,
-    label_timeout: Annotated[float, typer.Option(
-        help="Seconds an iteration waits for its labels, then goes on with what it has.")] = 600.0,
-    clip_size: Annotated[int, typer.Option(help="Clip width and height in pixels.")] = 256,
-    gl: Annotated[str, typer.Option(help="Off-screen GL: auto, egl or osmesa.")] = "auto",
-    no_clips: Annotated[bool, typer.Option("--no-clips", help="Do not render clips.")] = False,
+    *,
+    pipeline: PipelineOptions,
 ) -> None:
     """Run one experiment on Ray: rollout workers render clips, the labeling service collects
     labels (oracle or people), the trainer actor runs Algorithm 1."""
     from services.rollout.gl import choose_backend, configure_gl
 
     try:
-        backend = configure_gl(gl)
+        backend = configure_gl(pipeline.gl)
     except ValueError as exc:
         _fail(str(exc))
     if api is not None and not token:
         _fail("--api needs --token (a trainer or admin token of that service)")
-    if workers < 1:
-        _fail("--workers must be at least 1")
-    if not no_clips and backend is None and choose_backend() is None:
+    if pipeline.clips and backend is None and choose_backend() is None:
         _fail("no off-screen OpenGL found for the clips: install libosmesa6 (CPU) or libegl1 "
               "(GPU), or pass --no-clips")
     from pathlib import Path
 
     from services.labeling.client import ApiError
     from services.pipeline import RunTarget, run_experiment
-    from services.rollout.render import RenderError, RenderSettings
-    from services.trainer.actor import PipelineSettings
+    from services.rollout.render import RenderError
 
     out_dir = Path(out) if out else Path("runs") / cfg.run_name
-    try:
-        render = None if no_clips else RenderSettings(width=clip_size, height=clip_size)
-    except ValueError as exc:
-        _fail(str(exc))
-    settings = PipelineSettings(workers=workers, cpus_per_worker=cpus_per_worker, render=render,
-                                gl=gl, label_timeout_s=label_timeout)
     target = RunTarget(ray_address=ray_address, api=api, token=token, human=not oracle,
                        teacher=cfg.feedback.teacher)
     progress = _progress()
@@ -422,7 +408,7 @@ def run(
 
     try:
         with progress:
-            history = run_experiment(cfg, out_dir, target, settings, on_start, on_progress)
+            history = run_experiment(cfg, out_dir, target, pipeline, on_start, on_progress)
     except (ApiError, RenderError) as exc:
         _fail(str(exc))
     except Exception as exc:  # noqa: BLE001 - a failed run says why, in one line

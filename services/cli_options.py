@@ -1,6 +1,6 @@
-"""The experiment flags of `cbrlhf train` and `cbrlhf run`, made from ExperimentOptions
-(services/run_options.py): the options are declared there once, and this adapter turns the
-model's fields into typer options."""
+"""The flags of `cbrlhf train` and `cbrlhf run`, made from ExperimentOptions and
+PipelineOptions (services/run_options.py): the options are declared there once, and this
+adapter turns the models' fields into typer options."""
 
 from __future__ import annotations
 
@@ -12,20 +12,37 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
-from services.run_options import ExperimentOptions
+from services.run_options import ExperimentOptions, PipelineOptions, flag_name
 
 
 def _flag(name: str, field) -> inspect.Parameter:
-    """A typer option for one field: --name (--set for the overrides)."""
+    """A typer option for one field: --name (--set for the overrides, --name/--no-name for a
+    switch, plus any aliases the field lists)."""
     help_text = field.description
+    aliases = (field.json_schema_extra or {}).get("aliases", [])
     if name == "overrides":
         option = typer.Option("--set", help=help_text)
         annotation, default = list[str] | None, None
+    elif field.annotation is bool:
+        dash = name.replace("_", "-")
+        option = typer.Option(f"--{dash}/--no-{dash}", help=help_text)
+        annotation, default = bool, field.default
     else:
-        option = typer.Option(f"--{name.replace('_', '-')}", help=help_text)
+        option = typer.Option(flag_name(name), *aliases, help=help_text)
         annotation, default = field.annotation, field.default
     return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default,
                              annotation=Annotated[annotation, option])
+
+
+def _options(model, values: dict, fail: Callable[[str], None]):
+    """The model from flag values; an invalid one ends the command naming its flag."""
+    try:
+        return model(**values)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = str(first["loc"][0]) if first["loc"] else "options"
+        flag = "--set" if where == "overrides" else flag_name(where)
+        fail(f"{flag}: {first['msg'].removeprefix('Value error, ')}")
 
 
 # Flags every experiment command has beside ExperimentOptions: which task and algorithm
@@ -43,35 +60,37 @@ COMMON_FLAGS = [
 
 
 def experiment_flags(fail: Callable[[str], None]):
-    """Give a typer command the experiment flags (COMMON_FLAGS and ExperimentOptions'); it
-    receives `cfg`, the validated ExperimentConfig, and `options`. A value that cannot work
-    ends the command with `fail(message)`, never a traceback."""
+    """Give a typer command the experiment flags (COMMON_FLAGS and ExperimentOptions'), and
+    PipelineOptions' when it has a `pipeline` parameter; it receives `cfg`, the validated
+    ExperimentConfig, `options` and `pipeline`. A value that cannot work ends the command with
+    `fail(message)`, never a traceback."""
     from cbrlhf_core.config import ConfigError
 
     def decorate(command):
         signature = inspect.signature(command)
         hints = typing.get_type_hints(command, include_extras=True)  # "from __future__" strings
+        models = {"options": ExperimentOptions}
+        if "pipeline" in signature.parameters:
+            models["pipeline"] = PipelineOptions
         own = [p.replace(annotation=hints.get(p.name, p.annotation),
                          kind=inspect.Parameter.KEYWORD_ONLY)
-               for p in signature.parameters.values() if p.name not in ("cfg", "options")]
-        flags = COMMON_FLAGS + [_flag(n, f) for n, f in ExperimentOptions.model_fields.items()]
+               for p in signature.parameters.values() if p.name not in ("cfg", *models)]
+        flags = COMMON_FLAGS + [_flag(n, f) for model in models.values()
+                                for n, f in model.model_fields.items()]
 
         def wrapper(**kwargs):
-            values = {n: kwargs.pop(n) for n in ExperimentOptions.model_fields}
-            values["overrides"] = values["overrides"] or []
+            built = {}
+            for param, model in models.items():
+                values = {n: kwargs.pop(n) for n in model.model_fields}
+                if "overrides" in values:
+                    values["overrides"] = values["overrides"] or []
+                built[param] = _options(model, values, fail)
             env, algorithm, device = (kwargs.pop(n) for n in ("env", "algorithm", "device"))
             try:
-                options = ExperimentOptions(**values)
-            except ValidationError as exc:
-                first = exc.errors()[0]
-                where = str(first["loc"][0]) if first["loc"] else "options"
-                flag = "--set" if where == "overrides" else f"--{where.replace('_', '-')}"
-                fail(f"{flag}: {first['msg'].removeprefix('Value error, ')}")
-            try:
-                cfg = options.config(env, algorithm, device=device)
+                cfg = built["options"].config(env, algorithm, device=device)
             except (ConfigError, ValueError) as exc:
                 fail(str(exc))
-            return command(cfg=cfg, options=options, **kwargs)
+            return command(cfg=cfg, **built, **kwargs)
 
         wrapper.__name__, wrapper.__doc__ = command.__name__, command.__doc__
         wrapper.__signature__ = signature.replace(parameters=flags + own)

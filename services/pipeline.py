@@ -21,7 +21,8 @@ from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
 from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
 from services.labeling.client import ApiError, LabelingClient
-from services.trainer.actor import PipelineSettings, TrainerActor
+from services.run_options import PipelineOptions
+from services.trainer.actor import TrainerActor
 
 log = logging.getLogger("cbrlhf.pipeline")
 
@@ -62,7 +63,7 @@ def start_ray(address: str | None) -> bool:
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
-                   settings: PipelineSettings,
+                   pipeline: PipelineOptions,
                    on_start: Callable[[RunHandles], None] = lambda h: None,
                    on_progress: Callable[[dict], None] = lambda p: None) -> list[dict]:
     from services.labeling.embedded import EmbeddedService
@@ -86,7 +87,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
         if me["role"] == "admin":
             admin_token = admin_token or target.token
         exp = boss.find_or_create_experiment(out_dir.name, cfg.env, cfg.algorithm, json_safe(to_dict(cfg)),
-                                             labels_per_query=settings.labels_per_query or 1)
+                                             labels_per_query=pipeline.labels_per_query or 1)
         if admin_token:
             trainer_token = _token(boss, f"trainer-{exp['id']}", "trainer", [])
         else:
@@ -102,13 +103,13 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                         "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
             oracle_thread.start()
         on_start(RunHandles(url, exp["id"], annotator_token))
-        group = _reserve(settings, on_progress)
+        group = _reserve(pipeline, on_progress)
         actor = TrainerActor.options(
-            num_cpus=settings.trainer_cpus, max_restarts=target.trainer_restarts,
+            num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
             max_task_retries=target.trainer_restarts,
             scheduling_strategy=PlacementGroupSchedulingStrategy(
                 group, placement_group_capture_child_tasks=True)).remote(
-            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), settings)
+            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline)
         done = actor.run.remote()
         while True:
             ready, _ = ray.wait([done], timeout=0.5)
@@ -139,15 +140,15 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             ray.shutdown()
 
 
-def _reserve(settings: PipelineSettings, on_progress: Callable[[dict], None]):
+def _reserve(pipeline: PipelineOptions, on_progress: Callable[[dict], None]):
     """One placement group per run: the trainer and its rollout workers start together or
     wait together, so concurrent runs never hold a trainer whose workers cannot start."""
-    bundles = [{"CPU": settings.trainer_cpus}] + [{"CPU": settings.cpus_per_worker}] * settings.workers
+    bundles = [{"CPU": pipeline.trainer_cpus}] + [{"CPU": pipeline.cpus_per_worker}] * pipeline.workers
     need = sum(b["CPU"] for b in bundles)
     have = ray.cluster_resources().get("CPU", 0)
     if need > have:
-        raise RuntimeError(f"this run needs {need:g} Ray CPUs (trainer {settings.trainer_cpus:g} + "
-                           f"{settings.workers} workers x {settings.cpus_per_worker:g}) but the "
+        raise RuntimeError(f"this run needs {need:g} Ray CPUs (trainer {pipeline.trainer_cpus:g} + "
+                           f"{pipeline.workers} workers x {pipeline.cpus_per_worker:g}) but the "
                            f"cluster has {have:g}; use fewer --workers or --cpus-per-worker")
     group = placement_group(bundles, strategy="SPREAD")
     while True:

@@ -1,9 +1,11 @@
-"""The options of one experiment, declared once.
+"""The options of one run, declared once: what it learns, and how it uses the cluster.
 
-`ExperimentOptions` is what `cbrlhf train` and `cbrlhf run` take as flags
-(`services.cli_options.experiment_flags` adds them to a command), what a sweep file holds at
-its top level (services.sweep), and what the launch API accepts (`schemas.Launch` extends it);
-the launcher turns it back into flags with `to_args()`.
+`ExperimentOptions` (preset, budget, seed, overrides) is what `cbrlhf train` and `cbrlhf run`
+take as flags, what a sweep file holds at its top level, and what the launch API accepts.
+`PipelineOptions` (workers, CPUs, clips, label timeout) is what `cbrlhf run` takes besides,
+a sweep file's `pipeline:` mapping, and the rest of the launch body; the Ray trainer actor
+runs with it. `services.cli_options` turns both models' fields into typer options,
+`schemas.Launch` is both, and the launcher turns them back into flags with `to_args()`.
 Adding an option is one field here (and its use).
 """
 
@@ -59,12 +61,59 @@ class ExperimentOptions(BaseModel):
 
     def to_args(self) -> list[str]:
         """The same options as `cbrlhf train` / `cbrlhf run` flags (defaults left out)."""
-        args: list[str] = []
-        for name, field in ExperimentOptions.model_fields.items():  # not a subclass's fields
-            value = getattr(self, name)
-            if name == "overrides":
-                for item in value:
-                    args += ["--set", item]
-            elif value is not None and value != field.default:
-                args += [f"--{name.replace('_', '-')}", str(value)]
-        return args
+        return _to_args(self, ExperimentOptions)
+
+
+def flag_name(name: str) -> str:
+    return f"--{name.replace('_', '-')}"
+
+
+def _to_args(options: BaseModel, model: type[BaseModel]) -> list[str]:
+    """`model`'s fields of `options` as command-line flags, defaults left out."""
+    args: list[str] = []
+    for name, field in model.model_fields.items():  # not a subclass's fields
+        value = getattr(options, name)
+        if name == "overrides":
+            for item in value:
+                args += ["--set", item]
+        elif isinstance(value, bool):
+            if value != field.default:
+                args.append(flag_name(name) if value else f"--no-{name.replace('_', '-')}")
+        elif value is not None and value != field.default:
+            args += [flag_name(name), str(value)]
+    return args
+
+
+GL_BACKENDS = ("auto", "egl", "osmesa")
+
+
+class PipelineOptions(BaseModel):
+    """How one experiment runs on the cluster (what it learns is in ExperimentOptions)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    workers: int = Field(2, ge=1, le=1024, description="Rollout workers.")
+    cpus_per_worker: float = Field(0.5, gt=0, le=1024, description="Ray CPUs per rollout worker.")
+    trainer_cpus: float = Field(1.0, gt=0, le=1024, description="Ray CPUs of the trainer actor.")
+    clips: bool = Field(True, description="Render clips of the queried pairs (people need "
+                                          "them; the synthetic oracle reads the ground truth).")
+    clip_size: int = Field(256, ge=16, le=2048, multiple_of=16,
+                           description="Clip width and height in pixels.")
+    gl: str = Field("auto", description="Off-screen GL for the clips: auto, egl or osmesa.")
+    label_timeout_s: float = Field(600.0, gt=0, le=7 * 86400, description=(
+        "Seconds an iteration waits for its labels, then goes on with what it has."),
+        json_schema_extra={"aliases": ["--label-timeout"]})
+    labels_per_query: int | None = Field(None, ge=1, le=100, description=(
+        "Answers wanted per pair (default: the experiment's, 1)."))
+    tensorboard: bool = Field(True, description="Write TensorBoard logs in the run directory.")
+
+    _known_gl = field_validator("gl")(one_of("GL backend", GL_BACKENDS))
+
+    def render(self):
+        """The clips' RenderSettings, or None without clips."""
+        from services.rollout.render import RenderSettings
+
+        return RenderSettings(width=self.clip_size, height=self.clip_size) if self.clips else None
+
+    def to_args(self) -> list[str]:
+        return _to_args(self, PipelineOptions)

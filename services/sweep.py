@@ -19,9 +19,7 @@ from pydantic import ValidationError
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
 from cbrlhf_core.envs import get_task
-from services.rollout.render import RenderSettings
-from services.run_options import ExperimentOptions
-from services.trainer.actor import PipelineSettings
+from services.run_options import ExperimentOptions, PipelineOptions
 
 # Column order of the paper's Table 1.
 PAPER_ORDER = ("pebble", "safe-rlhf", "parl", "cb-rlhf")
@@ -40,23 +38,23 @@ class Sweep:
     options: ExperimentOptions = field(default_factory=ExperimentOptions)
     """preset, steps, steps_per_iter, pairs_per_iter, overrides: the file's top-level keys."""
     concurrency: int = 2
-    workers_per_run: int = 1
-    cpus_per_worker: float = 0.5
-    trainer_cpus: float = 0.5
-    clips: bool = False
-    clip_size: int = 256
-    label_timeout_s: float = 600.0
+    pipeline: PipelineOptions = field(default_factory=lambda: PipelineOptions(**SWEEP_PIPELINE))
+    """How each run uses the cluster: the file's `pipeline:` mapping, over SWEEP_PIPELINE."""
 
     def configs(self) -> list[ExperimentConfig]:
         return [self.options.config(env, algo, seed)
                 for algo, env, seed in itertools.product(self.algorithms, self.envs, self.seeds)]
 
-    def pipeline(self) -> PipelineSettings:
-        return PipelineSettings(workers=self.workers_per_run, cpus_per_worker=self.cpus_per_worker,
-                                trainer_cpus=self.trainer_cpus,
-                                render=RenderSettings(width=self.clip_size, height=self.clip_size)
-                                if self.clips else None,
-                                label_timeout_s=self.label_timeout_s, tensorboard=True)
+
+# A sweep's runs differ from one `cbrlhf run` where many runs share a cluster and the
+# synthetic oracle labels them: one worker and half a CPU for the trainer per run, and no clips
+# (the oracle reads the ground truth; nobody watches them).
+SWEEP_PIPELINE = {"workers": 1, "trainer_cpus": 0.5, "clips": False}
+# keys of earlier sweep files, and where they went
+_MOVED = {"set": "overrides", "workers_per_run": "pipeline: workers",
+          "cpus_per_worker": "pipeline: cpus_per_worker", "trainer_cpus": "pipeline: trainer_cpus",
+          "clips": "pipeline: clips", "clip_size": "pipeline: clip_size",
+          "label_timeout_s": "pipeline: label_timeout_s"}
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -73,11 +71,15 @@ def load_sweep(path: str | Path) -> Sweep:
     known = (set(Sweep.__dataclass_fields__) - {"options"}) | option_keys
     unknown = set(raw) - known
     if unknown:
-        hint = " (`set` is now `overrides`)" if "set" in unknown else ""
+        moved = [f"`{k}` is now `{_MOVED[k]}`" for k in sorted(unknown) if k in _MOVED]
+        hint = f" ({'; '.join(moved)})" if moved else ""
         raise SweepError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}{hint}; "
                          f"known: {', '.join(sorted(known))}")
+    if not isinstance(raw.get("pipeline", {}), dict):
+        raise SweepError(f"{path}: pipeline must be a mapping (workers:, clips: ...)")
     try:
         raw["options"] = ExperimentOptions(**{k: raw.pop(k) for k in option_keys if k in raw})
+        raw["pipeline"] = PipelineOptions(**{**SWEEP_PIPELINE, **raw.get("pipeline", {})})
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
@@ -133,7 +135,7 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
             try:
                 run_experiment(cfg, run_dir, RunTarget(api=service.url, token=service.admin_token,
                                                        teacher=cfg.feedback.teacher),
-                               sweep.pipeline(), on_progress=progress)
+                               sweep.pipeline, on_progress=progress)
             except Exception as exc:  # noqa: BLE001 - one failed cell does not stop the grid
                 text = str(exc).strip() or type(exc).__name__
                 (run_dir / "error.txt").write_text(text + "\n")

@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.envs.mujoco_tasks import TASKS
 from services.labeling.core.security import ROLES
-from services.run_options import ExperimentOptions, one_of
+from services.run_options import ExperimentOptions, PipelineOptions, one_of
 
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:@ -]*$")]
 Key = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:/-]+$")]
@@ -70,19 +70,12 @@ ERROR_RESPONSES = {
 
 
 # ------------------------------------------------------------------ experiments
-class Launch(ExperimentOptions):
+class Launch(ExperimentOptions, PipelineOptions):
     """Run the experiment on the configured Ray cluster (`cbrlhf run` as a Ray job): the
-    experiment's options (services.run_options) and how the run uses the cluster."""
-
-    workers: int = Field(2, ge=1, le=1024, description="Rollout workers.")
-    clips: bool = Field(True, description="Render clips of the queried pairs.")
-    label_timeout_s: float = Field(600.0, gt=0, le=7 * 86400, description=(
-        "Seconds an iteration waits for its labels, then goes on with what it has."))
+    experiment's options and how the run uses the cluster (services.run_options)."""
 
     def to_args(self) -> list[str]:
-        args = super().to_args() + ["--workers", str(self.workers),
-                                    "--label-timeout", str(self.label_timeout_s)]
-        return args if self.clips else [*args, "--no-clips"]
+        return ExperimentOptions.to_args(self) + PipelineOptions.to_args(self)
 
 
 class ExperimentCreate(Request):

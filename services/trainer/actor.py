@@ -12,37 +12,22 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import ray
 
 from cbrlhf_core.config import from_dict, to_dict
 from services.labeling.client import LabelingClient
-from services.rollout.render import RenderSettings
+from services.run_options import PipelineOptions
 from services.trainer.feedback import HttpFeedbackSource
 
 log = logging.getLogger("cbrlhf.trainer")
 
 
-@dataclass
-class PipelineSettings:
-    """How one experiment runs on the cluster (the algorithm's settings are in its config)."""
-
-    workers: int = 2
-    cpus_per_worker: float = 0.5
-    trainer_cpus: float = 1.0
-    render: RenderSettings | None = field(default_factory=RenderSettings)
-    gl: str = "auto"
-    label_timeout_s: float = 600.0
-    labels_per_query: int | None = None
-    tensorboard: bool = True
-
-
 @ray.remote(max_concurrency=2)  # run() on one thread, progress() answered on the other
 class TrainerActor:
     def __init__(self, cfg: dict, api: str, token: str, experiment_id: int, out_dir: str,
-                 settings: PipelineSettings):
+                 pipeline: PipelineOptions):
         from cbrlhf_core.trainer import Trainer
         from services.rollout.workers import RolloutPool
 
@@ -51,18 +36,18 @@ class TrainerActor:
         self.experiment_id = experiment_id
         self.client = LabelingClient(api, token)
         # the workers land in this run's placement group (captured child actors)
-        self.pool = RolloutPool(self.cfg, settings.workers, settings.cpus_per_worker,
-                                settings.render, settings.gl)
+        self.pool = RolloutPool(self.cfg, pipeline.workers, pipeline.cpus_per_worker,
+                                pipeline.render(), pipeline.gl)
         self._lock = threading.Lock()
         self._progress = {"pid": os.getpid(), "iteration": 0, "iterations": self.cfg.iterations,
                           "env_steps": 0, "labels_received": 0, "labels_wanted": 0, "last": {}}
         self.source = HttpFeedbackSource(
-            self.client, experiment_id, timeout_s=settings.label_timeout_s,
-            labels_per_query=settings.labels_per_query,
-            render_clips=self.pool.render_clips if settings.render else None,
+            self.client, experiment_id, timeout_s=pipeline.label_timeout_s,
+            labels_per_query=pipeline.labels_per_query,
+            render_clips=self.pool.render_clips if pipeline.clips else None,
             on_progress=self._on_labels)
         self.tb = None
-        if settings.tensorboard:
+        if pipeline.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
             self.tb = SummaryWriter(str(self.out_dir / "tensorboard"))

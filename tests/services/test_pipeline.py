@@ -123,7 +123,7 @@ def test_cbrlhf_run_end_to_end(tmp_path):
 @pytest.mark.chaos
 def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
     from services.pipeline import RunTarget, run_experiment
-    from services.trainer.actor import PipelineSettings
+    from services.run_options import PipelineOptions
 
     cfg = tiny(iterations=3)
     out = tmp_path / "run"
@@ -135,7 +135,7 @@ def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
             os.kill(p["pid"], signal.SIGKILL)
             killed.append(p["iteration"])
 
-    settings = PipelineSettings(workers=1, cpus_per_worker=0.5, tensorboard=False)
+    settings = PipelineOptions(workers=1, cpus_per_worker=0.5, tensorboard=False)
     history = run_experiment(cfg, out, RunTarget(), settings, on_progress=on_progress)
     assert killed, "the trainer was never killed"
     assert [m["iteration"] for m in history] == [1, 2, 3]
