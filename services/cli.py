@@ -216,7 +216,8 @@ def serve(
     from sqlalchemy.exc import SQLAlchemyError
 
     from services.labeling.core.config import SettingsError
-    from services.labeling.main import KEEP_ALIVE_S, create_app, tune_gc_for_serving
+    from services.labeling.limits import server_options
+    from services.labeling.main import create_app, tune_gc_for_serving
 
     settings = _settings(database_url, data_dir, dev)
     try:
@@ -232,7 +233,7 @@ def serve(
                   f"{_redact(settings.resolved_database_url)}")
     tune_gc_for_serving()
     uvicorn.run(application, host=host, port=port, log_level=log_level,
-                timeout_keep_alive=KEEP_ALIVE_S)
+                **server_options(settings))
 
 
 def _redact(url: str) -> str:

@@ -12,7 +12,8 @@ import httpx
 import uvicorn
 
 from services.labeling.core.config import Settings
-from services.labeling.main import KEEP_ALIVE_S, create_app
+from services.labeling.limits import server_options
+from services.labeling.main import create_app
 
 
 def _port_free(host: str, port: int) -> bool:
@@ -37,7 +38,7 @@ class EmbeddedService:
         self.url = f"http://{host}:{port}"
         self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning",
                                                     access_log=False,
-                                                    timeout_keep_alive=KEEP_ALIVE_S))
+                                                    **server_options(self.settings)))
         self.thread = threading.Thread(target=self.server.run, name="labeling-service", daemon=True)
         self.thread.start()
         deadline = time.monotonic() + 30

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
 from services.labeling import schemas
+from services.labeling.core.security import SCOPED_ROLES, scope_refusal
 from services.labeling.errors import ServiceError, not_found
 from services.labeling.models import (
     Annotator,
@@ -18,6 +21,8 @@ from services.labeling.models import (
 )
 from services.labeling.principal import Principal
 from services.labeling.task_text import describe
+
+log = logging.getLogger("cbrlhf.labeling")
 
 
 # ------------------------------------------------------------------ experiments
@@ -43,9 +48,13 @@ def experiment_public(session: Session, exp: Experiment) -> schemas.ExperimentPu
         Query.experiment_id == exp.id, Query.status == "pending", Query.gold.is_(False))).one()[0]
     iteration = session.execute(select(func.max(Query.iteration))
                              .where(Query.experiment_id == exp.id)).one()[0]
-    return schemas.ExperimentPublic(**exp.model_dump(exclude={"label_seq"}),
-                                    labels_received=exp.label_seq, queries_pending=pending,
-                                    iteration=iteration)
+    fields = exp.model_dump(exclude={"label_seq"})
+    problem = schemas.json_problem(fields["config"])
+    if problem is not None:  # a row stored before the bound: flag it, answer the rest
+        log.warning("experiment %s: its stored config is %s; shown as unreadable", exp.id, problem)
+        fields["config"] = {"unreadable": f"the stored configuration is {problem}"}
+    return schemas.ExperimentPublic(**fields, labels_received=exp.label_seq,
+                                    queries_pending=pending, iteration=iteration)
 
 
 def list_experiments(session: Session, who: Principal) -> list[Experiment]:
@@ -109,6 +118,8 @@ def assign(session: Session, experiment_id: int, annotator_id: int) -> None:
     annotator = session.get(Annotator, annotator_id)
     if annotator is None:
         raise not_found(f"annotator {annotator_id}")
+    if annotator.role not in SCOPED_ROLES:  # its role conflicts with a scope
+        raise ServiceError(409, scope_refusal(annotator.role))
     if session.get(Assignment, (annotator_id, experiment_id)) is None:
         session.add(Assignment(annotator_id=annotator_id, experiment_id=experiment_id))
         session.commit()

@@ -6,7 +6,7 @@ from sqlalchemy import select, update
 from sqlmodel import Session
 
 from services.labeling import schemas
-from services.labeling.core.security import hash_token, new_token
+from services.labeling.core.security import SCOPED_ROLES, hash_token, new_token
 from services.labeling.errors import ServiceError, not_found
 from services.labeling.experiments import get_experiment
 from services.labeling.models import (
@@ -27,7 +27,7 @@ def principal_for_token(session: Session, token: str) -> Principal | None:
     if row is None:
         return None
     experiments = None
-    if row.role == "annotator":
+    if row.role in SCOPED_ROLES:
         experiments = frozenset(session.execute(
             select(Assignment.experiment_id).where(Assignment.annotator_id == row.id)).scalars())
     return Principal(row.id, row.name, row.role, experiments)

@@ -22,14 +22,11 @@ from services.labeling.api.routes import annotators, experiments, labels, querie
 from services.labeling.core.config import Settings
 from services.labeling.errors import ServiceError
 from services.labeling.label_writer import LabelWriter
+from services.labeling.limits import BodyGate
 from services.labeling.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("cbrlhf.labeling")
 API_PREFIX = "/api/v1"
-# How long the server keeps an idle connection open. Longer than clients keep theirs in a pool
-# (httpx and requests: 5 s, uvicorn's default too): with equal timeouts a client can send a
-# request on a connection in the instant the server closes it, and gets no answer at all.
-KEEP_ALIVE_S = 30
 
 
 def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
@@ -88,6 +85,7 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
         return {"status": "ok", "database": engine.dialect.name}
 
     _install_error_handlers(app)
+    app.add_middleware(BodyGate, settings=settings)
     if settings.webui_dir.is_dir():  # last: the API routes above take precedence
         app.mount("/", StaticFiles(directory=settings.webui_dir, html=True), name="webui")
     return app

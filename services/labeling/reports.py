@@ -128,8 +128,12 @@ EXPORT_COLUMNS = ("label_id", "seq", "submission_id", "experiment_id", "query_id
 
 
 def export_rows(session: Session, experiment_id: int, batch: int = 1000):
-    """Every label of the experiment with its provenance, in sequence order, streamed."""
+    """Every label of the experiment with its provenance, in sequence order, streamed a page at
+    a time. Each page is read in a transaction of its own that ends before any of it is
+    yielded: the consumer writes to a client that may read slowly or not at all, and no
+    transaction (on SQLite: the process-wide writer lock) may wait on a client."""
     get_experiment(session, experiment_id)
+    session.rollback()
     last = 0
     while True:
         rows = session.execute(
@@ -138,16 +142,17 @@ def export_rows(session: Session, experiment_id: int, batch: int = 1000):
             .join(Annotator, Annotator.id == LabelRecord.annotator_id)
             .where(LabelRecord.experiment_id == experiment_id, LabelRecord.seq > last)
             .order_by(LabelRecord.seq).limit(batch)).all()
-        if not rows:
+        page = [{"label_id": label.id, "seq": label.seq, "submission_id": label.submission_id,
+                 "experiment_id": experiment_id, "query_id": query.id,
+                 "pair_key": query.pair_key, "gold": query.gold, "iteration": label.iteration,
+                 "policy_version": label.policy_version, "traj0_id": query.traj0_id,
+                 "traj1_id": query.traj1_id, "annotator_id": annotator.id,
+                 "annotator": annotator.name, "annotator_role": annotator.role,
+                 "y_r": label.y_r, "y_c": label.y_c, "z0": label.z0, "z1": label.z1,
+                 "time_ms": label.time_ms, "created_at": label.created_at.isoformat()}
+                for label, query, annotator in rows]
+        session.rollback()  # the page is in memory: end its transaction before the client waits
+        if not page:
             return
-        for label, query, annotator in rows:
-            yield {"label_id": label.id, "seq": label.seq, "submission_id": label.submission_id,
-                   "experiment_id": experiment_id, "query_id": query.id,
-                   "pair_key": query.pair_key, "gold": query.gold, "iteration": label.iteration,
-                   "policy_version": label.policy_version, "traj0_id": query.traj0_id,
-                   "traj1_id": query.traj1_id, "annotator_id": annotator.id,
-                   "annotator": annotator.name, "annotator_role": annotator.role,
-                   "y_r": label.y_r, "y_c": label.y_c, "z0": label.z0, "z1": label.z1,
-                   "time_ms": label.time_ms, "created_at": label.created_at.isoformat()}
-        last = rows[-1][0].seq
-        session.rollback()  # end the read transaction between batches
+        yield from page
+        last = page[-1]["seq"]

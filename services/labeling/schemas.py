@@ -7,11 +7,11 @@ import math
 from datetime import datetime
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.envs.mujoco_tasks import TASKS
-from services.labeling.core.security import ROLES
+from services.labeling.core.security import ROLES, SCOPED_ROLES, scope_refusal
 from services.run_options import ExperimentOptions, PipelineOptions, one_of
 
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:@ -]*$")]
@@ -19,6 +19,45 @@ Key = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.
 BigInt = Annotated[int, Field(ge=-(2**62), le=2**62)]
 Count = Annotated[int, Field(ge=0, le=2**31 - 1)]
 Finite = Annotated[float, Field(allow_inf_nan=False, ge=-1e300, le=1e300)]
+
+# A free-form JSON field is stored as given and read back by every list of its table: bounded
+# in depth and size before anything is written, so a stored row can always be answered with.
+JSON_MAX_DEPTH = 32
+JSON_MAX_BYTES = 256 * 1024
+
+
+def json_problem(value) -> str | None:
+    """Why `value` cannot be a stored free-form field (too deep, too large, not JSON), or None."""
+    stack, seen = [(value, 1)], 0
+    while stack:
+        item, depth = stack.pop()
+        if depth > JSON_MAX_DEPTH:
+            return f"nested deeper than {JSON_MAX_DEPTH} levels"
+        if isinstance(item, dict):
+            stack.extend((v, depth + 1) for v in item.values())
+            seen += sum(len(str(k)) for k in item)
+        elif isinstance(item, list):
+            stack.extend((v, depth + 1) for v in item)
+        elif isinstance(item, str):
+            seen += len(item)
+        elif isinstance(item, float) and not math.isfinite(item):
+            return "holds a NaN or an infinity, which JSON cannot carry"
+        elif item is not None and not isinstance(item, (bool, int, float)):
+            return f"holds a {type(item).__name__}, which is not JSON"
+        seen += 1
+        if seen > JSON_MAX_BYTES:
+            return f"larger than {JSON_MAX_BYTES // 1024} KiB"
+    return None
+
+
+def _bounded_json(value: dict) -> dict:
+    problem = json_problem(value)
+    if problem is not None:
+        raise ValueError(f"the object is {problem}")
+    return value
+
+
+FreeJson = Annotated[dict, AfterValidator(_bounded_json)]
 
 
 class Request(BaseModel):
@@ -82,7 +121,10 @@ class ExperimentCreate(Request):
     name: Name
     env: str = Field(description=f"One of {', '.join(TASKS)}.")
     algorithm: str = Field(description=f"One of {', '.join(ALGORITHMS)}.")
-    config: dict = Field(default_factory=dict, description="The experiment's full configuration.")
+    config: FreeJson = Field(default_factory=dict,
+                             description="The experiment's full configuration (at most "
+                                         f"{JSON_MAX_DEPTH} levels deep, "
+                                         f"{JSON_MAX_BYTES // 1024} KiB).")
     gold_rate: float = Field(0.0, ge=0.0, le=1.0,
                              description="Share of an annotator's queries drawn from gold pairs.")
     labels_per_query: int = Field(1, ge=1, le=100)
@@ -131,7 +173,14 @@ class AnnotatorCreate(Request):
     role: Literal["admin", "trainer", "annotator", "oracle"] = Field(
         description=f"One of {', '.join(ROLES)}.")
     experiments: list[BigInt] = Field(default_factory=list, max_length=1000,
-                                      description="Experiments an annotator may label.")
+                                      description="Experiments an annotator may label (only "
+                                                  "role annotator takes them).")
+
+    @model_validator(mode="after")
+    def _scope_only_for_scoped_roles(self):
+        if self.experiments and self.role not in SCOPED_ROLES:
+            raise ValueError(scope_refusal(self.role))
+        return self
 
 
 class AnnotatorPublic(BaseModel):

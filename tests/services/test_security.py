@@ -34,7 +34,8 @@ def test_every_write_needs_a_token_of_an_allowed_role(service: Service):
               if method in ("post", "put", "patch", "delete")}
     assert writes == set(WRITES)
     exp = service.experiment()
-    tokens = {role: service.person(f"who-{role}", role=role, experiments=[exp])
+    tokens = {role: service.person(f"who-{role}", role=role,
+                                   experiments=[exp] if role == "annotator" else [])
               for role in ("annotator", "oracle", "trainer")}
     tokens["admin"] = service.admin
     target = service.ok("POST", "/annotators", expect=201,

@@ -19,7 +19,7 @@ from starlette.concurrency import run_in_threadpool
 
 from services.labeling import identity
 from services.labeling.core.config import Settings
-from services.labeling.core.security import hash_token
+from services.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token, hash_token
 from services.labeling.errors import ServiceError
 from services.labeling.principal import Principal
 
@@ -114,15 +114,16 @@ class BearerPrincipal(HTTPBearer):
         self.optional = optional
 
     async def __call__(self, request: Request) -> Principal | None:  # type: ignore[override]
-        scheme, _, token = request.headers.get("authorization", "").partition(" ")
-        token = token.strip()
-        if not token or scheme.lower() != "bearer":
+        header = request.headers.get("authorization", "")
+        if not header.strip():
             if self.optional:
                 return None
-            raise ServiceError(401, "this needs `Authorization: Bearer <token>`")
-        who = await request.app.state.principals.get(request.app.state.engine, token)
+            raise ServiceError(401, NO_TOKEN)
+        token = bearer_token(header)
+        who = (None if token is None else
+               await request.app.state.principals.get(request.app.state.engine, token))
         if who is None:
-            raise ServiceError(401, "the token is not valid (unknown or revoked)")
+            raise ServiceError(401, BAD_TOKEN)
         if self.roles and who.role not in self.roles:
             raise ServiceError(403, f"this needs a token with role {' or '.join(self.roles)}; "
                                     f"yours has role {who.role}")

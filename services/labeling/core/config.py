@@ -51,6 +51,14 @@ class Settings(BaseSettings):
     """Where launched runs keep their run directories (on the cluster's nodes)."""
     webui_dir: Path = Path(__file__).resolve().parents[3] / "webui"
     """The browser pages (labeling at /, dashboard at /dashboard.html)."""
+    header_timeout_s: float = Field(10.0, gt=0)
+    """A connection that has not sent a whole request head (line and headers) this long after
+    it opened, or after its previous answer, is closed."""
+    max_connections: int = Field(1000, ge=1)
+    """Open connections and running requests at most; beyond it new requests get a 503."""
+    max_json_bytes: int = Field(8 * 1024 * 1024, gt=0)
+    """The largest JSON request body (a batch of trajectories with per-step values is the
+    largest kind); clip uploads have max_clip_bytes."""
     sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL|EXTRA)$")
     """FULL: a label answered 2xx survives power loss, not only a crash of the process."""
 

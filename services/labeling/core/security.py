@@ -7,10 +7,40 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import re
 import secrets
 import time
 
 ROLES = ("admin", "trainer", "annotator", "oracle")
+SCOPED_ROLES = ("annotator",)
+"""Roles whose tokens see only the experiments they are assigned to; the others see all."""
+
+
+def scope_refusal(role: str) -> str:
+    return (f"a {role} token sees every experiment: only role {' or '.join(SCOPED_ROLES)} can "
+            f"be limited to experiments (leave them out)")
+
+
+# What a credential may look like, checked before any comparison or lookup: anything else is
+# refused as invalid (hmac.compare_digest raises on non-ASCII text, which was a 500).
+_TOKEN = re.compile(r"[\x21-\x7e]{8,512}")  # printable ASCII, no spaces
+_SIGNATURE = re.compile(r"[0-9a-f]{32}")
+
+
+def well_formed_token(token: str) -> bool:
+    return _TOKEN.fullmatch(token) is not None
+
+
+NO_TOKEN = "this needs `Authorization: Bearer <token>`"
+BAD_TOKEN = "the token is not valid (unknown or revoked)"
+
+
+def bearer_token(authorization: str) -> str | None:
+    """The token of an `Authorization: Bearer <token>` header value; None when there is none
+    or it cannot be a token."""
+    scheme, _, token = authorization.partition(" ")
+    token = token.strip()
+    return token if scheme.lower() == "bearer" and well_formed_token(token) else None
 
 
 def new_token() -> str:
@@ -29,7 +59,7 @@ def sign_clip(key: bytes, trajectory_id: int, ttl_s: float) -> tuple[int, str]:
 
 
 def verify_clip(key: bytes, trajectory_id: int, expires: int, signature: str) -> bool:
-    if expires < time.time():
+    if _SIGNATURE.fullmatch(signature) is None or expires < time.time():
         return False
     return hmac.compare_digest(_signature(key, trajectory_id, expires), signature)
 

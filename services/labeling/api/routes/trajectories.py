@@ -40,9 +40,7 @@ def get_trajectory(trajectory_id: IdPath, session: SessionDep, who: Anyone):
 def upload_clip(trajectory_id: IdPath, request: Request, session: SessionDep, settings: SettingsDep,
                 who: Trainer, file: Annotated[UploadFile, File(description="MP4 or WebM")]):
     """Upload (or replace) the clip of a trajectory, so rollout workers need no shared disk."""
-    length = request.headers.get("content-length")
-    if length and length.isdigit() and int(length) > settings.max_clip_bytes + 65536:
-        raise ServiceError(413, f"the clip is larger than the limit of {settings.max_clip_bytes} bytes")
+    # (the body's size was checked before it was read: services/labeling/limits.py)
     rec = experiments.get_trajectory(session, trajectory_id, who)
     rel, media, size = store_clip(settings.clip_dir, rec.experiment_id, rec.id, file.file,
                                   settings.max_clip_bytes)
@@ -63,7 +61,7 @@ def get_clip(trajectory_id: IdPath, session: SessionDep, settings: SettingsDep,
     the URL that `GET /queries/next` hands out (browsers send no header with <video src>)."""
     rec = session.get(models.TrajectoryRecord, trajectory_id)
     signed = exp is not None and sig is not None and verify_clip(
-        settings.signing_key, trajectory_id, exp, sig[:64])
+        settings.signing_key, trajectory_id, exp, sig)
     if not signed:
         if who is None:
             raise ServiceError(401, "this needs `Authorization: Bearer <token>` or a signed clip "
