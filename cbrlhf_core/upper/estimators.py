@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from cbrlhf_core.config import SCORE_ESTIMATORS
-from cbrlhf_core.losses import PairBatch, discounts, log_likelihood, per_step
+from cbrlhf_core.losses import PairBatch, discounts, log_likelihood, per_step, violation_loglik
 from cbrlhf_core.upper.hypergradient import UpperTerms
 
 
@@ -51,6 +51,29 @@ def loss_stats(f: Tensor, parts: dict[str, Tensor], with_cost: bool) -> dict[str
     if with_cost:
         out["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
     return out
+
+
+def reinforce_weights(batch: PairBatch, parts: dict[str, Tensor]) -> Tensor:
+    """The per-pair weight of the score terms: for each question q (y_r, y_c, z0, z1), its
+    log-likelihood f_q less its mean over the pairs that answered q, on those pairs only, scaled
+    by N / N_q. This is the score-function gradient of the mean loss over *answered* questions
+    (what the labels measure), with each question's mean as baseline. An unanswered question
+    contributes nothing: weighting it as f_q = 0 (a perfect fit) would steer the policy towards
+    clips nobody can judge. With every question answered it is f - mean(f)."""
+    pieces = [(parts["f_r"], batch.m_r)]
+    if "f_c" in parts:
+        pieces += [(parts["f_c"], batch.m_c),
+                   (violation_loglik(parts["j_c0"], batch.z0, batch.m_z0), batch.m_z0),
+                   (violation_loglik(parts["j_c1"], batch.z1, batch.m_z1), batch.m_z1)]
+    n = batch.m_r.shape[0]
+    weight = torch.zeros_like(batch.m_r)
+    for f_q, m_q in pieces:
+        answered = m_q.sum()
+        if float(answered) == 0:
+            continue
+        mean_q = (f_q * m_q).sum() / answered
+        weight = weight + m_q * (f_q - mean_q) * (n / answered)
+    return weight.detach()
 
 
 def _successor_weights(T: int, gamma: float, like: Tensor) -> Tensor:
@@ -99,7 +122,7 @@ def estimate_upper_terms(
 
     has_critic = onpolicy.adv_c0 is not None
     grad_F_lambda = 0.0
-    fd = (f_on - f_on.mean()).detach()  # REINFORCE baseline: the score has mean zero
+    fd = reinforce_weights(onpolicy, parts)
     if score_estimator == "mc":
         w = _successor_weights(T, gamma, like)
         s_r0 = (per_step(reward_model, onpolicy.obs0, onpolicy.act0, onpolicy.step0) * w).sum(-1)

@@ -76,3 +76,33 @@ def test_log_likelihood_sums_eq3_and_eq4_with_discount():
     expected = ls(j0 - j1) + ls(j1 - j0) + ls(j0) + ls(-j1)
     assert f.item() == pytest.approx(expected, rel=1e-12)
     assert parts["j_r0"].item() == pytest.approx(j0)
+
+
+def test_reinforce_weights_leave_unanswered_questions_out():
+    """A question nobody answered is not a perfect fit (f = 0): it adds nothing to the score
+    weight, and each question is centred on the pairs that answered it."""
+    from cbrlhf_core.upper.estimators import reinforce_weights
+
+    n = 4
+    f_r = torch.tensor([-1.0, -2.0, 0.0, -3.0])  # pair 2 skipped y_r: its f_r is 0
+    m_r = torch.tensor([1.0, 1.0, 0.0, 1.0])
+    ones, zeros = torch.ones(n), torch.zeros(n)
+    batch = PairBatch(torch.zeros(n, 1, 1), torch.zeros(n, 1, 1), torch.zeros(n, 1, 1),
+                      torch.zeros(n, 1, 1), zeros, m_r, zeros, zeros, zeros, zeros, zeros, zeros)
+    w = reinforce_weights(batch, {"f_r": f_r})
+    # answered mean -2; weights (f - (-2)) * 4/3 on the answered pairs, 0 on the skipped one
+    assert torch.allclose(w, torch.tensor([1.0, 0.0, 0.0, -1.0]) * 4 / 3)
+    # every question answered: plain f - mean(f)
+    batch.m_r = ones
+    w = reinforce_weights(batch, {"f_r": f_r})
+    assert torch.allclose(w, f_r - f_r.mean())
+    # with a cost model: y_c, z0 and z1 are questions of their own, each with its mask
+    j_c0, j_c1 = torch.tensor([1.0, -1.0, 2.0, 0.5]), torch.tensor([0.0, 1.0, -2.0, 1.0])
+    batch.z0, batch.m_z0 = torch.tensor([1.0, -1.0, 1.0, 1.0]), torch.tensor([1.0, 1.0, 0.0, 0.0])
+    batch.z1, batch.m_z1 = torch.tensor([-1.0, 1.0, -1.0, 1.0]), zeros
+    parts = {"f_r": f_r, "f_c": zeros, "j_c0": j_c0, "j_c1": j_c1}
+    batch.m_c = zeros
+    w = reinforce_weights(batch, parts)
+    f_z0 = torch.nn.functional.logsigmoid(batch.z0 * j_c0)
+    expect = (f_r - f_r.mean()) + batch.m_z0 * (f_z0 - f_z0[:2].mean()) * 2
+    assert torch.allclose(w, expect)
