@@ -16,7 +16,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from cbrlhf_core.envs.tabular import TabularCMDP, bias_bounds, pair_loglik, random_cmdp
+from cbrlhf_core.envs.tabular import (
+    TabularCMDP,
+    bias_bounds,
+    empirical_transitions,
+    pair_loglik,
+    random_cmdp,
+    successor_features,
+)
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.upper.estimators import estimate_upper_terms
 from cbrlhf_core.upper.hypergradient import UpperTerms, combine
@@ -90,7 +97,8 @@ class _LinearTabularModel(nn.Module):
 def _sampled_terms(cmdp, phi, psi, lam, n_pairs, rng, estimator) -> UpperTerms:
     """The library's sampled estimator on n_pairs pairs from pi. estimator "exact-score" runs it
     with the score terms off and adds them with the exact per-step scores of the tabular solution:
-    the reference that shows the sampling itself is unbiased, so what remains is M's estimate."""
+    the reference that shows the sampling itself is unbiased, so what remains is M's estimate.
+    "successor" adds them with M learned from the same pairs' transitions (no exact M)."""
     sol = cmdp.solve(phi, psi, lam)
     s0, a0 = cmdp.sample_trajectories(sol, n_pairs, rng)
     s1, a1 = cmdp.sample_trajectories(sol, n_pairs, rng)
@@ -118,19 +126,28 @@ def _sampled_terms(cmdp, phi, psi, lam, n_pairs, rng, estimator) -> UpperTerms:
         j_c = float((cost(batch.obs0, batch.act0) * t(cmdp.discounts())).sum(-1).mean())
     terms, _ = estimate_upper_terms(
         batch, reward, cost, alpha=cmdp.alpha, lam=lam, gamma=cmdp.gamma, j_c=j_c,
-        score_estimator="lambda-only" if estimator == "exact-score" else estimator)
+        score_estimator="lambda-only" if estimator in ("exact-score", "successor") else estimator)
     out = UpperTerms(
         terms.grad_F_phi.numpy(), terms.grad_F_psi.numpy(), terms.grad_F_lambda,
         terms.d2G_dlambda2, terms.d2G_dphi_dlambda.numpy(), terms.d2G_dpsi_dlambda.numpy(),
         terms.lam, terms.nu,
     )
-    if estimator == "exact-score":
+    if estimator in ("exact-score", "successor"):
         j_r0, j_c0, _, _ = cmdp.returns(phi, psi, s0, a0)
         j_r1, j_c1, _, _ = cmdp.returns(phi, psi, s1, a1)
         f = pair_loglik(j_r0, j_c0, j_r1, j_c1, lab)
         fd = f - f.mean()
-        m_phi = sol.m_phi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_phi)[:, :, None]
-        m_psi = sol.m_psi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_psi)[:, :, None]
+        m_phi, m_psi = sol.m_phi, sol.m_psi
+        if estimator == "successor":
+            # M learned from the sampled transitions alone: the least-squares TD fixed point
+            # (certainty equivalence), what tabular TD on these transitions converges to; the
+            # policy is the learner's own, so only the dynamics are estimated
+            p_hat = empirical_transitions(np.concatenate([s0, s1]), np.concatenate([a0, a1]),
+                                          cmdp.n_states, cmdp.n_actions)
+            m_phi = successor_features(sol.pi, p_hat, cmdp.feat_r, cmdp.gamma)
+            m_psi = successor_features(sol.pi, p_hat, cmdp.feat_c, cmdp.gamma)
+        m_phi = m_phi - np.einsum("hsa,hsak->hsk", sol.pi, m_phi)[:, :, None]
+        m_psi = m_psi - np.einsum("hsa,hsak->hsk", sol.pi, m_psi)[:, :, None]
         score_phi = (m_phi[hs, s0, a0].sum(1) + m_phi[hs, s1, a1].sum(1)) / cmdp.alpha
         score_psi = -lam * (m_psi[hs, s0, a0].sum(1) + m_psi[hs, s1, a1].sum(1)) / cmdp.alpha
         score_lam = -(adv[hs, s0, a0].sum(1) + adv[hs, s1, a1].sum(1)) / cmdp.alpha
@@ -162,7 +179,7 @@ def run_gradcheck(settings: GradcheckSettings) -> dict:
 
     exact = np.concatenate([interior["_hyper"].H_phi, interior["_hyper"].H_psi])
     sampled: dict = {"samples": max(settings.samples), "estimators": {}}
-    for estimator in ("mc", "lambda-only", "exact-score"):
+    for estimator in ("mc", "lambda-only", "successor", "exact-score"):
         errs = {}
         for n in settings.samples:
             terms = _sampled_terms(cmdp, phi, with_bias(b0 + 0.3 * (b1 - b0)),

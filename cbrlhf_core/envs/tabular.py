@@ -41,6 +41,30 @@ class SoftSolution:
         return self.q_c - (self.pi * self.q_c).sum(-1, keepdims=True)
 
 
+def successor_features(pi: np.ndarray, P: np.ndarray, features: np.ndarray,
+                       gamma: float) -> np.ndarray:
+    """M[h, s, a] = E[sum_{t>=h} gamma^(t-h) features(s_t, a_t) | s_h = s, a_h = a] under the
+    time-dependent policy pi (H, S, A) and transitions P (S, A, S): for a linear reward
+    features . phi this is d Q_h(s, a) / d phi (appendix eq. 11's M_phi)."""
+    H, S, A = pi.shape
+    m = np.empty((H, S, A, features.shape[-1]))
+    mv = np.zeros((S, features.shape[-1]))
+    for h in reversed(range(H)):
+        m[h] = features + gamma * np.einsum("sat,tk->sak", P, mv)
+        mv = np.einsum("sa,sak->sk", pi[h], m[h])
+    return m
+
+
+def empirical_transitions(s: np.ndarray, a: np.ndarray, n_states: int,
+                          n_actions: int) -> np.ndarray:
+    """P_hat(s' | s, a) from the observed steps of sampled trajectories (n, H); a pair (s, a)
+    never seen gets a zero row (its successor features are then its own features only)."""
+    counts = np.zeros((n_states, n_actions, n_states))
+    np.add.at(counts, (s[:, :-1].ravel(), a[:, :-1].ravel(), s[:, 1:].ravel()), 1.0)
+    total = counts.sum(-1, keepdims=True)
+    return np.divide(counts, total, out=np.zeros_like(counts), where=total > 0)
+
+
 @dataclass
 class TabularCMDP:
     P: np.ndarray  # (S, A, S)
@@ -75,12 +99,8 @@ class TabularCMDP:
         reward = r - lam * c
         pi = np.empty((H, S, A))
         q_c = np.empty((H, S, A))
-        m_phi = np.empty((H, S, A, self.feat_r.shape[-1]))
-        m_psi = np.empty((H, S, A, self.feat_c.shape[-1]))
         v = np.zeros(S)
         v_c = np.zeros(S)
-        mv_phi = np.zeros((S, self.feat_r.shape[-1]))
-        mv_psi = np.zeros((S, self.feat_c.shape[-1]))
         for h in reversed(range(H)):
             q = reward + gamma * self.P @ v
             z = q / alpha
@@ -91,10 +111,8 @@ class TabularCMDP:
             v = alpha * (zmax + logsum)[:, 0]
             q_c[h] = c + gamma * self.P @ v_c
             v_c = (pi[h] * q_c[h]).sum(-1)
-            m_phi[h] = self.feat_r + gamma * np.einsum("sat,tk->sak", self.P, mv_phi)
-            m_psi[h] = self.feat_c + gamma * np.einsum("sat,tk->sak", self.P, mv_psi)
-            mv_phi = np.einsum("sa,sak->sk", pi[h], m_phi[h])
-            mv_psi = np.einsum("sa,sak->sk", pi[h], m_psi[h])
+        m_phi = successor_features(pi, self.P, self.feat_r, gamma)
+        m_psi = successor_features(pi, self.P, self.feat_c, gamma)
         d = np.empty((H, S))
         d[0] = self.mu
         for h in range(H - 1):

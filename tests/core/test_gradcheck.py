@@ -35,6 +35,28 @@ def test_sampled_estimators_converge_and_lambda_only_beats_mc():
     assert errs["exact-score"]["50000"] < errs["exact-score"]["200"]
     # the documented ranking of the neural estimators (docs/hypergradient-estimators.md)
     assert errs["lambda-only"]["50000"] < errs["mc"]["50000"]
+    # M learned from the sampled transitions (no exact M): as close as the exact scores
+    assert errs["successor"]["50000"] < 0.1
+    assert errs["successor"]["50000"] < errs["successor"]["200"]
+    assert errs["successor"]["50000"] < errs["lambda-only"]["50000"]
+
+
+def test_successor_features_learned_from_samples_converge_to_the_exact_ones():
+    from cbrlhf_core.envs.tabular import empirical_transitions, successor_features
+
+    rng = np.random.default_rng(0)
+    cmdp = random_cmdp(rng)
+    phi, psi = rng.normal(size=cmdp.feat_r.shape[-1]), rng.normal(size=cmdp.feat_c.shape[-1])
+    sol = cmdp.solve(phi, psi, 0.5)
+    errors = []
+    for n in (100, 10_000):
+        s, a = cmdp.sample_trajectories(sol, n, np.random.default_rng(n))
+        p_hat = empirical_transitions(s, a, cmdp.n_states, cmdp.n_actions)
+        m_hat = successor_features(sol.pi, p_hat, cmdp.feat_r, cmdp.gamma)
+        errors.append(np.abs(m_hat - sol.m_phi).max())
+    assert errors[1] < 0.1 and errors[1] < errors[0] / 5  # 0.67 at 100 trajectories, 0.057 at 10,000
+    # with the true dynamics it is the solution's own M exactly
+    assert np.allclose(successor_features(sol.pi, cmdp.P, cmdp.feat_r, cmdp.gamma), sol.m_phi)
 
 
 def test_interior_hypergradient_differs_from_partial_gradient():
