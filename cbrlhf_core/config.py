@@ -137,8 +137,14 @@ class UpperConfig:
     "lambda-only" drops the terms through phi and psi and keeps only the path through lambda
     (which needs just the cost critic) -- a truncation, not an unbiased estimate; "mc" adds
     Monte-Carlo successor gradients along the clip (biased: docs/hypergradient-estimators.md);
-    "auto" = the algorithm's default (lambda-only). Algorithms without a hypergradient
-    ignore it."""
+    "successor" learns M for the last layers of r_phi and c_psi with a successor-gradient
+    critic (cbrlhf_core.upper.successor), exact up to its fit there, the other layers keep
+    only the direct term; "auto" = the algorithm's default (lambda-only). Algorithms without a
+    hypergradient ignore it."""
+    successor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layers of the successor-gradient critic (score_estimator=successor)."""
+    successor_lr: float = 3e-4
+    """Its Adam step size; it takes one TD step per SAC update, with SAC's Polyak factor."""
     action_samples: int = 8
     """Actions sampled per visited state for A_c and Var_a Q_c."""
     curvature_floor: float = 1e-6
@@ -334,7 +340,7 @@ def run_name(env: str, algo: str, seed: int) -> str:
     return f"{env}-{algo}-s{seed}"
 
 
-SCORE_ESTIMATORS = ("lambda-only", "mc")
+SCORE_ESTIMATORS = ("lambda-only", "mc", "successor")
 """Estimators of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 PRESETS = ("paper", "medium", "demo", "test")

@@ -23,7 +23,8 @@ class PairBatch:
 
     step0/step1 (N, T) mark real steps (1) and padding after an early termination (0).
     adv_c*/var_qc*: per-step cost advantage A_c(s_t, a_t) and Var_{a~pi} Q_c(s_t, a) from the
-    cost critic; only the hypergradient needs them.
+    cost critic; score_r*/score_c*: per clip, sum_h (M - E_a' M) of the reward's and the cost's
+    last layer from the successor critics; only the hypergradient needs them.
     """
 
     obs0: Tensor
@@ -44,6 +45,10 @@ class PairBatch:
     adv_c1: Tensor | None = None
     var_qc0: Tensor | None = None
     var_qc1: Tensor | None = None
+    score_r0: Tensor | None = None
+    score_r1: Tensor | None = None
+    score_c0: Tensor | None = None
+    score_c1: Tensor | None = None
 
     def __len__(self) -> int:
         return self.y_r.shape[0]

@@ -40,6 +40,7 @@ from cbrlhf_core.models.networks import StateActionModel
 from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
 from cbrlhf_core.rollout import LocalRollout, make_experiment_env
 from cbrlhf_core.upper.steps import make_upper_step
+from cbrlhf_core.upper.successor import SuccessorCritic
 
 
 def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -> torch.Tensor:
@@ -128,14 +129,23 @@ class Trainer:
                                          self.device, self.spec.queries == "replay-disagreement",
                                          fitted=lambda: self.labels is not None)
         self.upper_step = None
+        self.successors: dict[str, SuccessorCritic] = {}
         if self.spec.upper_step != "none":
             est = cfg.upper.score_estimator
+            est = self.spec.score_estimator if est == "auto" else est
+            if est == "successor" and self.spec.upper_step == "hypergradient":
+                # M of each learned model's last layer, fitted beside SAC's critics
+                for name, m in (("reward", self.reward_model), ("cost", self.cost_model)):
+                    if m is not None:
+                        self.successors[name] = SuccessorCritic(
+                            m, self.sac.actor, cfg.sac.gamma, cfg.upper.successor_hidden,
+                            cfg.upper.successor_lr, cfg.sac.tau, self.device)
             self.upper_step = make_upper_step(
                 self.spec.upper_step, reward_model=self.reward_model,
                 cost_model=self.cost_model, sac=self.sac, cfg=cfg.upper, gamma=cfg.sac.gamma,
-                score_estimator=self.spec.score_estimator if est == "auto" else est,
-                j_c_hat=self._j_c_hat, reward_fit=cfg.reward_model.ensemble_fit,
-                cost_fit=cfg.cost_model.ensemble_fit)
+                score_estimator=est, j_c_hat=self._j_c_hat,
+                reward_fit=cfg.reward_model.ensemble_fit, cost_fit=cfg.cost_model.ensemble_fit,
+                successors=self.successors)
 
     # ------------------------------------------------------------------ helpers
     def _upper_optimizer(self, model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
@@ -224,6 +234,9 @@ class Trainer:
                             batch.next_obs, self.buffer.sample_obs(512)))
                         pretraining += 1
                     self.sac.update(batch)
+                    if self.labels is not None:  # M of a fitted model (none before labels)
+                        for critic in self.successors.values():
+                            critic.update(batch)
             if (self._dual_active and self.env_steps >= cfg.sac.learning_starts
                     and self.env_steps % cfg.lagrange.every == 0):
                 j_c = self._j_c_hat()
@@ -231,6 +244,7 @@ class Trainer:
                 dual_jc.append(j_c)
                 capped += int(self.sac.lambda_capped)
         out = {f"{k}": float(v) for k, v in self.sac.metrics.items()}
+        out.update({f"upper/successor_td_{name}": c.last_loss for name, c in self.successors.items()})
         out.update({"lagrange/lambda": self.sac.lam, "lagrange/cap_binds": float(capped),
                     "train/alpha": self.sac.alpha, "train/unsupervised_updates": float(pretraining)})
         if dual_jc:
@@ -386,6 +400,7 @@ class Trainer:
             # resumed iteration reads exactly the labels the interrupted one did
             "feedback": (self.feedback.state_dict() if hasattr(self.feedback, "state_dict")
                          else None),
+            "successors": {name: c.state_dict() for name, c in self.successors.items()},
         }
 
     def save(self, path: str | Path) -> Path:
@@ -410,6 +425,8 @@ class Trainer:
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])
         np.random.set_state(state["rng"]["np_global"])
+        for name, critic in self.successors.items():
+            critic.load_state_dict(state["successors"][name])
         if state.get("feedback") is not None and hasattr(self.feedback, "load_state_dict"):
             self.feedback.load_state_dict(state["feedback"])
 

@@ -93,8 +93,9 @@ class HypergradientStep:
 
     def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None,
                  sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
-                 j_c_hat):
+                 j_c_hat, successors: dict | None = None):
         self.reward_model, self.cost_model, self.sac = reward_model, cost_model, sac
+        self.successors = successors or {}  # "reward"/"cost" -> SuccessorCritic
         self.cfg, self.gamma, self.score_estimator = cfg, gamma, score_estimator
         self.j_c_hat = j_c_hat  # () -> float: the dual step's measure of J_c(pi)
         # the hypergradient is of the ensemble mean (the model the policy optimises), so an
@@ -117,6 +118,13 @@ class HypergradientStep:
                 fresh, adv_c0=adv0 * fresh.step0, adv_c1=adv1 * fresh.step1,
                 var_qc0=var0 * fresh.step0, var_qc1=var1 * fresh.step1)
             self.j_c = self.j_c_hat()  # nu = -J_c(pi) on the boundary
+        if self.fresh is not None and self.successors:
+            samples, sums = self.cfg.action_samples, {}
+            for name, critic in self.successors.items():
+                part = "r" if name == "reward" else "c"
+                sums[f"score_{part}0"] = critic.score_sums(fresh.obs0, fresh.act0, fresh.step0, samples)
+                sums[f"score_{part}1"] = critic.score_sums(fresh.obs1, fresh.act1, fresh.step1, samples)
+            self.fresh = dataclasses.replace(self.fresh, **sums)
 
     def gradients(self, direct: PairBatch) -> dict[str, float]:
         if self.fresh is None:
@@ -162,11 +170,11 @@ class HypergradientStep:
 
 def make_upper_step(kind: str, *, reward_model: nn.Module, cost_model: nn.Module | None,
                     sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
-                    j_c_hat, reward_fit: str = "members",
-                    cost_fit: str = "members") -> BradleyTerryStep | HypergradientStep:
+                    j_c_hat, reward_fit: str = "members", cost_fit: str = "members",
+                    successors: dict | None = None) -> BradleyTerryStep | HypergradientStep:
     if kind == "bradley-terry":
         return BradleyTerryStep(reward_model, cost_model, gamma, reward_fit, cost_fit)
     if kind == "hypergradient":
         return HypergradientStep(reward_model, cost_model, sac, cfg, gamma, score_estimator,
-                                 j_c_hat)
+                                 j_c_hat, successors)
     raise ValueError(f"unknown upper-level step {kind!r}")

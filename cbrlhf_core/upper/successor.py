@@ -1,0 +1,110 @@
+"""A learned successor-gradient critic: the score terms of grad F for a model's last layer.
+
+For a soft-optimal policy, grad_theta log pi(a|s) = (1/alpha)(M(s,a) - E_{a'~pi} M(s,a')) with
+M(s,a) = dQ(s,a)/dtheta, which satisfies a Bellman equation whose "reward" is
+grad_theta r_theta(s,a) (algorithm.md section 4):
+
+    M(s,a) = g(s,a) + gamma (1 - done) E_{s', a'~pi}[M(s', a')],   g = grad_theta r_theta.
+
+`SuccessorCritic` learns M like a critic, off-policy from the replay buffer alongside SAC's
+critics (next actions from the current actor, a Polyak-averaged target network), for theta =
+the parameters of the model's *last layer* (its output weights and bias, every ensemble
+member). There g(s,a) is the last hidden layer's features times the output's derivative, so M
+is the successor features of those features: the last layer's score terms are exact up to the
+critic's fit. The other layers get only the direct term of grad F (and the path through
+lambda*). `score_sums` gives, per clip, sum_h (M(s_h,a_h) - E_{a'} M(s_h,a')) with E_{a'} from
+sampled actions, as `LagrangianSAC.cost_advantage` does for A_c.
+
+M lags the model it describes: it is fitted during the inner loop to the model of the previous
+upper update, and the iteration's upper steps use it while they move the model.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import Tensor, nn
+
+from cbrlhf_core.data.replay import SACBatch
+from cbrlhf_core.models.networks import StateActionModel, mlp
+
+
+def last_layer_gradient(model: StateActionModel, obs: Tensor, act: Tensor) -> Tensor:
+    """d model(s,a) / d (last layer's weight, bias), per row: (..., members * (hidden + 1)),
+    laid out as the parameters are flattened (weight (members, hidden, 1), then bias
+    (members, 1, 1)). The model's value is the members' mean, so each member's part carries
+    1/members."""
+    lead = obs.shape[:-1]
+    x = model._inputs(obs, act).reshape(-1, model.obs_dim + model.act_dim)
+    x = x.unsqueeze(0).expand(model.ensemble, -1, -1)
+    for layer in model.net.layers[:-1]:
+        x = torch.relu(layer(x))
+    out = model.net.layers[-1](x).squeeze(-1)  # (members, B)
+    slope = (1 - torch.tanh(out) ** 2) if model.output == "tanh" else torch.ones_like(out)
+    slope = slope / model.ensemble
+    weight = (x * slope.unsqueeze(-1)).permute(1, 0, 2).reshape(x.shape[1], -1)  # (B, E*hidden)
+    bias = slope.t()  # (B, E)
+    return torch.cat([weight, bias], dim=-1).reshape(*lead, -1)
+
+
+def last_layer_params(model: StateActionModel) -> list[nn.Parameter]:
+    layer = model.net.layers[-1]
+    return [layer.weight, layer.bias]
+
+
+class SuccessorCritic:
+    """M(s, a) for the last layer of `model`, TD-learned from replay minibatches."""
+
+    def __init__(self, model: StateActionModel, actor: nn.Module, gamma: float,
+                 hidden: tuple[int, ...], lr: float, tau: float, device: torch.device):
+        self.model, self.actor, self.gamma, self.tau = model, actor, gamma, tau
+        self.dim = sum(p.numel() for p in last_layer_params(model))
+        self.net = mlp(model.obs_dim + model.act_dim, hidden, self.dim).to(device)
+        self.target = copy.deepcopy(self.net).requires_grad_(False)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.last_loss = float("nan")
+
+    def _m(self, net: nn.Module, obs: Tensor, act: Tensor) -> Tensor:
+        # the model's own standardisation, so M sees the inputs r_theta sees
+        return net(self.model._inputs(obs, act))
+
+    def update(self, batch: SACBatch) -> None:
+        """One TD step on a replay minibatch."""
+        with torch.no_grad():
+            g = last_layer_gradient(self.model, batch.obs, batch.act)
+            next_act, _ = self.actor.sample(batch.next_obs)
+            bootstrap = self._m(self.target, batch.next_obs, next_act)
+            target = g + self.gamma * (1 - batch.done).unsqueeze(-1) * bootstrap
+        loss = (self._m(self.net, batch.obs, batch.act) - target).pow(2).sum(-1).mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            for p, tp in zip(self.net.parameters(), self.target.parameters()):
+                tp.lerp_(p, self.tau)
+        self.last_loss = float(loss.detach())
+
+    @torch.no_grad()
+    def score_sums(self, obs: Tensor, act: Tensor, step: Tensor | None, samples: int) -> Tensor:
+        """sum_h (M(s_h, a_h) - E_{a'~pi} M(s_h, a')) per clip: obs (N, T, .) -> (N, dim);
+        padded steps (step mask 0) add nothing."""
+        n, t = obs.shape[:2]
+        flat_o = obs.reshape(n * t, -1)
+        m_sa = self._m(self.net, flat_o, act.reshape(n * t, -1))
+        o = flat_o.repeat(samples, 1)
+        a, _ = self.actor.sample(o)
+        m_pi = self._m(self.net, o, a).view(samples, n * t, -1).mean(0)
+        centred = (m_sa - m_pi).view(n, t, -1)
+        if step is not None:
+            centred = centred * step.unsqueeze(-1)
+        return centred.sum(1)
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "target": self.target.state_dict(),
+                "opt": self.opt.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.target.load_state_dict(state["target"])
+        self.opt.load_state_dict(state["opt"])
