@@ -90,6 +90,34 @@ def rank_correlation(x: torch.Tensor, y: torch.Tensor) -> float:
     return float(torch.corrcoef(torch.stack([rx, ry]))[0, 1])
 
 
+def partial_rank_correlation(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> float:
+    """Spearman's correlation of x and y with z's (linear, in ranks) part taken out of both."""
+    if len(x) < 4:
+        return float("nan")
+    ranks = [torch.argsort(torch.argsort(v)).double() for v in (x, y, z)]
+    rz = ranks[2] - ranks[2].mean()
+    res = [r - r.mean() - (r - r.mean()) @ rz / (rz @ rz) * rz for r in ranks[:2]]
+    denom = float(res[0].norm() * res[1].norm())
+    return float(res[0] @ res[1]) / denom if denom > 0 else float("nan")
+
+
+def ranking_diagnostics(score: torch.Tensor, p1: torch.Tensor, truth: torch.Tensor,
+                        selected: list[int]) -> dict[str, float]:
+    """How well a query ranking points at the reward model's errors on its candidates.
+    error = |mean_j P_j(tau1 > tau0) - y*| against the rational answer y* from true returns.
+    Both the members' spread and the error grow as the mean preference nears 0.5 (the sigmoid
+    saturates at the ends), so the plain rank correlation is high for any ensemble; the
+    partial one, given the margin |mean P - 0.5|, asks whether the spread says more."""
+    mean_p = p1.mean(0)
+    error = (mean_p - truth).abs()
+    return {"diag/query_score_error_rank_corr": rank_correlation(score, error),
+            "diag/query_score_error_rank_corr_given_margin": partial_rank_correlation(
+                score, error, (mean_p - 0.5).abs()),
+            "diag/query_score_mean": float(score.mean()),
+            "diag/query_error_selected": float(error[selected].mean()),
+            "diag/query_error_candidates": float(error.mean())}
+
+
 def query_scores(p1: torch.Tensor, ranking: str) -> torch.Tensor:
     """PEBBLE's ranking of candidate pairs from each member's P(tau1 > tau0), (members, pairs):
     "disagreement" is the members' std of it, "entropy" their mean entropy of the preference
@@ -141,11 +169,7 @@ class ReplayQueries:
             score = query_scores(p1, fb.query_ranking)
         truth = torch.tensor([float(c.tau1.rewards.sum() > c.tau0.rewards.sum()) for c in cands],
                              device=p1.device)
-        error = (p1.mean(0) - truth).abs()
-        self.last_metrics = {"diag/query_score_error_rank_corr": rank_correlation(score, error),
-                             "diag/query_score_mean": float(score.mean())}
         top = torch.argsort(score, descending=True)[:n].tolist()
-        self.last_metrics["diag/query_error_selected"] = float(error[top].mean())
-        self.last_metrics["diag/query_error_candidates"] = float(error.mean())
+        self.last_metrics = ranking_diagnostics(score, p1, truth, top)
         return [TrajectoryPair(cands[i].tau0, cands[i].tau1, k, f"{k}-{j}")
                 for j, i in enumerate(top)]

@@ -130,3 +130,17 @@ def test_critic_reset_gives_fresh_critics_equal_targets_and_fresh_moments():
     assert all(not torch.equal(a, b) for a, b in zip(before, after))
     assert all(torch.equal(a, b) for a, b in zip(after, sac.critic_target.parameters()))
     assert all(float(m.abs().sum()) == 0 for m in sac.critic_opt.exp_avg)
+
+
+def test_partial_rank_correlation_removes_what_the_margin_explains():
+    from cbrlhf_core.queries import partial_rank_correlation
+
+    g = torch.Generator().manual_seed(0)
+    margin = torch.rand(500, generator=g)
+    noise_x, noise_y = torch.randn(500, generator=g), torch.randn(500, generator=g)
+    x, y = margin + 0.05 * noise_x, margin + 0.05 * noise_y  # related only through the margin
+    assert rank_correlation(x, y) > 0.9
+    assert abs(partial_rank_correlation(x, y, margin)) < 0.15
+    shared = torch.randn(500, generator=g)  # a link of their own survives
+    assert partial_rank_correlation(margin + 0.05 * shared, margin + 0.05 * shared + 0.01 * noise_y,
+                                    margin) > 0.8
