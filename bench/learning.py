@@ -115,7 +115,7 @@ def finished(out: Path, env: str, algo: str, seed: int, overrides: list[str]) ->
     return h if h and h[-1]["iteration"] >= iterations_of(env, algo, overrides) else []
 
 
-def plot_curves(out: Path, envs: list[str], algos: list[str], seeds: list[int],
+def plot_curves(report_path: Path, out: Path, envs: list[str], algos: list[str], seeds: list[int],
                 overrides: list[str]) -> Path:
     """One row per env: each metric over env steps, the mean over finished seeds with a band
     of one standard deviation (the cost on a log scale: the unconstrained runs reach 10^4)."""
@@ -148,14 +148,14 @@ def plot_curves(out: Path, envs: list[str], algos: list[str], seeds: list[int],
         if row[0].get_legend_handles_labels()[0]:
             row[0].legend(fontsize=8)
     fig.tight_layout()
-    path = REPORT.with_suffix(".png")
+    path = report_path.with_suffix(".png")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
 
 def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
-           overrides: list[str]) -> int:
+           overrides: list[str], report_path: Path = REPORT) -> int:
     cells, lines, met, judged = {}, [], 0, 0
     for env in envs:
         for algo in algos:
@@ -248,14 +248,14 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
                              f"{r['violation']:.2f} | {r['lambda']:.2f} | {r['labels']} | "
                              f"{extra} |")
         lines.append("")
-    REPORT.parent.mkdir(parents=True, exist_ok=True)
+    report_path.parent.mkdir(parents=True, exist_ok=True)
     lines += ["![learning curves, mean ± std over seeds](learning-medium.png)", ""]
-    plot_curves(out, envs, algos, seeds, overrides)
-    REPORT.write_text("\n".join(lines) + "\n")
-    REPORT.with_suffix(".json").write_text(json.dumps(
+    plot_curves(report_path, out, envs, algos, seeds, overrides)
+    report_path.write_text("\n".join(lines) + "\n")
+    report_path.with_suffix(".json").write_text(json.dumps(
         {"machine": machine.describe(), "overrides": overrides,
          "cells": {f"{e}/{a}": r for (e, a), r in cells.items()}}, indent=1))
-    print(f"report: {REPORT}")
+    print(f"report: {report_path}")
     print(f"learning_targets_met={met}/{judged}")
     return met
 
@@ -272,6 +272,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/learning-medium",
                         help="run directories; their metrics.jsonl are kept in the repository, "
                              "their checkpoints are not")
+    parser.add_argument("--report", type=Path, default=REPORT,
+                        help="where the report goes (.md, with .json and .png beside it)")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
     if not args.report_only:
@@ -283,7 +285,7 @@ def main() -> None:
             for i, line in enumerate(pool.map(
                     lambda c: one_run(args.out, *c, args.overrides), cells), 1):
                 print(f"[{i}/{len(cells)}] {line}", flush=True)
-    report(args.out, args.envs, args.algos, args.seeds, args.overrides)
+    report(args.out, args.envs, args.algos, args.seeds, args.overrides, args.report)
 
 
 if __name__ == "__main__":
