@@ -127,8 +127,12 @@ def main() -> None:
         if not finals:
             rows.append(f"| {variant} | 0 | – | – | – | – | – |")
             continue
-        col = lambda key: [m[key] for m in finals.values() if key in m]  # noqa: E731
-        dcol = lambda key: [d[key] for d in diags.values() if d]  # noqa: E731
+        def col(key, finals=finals):
+            return [m[key] for m in finals.values() if key in m]
+
+        def dcol(key, diags=diags):
+            return [d[key] for d in diags.values() if d]
+
         summary[variant] = {"seeds": sorted(finals), "reward": col("eval/reward_return"),
                             "violation": col("eval/violation_rate"),
                             "partial": dcol("diag/query_score_error_rank_corr_given_margin")}
