@@ -291,7 +291,7 @@ def token(
         _fail("--admin-token (or CBRLHF_ADMIN_TOKEN) is needed to create tokens")
     with LabelingClient(api, admin_token, retry_s=5) as client:
         try:
-            made = client.create_annotator(name, role, experiment or [])
+            made = client.create_account(name, role, experiment or [])
         except ApiError as exc:
             _fail(exc.message)
     console.print(f"{made['role']} {made['name']} (id {made['id']}); token, shown only now:")

@@ -174,7 +174,7 @@ def _token(admin: LabelingClient, name: str, role: str, experiments: list[int]) 
     for attempt in range(100):
         try:
             suffix = "" if attempt == 0 else f"-{int(time.time())}-{attempt}"
-            return admin.create_annotator(name + suffix, role, experiments)["token"]
+            return admin.create_account(name + suffix, role, experiments)["token"]
         except ApiError as exc:
             if exc.status != 409:
                 raise

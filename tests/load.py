@@ -41,7 +41,7 @@ def prepare(url: str, admin_token: str, clients: int, queries: int) -> dict:
              "traj1_id": trajs[1], "labels_wanted": 2 if j % 3 == 0 else 1}
             for j in range(start, min(queries, start + 1000))])
         wanted.update({q["id"]: q["labels_wanted"] for q in made})
-    tokens = [admin.create_annotator(f"load-{exp}-{i}", "annotator", [exp])["token"]
+    tokens = [admin.create_account(f"load-{exp}-{i}", "annotator", [exp])["token"]
               for i in range(clients)]
     admin.close()
     return {"experiment": exp, "wanted": wanted, "tokens": tokens}

@@ -99,8 +99,8 @@ class LabelingClient:
     def update_experiment(self, experiment_id: int, **fields) -> dict:
         return self._json("PATCH", f"/experiments/{experiment_id}", json=fields)
 
-    def create_annotator(self, name: str, role: str, experiments: Iterable[int] = ()) -> dict:
-        return self._json("POST", "/annotators",
+    def create_account(self, name: str, role: str, experiments: Iterable[int] = ()) -> dict:
+        return self._json("POST", "/accounts",
                           json={"name": name, "role": role, "experiments": list(experiments)})
 
     def register_trajectory(self, **fields) -> dict:

@@ -12,7 +12,7 @@ from services.labeling import schemas
 from services.labeling.core.security import SCOPED_ROLES, scope_refusal
 from services.labeling.errors import ServiceError, not_found
 from services.labeling.models import (
-    Annotator,
+    Account,
     Assignment,
     Experiment,
     Query,
@@ -113,13 +113,13 @@ def trajectory_view(rec: TrajectoryRecord, private: bool):
     return (schemas.TrajectoryPrivate if private else schemas.TrajectoryPublic)(**data)
 
 
-def assign(session: Session, experiment_id: int, annotator_id: int) -> None:
+def assign(session: Session, experiment_id: int, account_id: int) -> None:
     get_experiment(session, experiment_id)
-    annotator = session.get(Annotator, annotator_id)
-    if annotator is None:
-        raise not_found(f"annotator {annotator_id}")
-    if annotator.role not in SCOPED_ROLES:  # its role conflicts with a scope
-        raise ServiceError(409, scope_refusal(annotator.role))
-    if session.get(Assignment, (annotator_id, experiment_id)) is None:
-        session.add(Assignment(annotator_id=annotator_id, experiment_id=experiment_id))
+    account = session.get(Account, account_id)
+    if account is None:
+        raise not_found(f"account {account_id}")
+    if account.role not in SCOPED_ROLES:  # its role conflicts with a scope
+        raise ServiceError(409, scope_refusal(account.role))
+    if session.get(Assignment, (account_id, experiment_id)) is None:
+        session.add(Assignment(account_id=account_id, experiment_id=experiment_id))
         session.commit()

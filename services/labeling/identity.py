@@ -1,4 +1,4 @@
-"""Tokens and annotators: who may call, and as whom."""
+"""Tokens and accounts: who may call, and as whom."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from services.labeling.core.security import SCOPED_ROLES, hash_token, new_token
 from services.labeling.errors import ServiceError, not_found
 from services.labeling.experiments import get_experiment
 from services.labeling.models import (
-    Annotator,
+    Account,
     ApiToken,
     Assignment,
     utcnow,
@@ -20,16 +20,16 @@ from services.labeling.principal import Principal
 
 def principal_for_token(session: Session, token: str) -> Principal | None:
     row = session.execute(
-        select(Annotator.id, Annotator.name, Annotator.role)
-        .join(ApiToken, ApiToken.annotator_id == Annotator.id)
+        select(Account.id, Account.name, Account.role)
+        .join(ApiToken, ApiToken.account_id == Account.id)
         .where(ApiToken.token_hash == hash_token(token), ApiToken.revoked_at.is_(None),
-               Annotator.active)).first()
+               Account.active)).first()
     if row is None:
         return None
     experiments = None
     if row.role in SCOPED_ROLES:
         experiments = frozenset(session.execute(
-            select(Assignment.experiment_id).where(Assignment.annotator_id == row.id)).scalars())
+            select(Assignment.experiment_id).where(Assignment.account_id == row.id)).scalars())
     return Principal(row.id, row.name, row.role, experiments)
 
 
@@ -38,70 +38,70 @@ def ensure_token(session: Session, token: str, name: str = "admin", role: str = 
     digest = hash_token(token)
     if session.execute(select(ApiToken.id).where(ApiToken.token_hash == digest)).first():
         return
-    owner = session.execute(select(Annotator).where(Annotator.name == name)).scalars().first()
+    owner = session.execute(select(Account).where(Account.name == name)).scalars().first()
     if owner is None:
-        owner = Annotator(name=name, role=role)
+        owner = Account(name=name, role=role)
         session.add(owner)
         session.flush()
     elif owner.role != role:
         raise ServiceError(409, f"user {name!r} exists with role {owner.role}, not {role}")
-    session.add(ApiToken(annotator_id=owner.id, token_hash=digest, prefix=token[:8]))
+    session.add(ApiToken(account_id=owner.id, token_hash=digest, prefix=token[:8]))
     session.commit()
 
 
-def create_annotator(session: Session, body: schemas.AnnotatorCreate) -> schemas.AnnotatorWithToken:
-    if session.execute(select(Annotator.id).where(Annotator.name == body.name)).first():
-        raise ServiceError(409, f"an annotator named {body.name!r} exists; pick another name "
+def create_account(session: Session, body: schemas.AccountCreate) -> schemas.AccountWithToken:
+    if session.execute(select(Account.id).where(Account.name == body.name)).first():
+        raise ServiceError(409, f"an account named {body.name!r} exists; pick another name "
                                 f"or add a token to it")
     for exp_id in body.experiments:
         get_experiment(session, exp_id)
-    annotator = Annotator(name=body.name, role=body.role)
-    session.add(annotator)
+    account = Account(name=body.name, role=body.role)
+    session.add(account)
     session.flush()
     for exp_id in sorted(set(body.experiments)):
-        session.add(Assignment(annotator_id=annotator.id, experiment_id=exp_id))
-    token = _add_token(session, annotator.id)
+        session.add(Assignment(account_id=account.id, experiment_id=exp_id))
+    token = _add_token(session, account.id)
     session.commit()
-    return schemas.AnnotatorWithToken(**annotator_public(session, annotator).model_dump(),
+    return schemas.AccountWithToken(**account_public(session, account).model_dump(),
                                       token=token)
 
 
-def _add_token(session: Session, annotator_id: int) -> str:
+def _add_token(session: Session, account_id: int) -> str:
     token = new_token()
-    session.add(ApiToken(annotator_id=annotator_id, token_hash=hash_token(token), prefix=token[:8]))
+    session.add(ApiToken(account_id=account_id, token_hash=hash_token(token), prefix=token[:8]))
     return token
 
 
-def new_token_for(session: Session, annotator_id: int) -> schemas.AnnotatorWithToken:
-    annotator = session.get(Annotator, annotator_id)
-    if annotator is None:
-        raise not_found(f"annotator {annotator_id}")
-    token = _add_token(session, annotator_id)
+def new_token_for(session: Session, account_id: int) -> schemas.AccountWithToken:
+    account = session.get(Account, account_id)
+    if account is None:
+        raise not_found(f"account {account_id}")
+    token = _add_token(session, account_id)
     session.commit()
-    return schemas.AnnotatorWithToken(**annotator_public(session, annotator).model_dump(),
+    return schemas.AccountWithToken(**account_public(session, account).model_dump(),
                                       token=token)
 
 
-def revoke_tokens(session: Session, annotator_id: int) -> int:
-    if session.get(Annotator, annotator_id) is None:
-        raise not_found(f"annotator {annotator_id}")
-    n = session.execute(update(ApiToken).where(ApiToken.annotator_id == annotator_id,
+def revoke_tokens(session: Session, account_id: int) -> int:
+    if session.get(Account, account_id) is None:
+        raise not_found(f"account {account_id}")
+    n = session.execute(update(ApiToken).where(ApiToken.account_id == account_id,
                                                ApiToken.revoked_at.is_(None))
                         .values(revoked_at=utcnow())).rowcount
     session.commit()
     return n
 
 
-def annotator_public(session: Session, a: Annotator) -> schemas.AnnotatorPublic:
+def account_public(session: Session, a: Account) -> schemas.AccountPublic:
     experiments = session.execute(select(Assignment.experiment_id)
-                               .where(Assignment.annotator_id == a.id)).scalars().all()
-    prefixes = session.execute(select(ApiToken.prefix).where(ApiToken.annotator_id == a.id,
+                               .where(Assignment.account_id == a.id)).scalars().all()
+    prefixes = session.execute(select(ApiToken.prefix).where(ApiToken.account_id == a.id,
                                                           ApiToken.revoked_at.is_(None))).scalars()
-    return schemas.AnnotatorPublic(id=a.id, name=a.name, role=a.role, active=a.active,
+    return schemas.AccountPublic(id=a.id, name=a.name, role=a.role, active=a.active,
                                    experiments=sorted(experiments),
                                    token_prefixes=list(prefixes), created_at=a.created_at)
 
 
-def list_annotators(session: Session) -> list[schemas.AnnotatorPublic]:
-    rows = session.execute(select(Annotator).order_by(Annotator.id)).scalars().all()
-    return [annotator_public(session, a) for a in rows]
+def list_accounts(session: Session) -> list[schemas.AccountPublic]:
+    rows = session.execute(select(Account).order_by(Account.id)).scalars().all()
+    return [account_public(session, a) for a in rows]

@@ -11,7 +11,7 @@ from services.labeling import schemas
 from services.labeling.acceptance import LeaseView, label_refusal
 from services.labeling.errors import ServiceError, not_found
 from services.labeling.models import (
-    Annotator,
+    Account,
     Experiment,
     LabelRecord,
     Lease,
@@ -109,7 +109,7 @@ def label_views(session: Session, rows: list[LabelRecord]) -> list[schemas.Label
     qids = {r.query_id for r in rows}
     aids = {r.annotator_id for r in rows}
     queries = {q.id: q for q in session.execute(select(Query).where(Query.id.in_(qids))).scalars()}
-    names = dict(session.execute(select(Annotator.id, Annotator.name).where(Annotator.id.in_(aids))).all())
+    names = dict(session.execute(select(Account.id, Account.name).where(Account.id.in_(aids))).all())
     return [schemas.LabelPublic(**r.model_dump(), pair_key=queries[r.query_id].pair_key,
                                 annotator=names[r.annotator_id], gold=queries[r.query_id].gold)
             for r in rows]

@@ -18,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.labeling import db, identity
 from services.labeling.api.deps import PrincipalCache
-from services.labeling.api.routes import annotators, experiments, labels, queries, trajectories
+from services.labeling.api.routes import accounts, experiments, labels, queries, trajectories
 from services.labeling.core.config import Settings
 from services.labeling.errors import ServiceError
 from services.labeling.label_writer import LabelWriter
@@ -65,7 +65,7 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
 
     api = APIRouter(prefix=API_PREFIX, responses=ERROR_RESPONSES)
     # the annotators' hot paths first: routes are matched in order
-    for module in (labels, queries, trajectories, experiments, annotators):
+    for module in (labels, queries, trajectories, experiments, accounts):
         api.include_router(module.router)
     app.include_router(api)
 

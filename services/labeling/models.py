@@ -33,8 +33,9 @@ class Experiment(SQLModel, table=True):
     updated_at: datetime = Field(default_factory=utcnow)
 
 
-class Annotator(SQLModel, table=True):
-    """Anyone or anything holding a token: people, trainers, oracles, admins."""
+class Account(SQLModel, table=True):
+    """Anyone or anything holding a token: people (role annotator), trainers, oracles, admins.
+    Labels and leases name theirs as `annotator_id`: whoever answered, person or oracle."""
 
     id: int | None = Field(default=None, primary_key=True)
     name: str = Field(index=True, unique=True, max_length=100)
@@ -47,7 +48,7 @@ class ApiToken(SQLModel, table=True):
     __tablename__ = "api_token"
 
     id: int | None = Field(default=None, primary_key=True)
-    annotator_id: int = Field(foreign_key="annotator.id", index=True)
+    account_id: int = Field(foreign_key="account.id", index=True)
     token_hash: str = Field(index=True, unique=True, max_length=64)
     prefix: str = Field(max_length=12)
     """The first characters, to tell tokens apart in listings without revealing them."""
@@ -58,7 +59,7 @@ class ApiToken(SQLModel, table=True):
 class Assignment(SQLModel, table=True):
     """Which experiments an annotator may see and label."""
 
-    annotator_id: int = Field(foreign_key="annotator.id", primary_key=True)
+    account_id: int = Field(foreign_key="account.id", primary_key=True)
     experiment_id: int = Field(foreign_key="experiment.id", primary_key=True)
 
 
@@ -113,7 +114,7 @@ class Lease(SQLModel, table=True):
 
     id: int | None = Field(default=None, primary_key=True)
     query_id: int = Field(foreign_key="query.id")
-    annotator_id: int = Field(foreign_key="annotator.id", index=True)
+    annotator_id: int = Field(foreign_key="account.id", index=True)
     expires_at: datetime
     active: bool = True
     created_at: datetime = Field(default_factory=utcnow)
@@ -132,7 +133,7 @@ class LabelRecord(SQLModel, table=True):
     seq: int
     experiment_id: int = Field(foreign_key="experiment.id")
     query_id: int = Field(foreign_key="query.id", index=True)
-    annotator_id: int = Field(foreign_key="annotator.id", index=True)
+    annotator_id: int = Field(foreign_key="account.id", index=True)
     submission_id: str = Field(unique=True, index=True, max_length=100)
     y_r: float | None = None
     y_c: float | None = None

@@ -9,7 +9,7 @@ from sqlmodel import Session
 from services.labeling import schemas
 from services.labeling.experiments import get_experiment
 from services.labeling.models import (
-    Annotator,
+    Account,
     Experiment,
     LabelRecord,
     Metric,
@@ -93,9 +93,9 @@ def agreement(session: Session, experiment_id: int) -> schemas.Agreement:
 def gold_scores(session: Session, experiment_id: int) -> list[schemas.AnnotatorScore]:
     get_experiment(session, experiment_id)
     rows = session.execute(
-        select(LabelRecord, Query, Annotator.name)
+        select(LabelRecord, Query, Account.name)
         .join(Query, Query.id == LabelRecord.query_id)
-        .join(Annotator, Annotator.id == LabelRecord.annotator_id)
+        .join(Account, Account.id == LabelRecord.annotator_id)
         .where(LabelRecord.experiment_id == experiment_id, Query.gold)
         .order_by(LabelRecord.annotator_id)).all()
     tallies: dict[int, dict] = {}
@@ -137,9 +137,9 @@ def export_rows(session: Session, experiment_id: int, batch: int = 1000):
     last = 0
     while True:
         rows = session.execute(
-            select(LabelRecord, Query, Annotator)
+            select(LabelRecord, Query, Account)
             .join(Query, Query.id == LabelRecord.query_id)
-            .join(Annotator, Annotator.id == LabelRecord.annotator_id)
+            .join(Account, Account.id == LabelRecord.annotator_id)
             .where(LabelRecord.experiment_id == experiment_id, LabelRecord.seq > last)
             .order_by(LabelRecord.seq).limit(batch)).all()
         page = [{"label_id": label.id, "seq": label.seq, "submission_id": label.submission_id,

@@ -168,7 +168,7 @@ class ExperimentPublic(BaseModel):
 
 
 # ------------------------------------------------------------------ annotators and tokens
-class AnnotatorCreate(Request):
+class AccountCreate(Request):
     name: Name
     role: Literal["admin", "trainer", "annotator", "oracle"] = Field(
         description=f"One of {', '.join(ROLES)}.")
@@ -183,7 +183,7 @@ class AnnotatorCreate(Request):
         return self
 
 
-class AnnotatorPublic(BaseModel):
+class AccountPublic(BaseModel):
     id: int
     name: str
     role: str
@@ -193,12 +193,12 @@ class AnnotatorPublic(BaseModel):
     created_at: datetime
 
 
-class AnnotatorWithToken(AnnotatorPublic):
+class AccountWithToken(AccountPublic):
     token: str = Field(description="Shown once; only its hash is stored.")
 
 
 class Assign(Request):
-    annotator_id: BigInt
+    account_id: BigInt = Field(description="An account of role annotator.")
 
 
 class Me(BaseModel):

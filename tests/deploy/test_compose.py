@@ -146,7 +146,7 @@ def test_compose_without_containers(tmp_path):
             labels = conn.execute("select count(*) from label").fetchone()[0]
             status = conn.execute("select status from experiment").fetchone()[0]
             annotators = {r[0] for r in conn.execute(
-                "select distinct a.name from label l join annotator a on a.id = l.annotator_id")}
+                "select distinct a.name from label l join account a on a.id = l.annotator_id")}
         assert labels == 4 and status == "finished" and annotators == {"oracle"}
     finally:
         for p in procs:

@@ -53,7 +53,7 @@ class Service:
             "application/json") else r
 
     def person(self, name: str, role: str = "annotator", experiments=()) -> dict:
-        made = self.ok("POST", "/annotators", expect=201,
+        made = self.ok("POST", "/accounts", expect=201,
                        json={"name": name, "role": role, "experiments": list(experiments)})
         return auth(made["token"])
 

@@ -17,8 +17,8 @@ def train_over_http(url: str, admin: LabelingClient, cfg: ExperimentConfig, name
                     started: Callable[[int], None] | None = None) -> tuple[list[dict], int]:
     """(history, experiment id); `started(experiment id)` is called once the oracle runs."""
     exp = admin.create_experiment(name, cfg.env, cfg.algorithm)["id"]
-    trainer_client = LabelingClient(url, admin.create_annotator(f"{name}-trainer", "trainer")["token"])
-    oracle_client = LabelingClient(url, admin.create_annotator(f"{name}-oracle", "oracle")["token"])
+    trainer_client = LabelingClient(url, admin.create_account(f"{name}-trainer", "trainer")["token"])
+    oracle_client = LabelingClient(url, admin.create_account(f"{name}-oracle", "oracle")["token"])
     stop = threading.Event()
     oracle = threading.Thread(target=run_oracle, daemon=True, kwargs=dict(
         client=oracle_client, teacher=cfg.feedback.teacher, seed=cfg.seed, poll_s=0.05,

@@ -26,7 +26,7 @@ def test_writes_need_a_valid_token_of_the_right_role(service: Service):
     exp = service.experiment()
     annotator = service.person("ann", experiments=[exp])
     writes = [("POST", "/experiments", {"name": "x", "env": "Swimmer", "algorithm": "pebble"}),
-              ("POST", "/annotators", {"name": "y", "role": "annotator"}),
+              ("POST", "/accounts", {"name": "y", "role": "annotator"}),
               ("POST", "/trajectories", {}), ("POST", "/queries", {"queries": []}),
               ("POST", "/labels", {}), ("POST", f"/experiments/{exp}/metrics", {"metrics": []}),
               ("PATCH", f"/experiments/{exp}", {"status": "running"})]
@@ -48,16 +48,16 @@ def test_writes_need_a_valid_token_of_the_right_role(service: Service):
 def test_revoked_tokens_stop_working(service: Service):
     who = service.person("bob")
     assert service.ok("GET", "/me", who)["name"] == "bob"
-    bob = next(a for a in service.ok("GET", "/annotators") if a["name"] == "bob")
-    assert service.ok("DELETE", f"/annotators/{bob['id']}/tokens")["status"] == "revoked 1 token(s)"
+    bob = next(a for a in service.ok("GET", "/accounts") if a["name"] == "bob")
+    assert service.ok("DELETE", f"/accounts/{bob['id']}/tokens")["status"] == "revoked 1 token(s)"
     assert service.http.get("/api/v1/me", headers=who).status_code == 401
 
 
 def test_tokens_are_stored_hashed(service: Service):
-    made = service.ok("POST", "/annotators", expect=201, json={"name": "carol", "role": "oracle"})
+    made = service.ok("POST", "/accounts", expect=201, json={"name": "carol", "role": "oracle"})
     engine = db.make_engine(service.settings.resolved_database_url)
     with engine.connect() as conn:
-        dump = "\n".join(str(tuple(row)) for table in ("api_token", "annotator")
+        dump = "\n".join(str(tuple(row)) for table in ("api_token", "account")
                          for row in conn.exec_driver_sql(f"SELECT * FROM {table}"))
     engine.dispose()
     assert made["token"] not in dump and ADMIN_TOKEN not in dump

@@ -31,7 +31,7 @@ def test_sigkill_under_load_loses_and_duplicates_no_acknowledged_label(database_
         queries = admin.create_queries([
             {"experiment_id": exp, "iteration": 1, "pair_key": f"q{j}", "traj0_id": trajs[0],
              "traj1_id": trajs[1]} for j in range(annotators * per_annotator)])
-        tokens = [admin.create_annotator(f"a{i}", "annotator", [exp])["token"]
+        tokens = [admin.create_account(f"a{i}", "annotator", [exp])["token"]
                   for i in range(annotators)]
         acked: dict[str, tuple[int, float]] = {}  # submission id -> (label id, when)
         errors: list[BaseException] = []
@@ -105,7 +105,7 @@ def test_database_down_is_a_503_with_a_message_and_the_service_recovers(tmp_path
                                            cost_return=0.0)["id"] for i in range(2)]
         q = admin.create_queries([{"experiment_id": exp, "iteration": 1, "pair_key": "q",
                                    "traj0_id": trajs[0], "traj1_id": trajs[1]}])[0]
-        person = admin.create_annotator("ann", "annotator", [exp])["token"]
+        person = admin.create_account("ann", "annotator", [exp])["token"]
         label = {"submission_id": "down-label-1", "query_id": q["id"], "y_r": 1, "y_c": 0,
                  "z0": -1, "z1": 1}
         calls = [("GET", "/healthz", None, None), ("GET", "/api/v1/experiments", ADMIN_TOKEN, None),

@@ -35,9 +35,9 @@ def test_serve_refuses_unsafe_or_unreachable_settings(tmp_path):
 def test_db_upgrade_is_idempotent(tmp_path):
     url = f"sqlite:///{tmp_path / 'x.db'}"
     out = cbrlhf("db", "upgrade", "--database-url", url)
-    assert out.returncode == 0 and "schema empty -> 0002" in out.stdout, out.stderr
+    assert out.returncode == 0 and "schema empty -> 0003" in out.stdout, out.stderr
     out = cbrlhf("db", "upgrade", "--database-url", url)
-    assert out.returncode == 0 and "schema 0002 -> 0002" in out.stdout
+    assert out.returncode == 0 and "schema 0003 -> 0003" in out.stdout
 
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
@@ -53,7 +53,7 @@ def test_token_and_oracle_commands(server):  # noqa: F811
     out = cbrlhf("token", "bob", "--role", "boss", "--api", server,
                  env={"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN})
     assert out.returncode == 2 and "role" in out.stderr
-    annotator = LabelingClient(server, ADMIN_TOKEN).create_annotator("carol", "annotator")["token"]
+    annotator = LabelingClient(server, ADMIN_TOKEN).create_account("carol", "annotator")["token"]
     out = cbrlhf("oracle", "--api", server, "--token", annotator)
     assert out.returncode == 2 and "needs role oracle" in out.stderr
     out = cbrlhf("oracle", "--api", server, "--token", token, "--teacher", "genius")

@@ -127,13 +127,13 @@ def test_bodies_are_refused_from_their_headers(tmp_path):
 @pytest.mark.parametrize("role", ["oracle", "trainer", "admin"])
 def test_only_annotators_take_an_experiment_scope(service: Service, role):
     exp = service.experiment()
-    r = service.http.post("/api/v1/annotators", headers=service.admin,
+    r = service.http.post("/api/v1/accounts", headers=service.admin,
                           json={"name": f"x-{role}", "role": role, "experiments": [exp]})
     assert r.status_code == 422 and "only role annotator" in r.json()["detail"], r.text
-    made = service.ok("POST", "/annotators", expect=201,
+    made = service.ok("POST", "/accounts", expect=201,
                       json={"name": f"y-{role}", "role": role})
     r = service.http.post(f"/api/v1/experiments/{exp}/assignments", headers=service.admin,
-                          json={"annotator_id": made["id"]})
+                          json={"account_id": made["id"]})
     assert r.status_code == 409 and "sees every experiment" in r.json()["detail"], r.text
 
 
@@ -171,3 +171,11 @@ def test_half_sent_headers_are_cut_off_and_whole_requests_served(tmp_path):
         import httpx
 
         assert httpx.get(url + "/livez", timeout=5).status_code == 200
+
+
+def test_the_earlier_annotators_path_says_where_it_went(service: Service):
+    r = service.http.post("/api/v1/annotators", headers=service.admin,
+                          json={"name": "x", "role": "annotator"})
+    assert r.status_code == 410 and "/api/v1/accounts" in r.json()["detail"]
+    r = service.http.get("/api/v1/annotators/3/tokens", headers=service.admin)
+    assert r.status_code == 410 and "/api/v1/accounts/3/tokens" in r.json()["detail"]

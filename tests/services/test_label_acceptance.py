@@ -15,7 +15,7 @@ from services.labeling.acceptance import LeaseView, label_refusal
 from services.labeling.errors import ServiceError
 from services.labeling.label_writer import LabelWriter, _Fallback, _Pending
 from services.labeling.models import (
-    Annotator,
+    Account,
     Experiment,
     Lease,
     Query,
@@ -36,7 +36,7 @@ def store(tmp_path_factory):
     db.upgrade(engine)
     with Session(engine) as s:
         exp = Experiment(name="parity", env="Swimmer", algorithm="cb-rlhf")
-        me, other = Annotator(name="me", role="annotator"), Annotator(name="other", role="annotator")
+        me, other = Account(name="me", role="annotator"), Account(name="other", role="annotator")
         s.add_all([exp, me, other])
         s.commit()
         trajs = [TrajectoryRecord(experiment_id=exp.id, key=f"t{i}", policy_version=0,

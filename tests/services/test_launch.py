@@ -32,7 +32,7 @@ def cluster_and_service(tmp_path):
     oracle = None
     try:
         with serving(tmp_path / "data", serve_env) as url:
-            oracle_token = httpx.post(url + "/api/v1/annotators", headers=H,
+            oracle_token = httpx.post(url + "/api/v1/accounts", headers=H,
                                       json={"name": "oracle", "role": "oracle"}).json()["token"]
             oracle = subprocess.Popen([str(BIN / "cbrlhf"), "oracle", "--api", url, "--token",
                                        oracle_token], env=env, stdout=subprocess.DEVNULL,

@@ -47,8 +47,8 @@ def random_pairs(n: int, iteration: int, rng: np.random.Generator,
 def test_http_oracle_gives_the_core_oracles_labels(server):
     admin = LabelingClient(server, ADMIN_TOKEN)
     exp = admin.create_experiment("e2e", "Swimmer", "cb-rlhf")["id"]
-    trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
-    oracle_token = admin.create_annotator("oracle", "oracle")["token"]
+    trainer = LabelingClient(server, admin.create_account("trainer", "trainer")["token"])
+    oracle_token = admin.create_account("oracle", "oracle")["token"]
     pairs = random_pairs(40, 1, np.random.default_rng(0))
 
     # the oracle command, with noisy teachers, labels as the queries appear
@@ -79,8 +79,8 @@ def test_http_oracle_reads_relative_thresholds_like_the_core_oracle(server):
     service gives the HTTP oracle that mean, and its answers equal the in-process oracle's."""
     admin = LabelingClient(server, ADMIN_TOKEN)
     exp = admin.create_experiment("relative", "Swimmer", "cb-rlhf")["id"]
-    trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
-    oracle_client = LabelingClient(server, admin.create_annotator("oracle", "oracle")["token"])
+    trainer = LabelingClient(server, admin.create_account("trainer", "trainer")["token"])
+    oracle_client = LabelingClient(server, admin.create_account("oracle", "oracle")["token"])
     pairs = random_pairs(30, 1, np.random.default_rng(1), reward_mean=1.0)
     teacher = teacher_from_names(["skip", "equal"], skip_threshold=0.9, equal_threshold=0.3)
     source = HttpFeedbackSource(trainer, exp, timeout_s=120, poll_s=0.1)
@@ -118,7 +118,7 @@ def test_trainer_over_http_matches_the_in_process_run(server):
 def test_concurrent_annotators_never_share_a_query(server):
     admin = LabelingClient(server, ADMIN_TOKEN)
     exp = admin.create_experiment("crowd", "Swimmer", "parl")["id"]
-    trainer = LabelingClient(server, admin.create_annotator("trainer", "trainer")["token"])
+    trainer = LabelingClient(server, admin.create_account("trainer", "trainer")["token"])
     n = 80
     pairs = random_pairs(n, 1, np.random.default_rng(1))
     queries = []
@@ -128,7 +128,7 @@ def test_concurrent_annotators_never_share_a_query(server):
         queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_key,
                         "traj0_id": t0, "traj1_id": t1})
     trainer.create_queries(queries)
-    clients = [LabelingClient(server, admin.create_annotator(f"o{i}", "oracle")["token"])
+    clients = [LabelingClient(server, admin.create_account(f"o{i}", "oracle")["token"])
                for i in range(12)]
     counts = [0] * len(clients)
 

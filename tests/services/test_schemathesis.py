@@ -29,7 +29,7 @@ def served(tmp_path_factory):
         admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
         exp = httpx.post(url + "/api/v1/experiments", headers=admin,
                          json={"name": "fuzz", "env": "Swimmer", "algorithm": "cb-rlhf"}).json()
-        person = httpx.post(url + "/api/v1/annotators", headers=admin, json={
+        person = httpx.post(url + "/api/v1/accounts", headers=admin, json={
             "name": "fuzzer", "role": "annotator", "experiments": [exp["id"]]}).json()
         yield url, {"admin": ADMIN_TOKEN, "annotator": person["token"], "none": None}
 

@@ -12,9 +12,9 @@ ADMIN, TRAINER, LABELLER = {"admin"}, {"admin", "trainer"}, {"admin", "annotator
 # Every write operation of the API and the roles that may call it. A new operation fails the
 # first assertion below until it is added here.
 WRITES = {
-    ("POST", "/api/v1/annotators"): ADMIN,
-    ("POST", "/api/v1/annotators/{annotator_id}/tokens"): ADMIN,
-    ("DELETE", "/api/v1/annotators/{annotator_id}/tokens"): ADMIN,
+    ("POST", "/api/v1/accounts"): ADMIN,
+    ("POST", "/api/v1/accounts/{account_id}/tokens"): ADMIN,
+    ("DELETE", "/api/v1/accounts/{account_id}/tokens"): ADMIN,
     ("POST", "/api/v1/experiments/{experiment_id}/assignments"): ADMIN,
     ("POST", "/api/v1/experiments"): TRAINER,
     ("PATCH", "/api/v1/experiments/{experiment_id}"): TRAINER,
@@ -38,10 +38,10 @@ def test_every_write_needs_a_token_of_an_allowed_role(service: Service):
                                    experiments=[exp] if role == "annotator" else [])
               for role in ("annotator", "oracle", "trainer")}
     tokens["admin"] = service.admin
-    target = service.ok("POST", "/annotators", expect=201,
+    target = service.ok("POST", "/accounts", expect=201,
                         json={"name": "target", "role": "annotator"})["id"]
     for (method, path), allowed in WRITES.items():
-        url = path.replace("{annotator_id}", str(target)).replace("{experiment_id}", str(exp)) \
+        url = path.replace("{account_id}", str(target)).replace("{experiment_id}", str(exp)) \
                   .replace("{trajectory_id}", "1").replace("{query_id}", "1")
         r = service.http.request(method, url, json={})
         assert r.status_code == 401 and r.json()["detail"], (method, path, r.text)
@@ -65,7 +65,7 @@ def test_annotators_read_neither_tokens_nor_other_peoples_labels(service: Servic
     assert service.ok("GET", f"/labels/{label['id']}", alice)["id"] == label["id"]
     r = service.http.get(f"/api/v1/labels/{label['id']}", headers=bob)
     assert r.status_code == 404  # another annotator's answer does not exist for bob
-    for path in ("/annotators", f"/labels?experiment={exp}",
+    for path in ("/accounts", f"/labels?experiment={exp}",
                  f"/experiments/{exp}/labels/export", f"/experiments/{exp}/gold-scores",
                  f"/experiments/{exp}/agreement", f"/experiments/{exp}/metrics"):
         r = service.http.get("/api/v1" + path, headers=bob)
@@ -113,7 +113,7 @@ def test_no_secret_reaches_the_logs(tmp_path):
 
     with serving(data, env, log_level="debug") as url:
         admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
-        made = httpx.post(url + "/api/v1/annotators", headers=admin,
+        made = httpx.post(url + "/api/v1/accounts", headers=admin,
                           json={"name": "ann", "role": "annotator"}).json()
         secret = made["token"]
         httpx.get(url + "/api/v1/me", headers={"Authorization": f"Bearer {secret}"})

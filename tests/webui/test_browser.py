@@ -78,7 +78,7 @@ def page(browser):
 def setup_experiment(url: str, clips: list[bytes], name: str, pairs: int) -> tuple[int, str, LabelingClient]:
     admin = LabelingClient(url, ADMIN_TOKEN)
     exp = admin.create_experiment(name, "Swimmer", "cb-rlhf")["id"]
-    token = admin.create_annotator(f"{name}-person", "annotator", [exp])["token"]
+    token = admin.create_account(f"{name}-person", "annotator", [exp])["token"]
     if pairs:
         add_pairs(admin, exp, clips, pairs)
     return exp, token, admin
@@ -176,7 +176,7 @@ def test_an_expired_lease_is_explained_and_the_next_pair_loads(server, clips, pa
     playwright_api.expect(page.locator("#query")).to_be_visible()
     pair = page.locator("#status").inner_text()
     time.sleep(LEASE_TTL_S + 1)  # the annotator walks away; someone else takes the pair
-    other = LabelingClient(server, admin.create_annotator("expired-other", "annotator", [exp])["token"])
+    other = LabelingClient(server, admin.create_account("expired-other", "annotator", [exp])["token"])
     taken = other.next_query(exp)["query"]
     other.submit_label(taken["query_id"], 1, 1, -1, -1)
     for key in ("1", "q", "s", "l"):

@@ -109,7 +109,7 @@ class BearerPrincipal(HTTPBearer):
 
     def __init__(self, *roles: str, optional: bool = False):
         super().__init__(auto_error=False, scheme_name="HTTPBearer",
-                         description="A token made by an admin (POST /api/v1/annotators).")
+                         description="A token made by an admin (POST /api/v1/accounts).")
         self.roles = roles
         self.optional = optional
 

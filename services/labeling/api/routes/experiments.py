@@ -26,7 +26,7 @@ def create_experiment(body: schemas.ExperimentCreate, request: Request, session:
                                      "CBRLHF_RAY_ADDRESS=http://<head>:8265")
     exp = experiments.create_experiment(session, body)
     if body.launch is not None:
-        token = identity.create_annotator(session, schemas.AnnotatorCreate(
+        token = identity.create_account(session, schemas.AccountCreate(
             name=f"job-{exp.id}-{exp.name}"[:100], role="trainer")).token
         api_url = settings.public_url or str(request.base_url).rstrip("/")
         try:
@@ -79,7 +79,7 @@ def update_experiment(experiment_id: IdPath, body: schemas.ExperimentUpdate, ses
 @router.post("/{experiment_id}/assignments", status_code=status.HTTP_204_NO_CONTENT)
 def assign_annotator(experiment_id: IdPath, body: schemas.Assign, request: Request,
                      session: SessionDep, _: Admin):
-    experiments.assign(session, experiment_id, body.annotator_id)
+    experiments.assign(session, experiment_id, body.account_id)
     request.app.state.principals.clear()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
