@@ -44,6 +44,11 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=300)
     parser.add_argument("--action-samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--refit", type=int, default=0,
+                        help="TD steps on the replay buffer before comparing: the checkpoint's "
+                             "critic was fitted to the model before the last upper update, "
+                             "so 0 measures it as the next iteration finds it, N>0 what it "
+                             "can represent for the current model")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/successor-check.json")
     args = parser.parse_args()
     if args.rollouts < 4 or args.rollouts % 2:
@@ -61,14 +66,18 @@ def main() -> None:
     for i, env in enumerate(envs):
         env.reset(seed=args.seed * 1000 + i)
     gamma = trainer.cfg.sac.gamma
+    for _ in range(args.refit):
+        batch = buf.sample(trainer.cfg.sac.batch_size)
+        for critic in trainer.successors.values():
+            critic.update(batch)
     result: dict = {"checkpoint": str(args.checkpoint), "env": trainer.cfg.env,
                     "iteration": trainer.iteration, "points": args.points,
-                    "rollouts": args.rollouts, "horizon": args.horizon,
+                    "rollouts": args.rollouts, "horizon": args.horizon, "refit": args.refit,
                     "tail_weight": gamma**args.horizon, "models": {}}
     started = time.perf_counter()
     for name, critic in trainer.successors.items():
         model = critic.model
-        learned, rolled, halves, se = [], [], [], []
+        learned, rolled, halves, se, first, second = [], [], [], [], [], []
         for k, idx in enumerate(points):
             obs = buf.data["obs"][idx:idx + 1]
             act = buf.data["act"][idx:idx + 1]
@@ -85,6 +94,8 @@ def main() -> None:
             rolled.append(d.mean(0))
             half = args.rollouts // 2
             halves.append(cosine(d[:half].mean(0), d[half:].mean(0)))
+            first.append(d[:half].mean(0))
+            second.append(d[half:].mean(0))
             se.append(float(d.std(0).norm() / np.sqrt(args.rollouts) / d.mean(0).norm().clamp(min=1e-12)))
             print(f"{name} point {k + 1}/{args.points}: cosine {cosine(learned[-1], rolled[-1]):.3f} "
                   f"(halves {halves[-1]:.3f})", flush=True)
@@ -94,6 +105,7 @@ def main() -> None:
             "cosine_per_point_se": float(np.std(per_point, ddof=1) / np.sqrt(len(per_point))),
             "cosine_stacked": cosine(torch.stack(learned), torch.stack(rolled)),
             "noise_ceiling_per_point_mean": float(np.mean(halves)),
+            "noise_ceiling_stacked": cosine(torch.stack(first), torch.stack(second)),
             "rollout_relative_se_mean": float(np.mean(se)),
             "norm_ratio_learned_to_rollout": float(torch.stack(learned).norm()
                                                    / torch.stack(rolled).norm()),
@@ -125,7 +137,8 @@ def main() -> None:
         pass
     for name, m in result["models"].items():
         print(f"{name}: per point {m['cosine_per_point_mean']:.3f} ± {m['cosine_per_point_se']:.3f}, "
-              f"stacked {m['cosine_stacked']:.3f}, noise ceiling {m['noise_ceiling_per_point_mean']:.3f}")
+              f"stacked {m['cosine_stacked']:.3f}, noise ceiling {m['noise_ceiling_per_point_mean']:.3f} "
+              f"(stacked {m['noise_ceiling_stacked']:.3f})")
     print(f"successor_rollout_cosine={result['models']['reward']['cosine_stacked']:.3f}")
 
 
