@@ -120,7 +120,7 @@ def prepare(url: str, queries: int) -> tuple[int, str, int]:
     returns (first query id, annotator token, experiment id)."""
     admin = LabelingClient(url, ADMIN)
     exp = admin.create_experiment("bench", "Swimmer", "cb-rlhf")["id"]
-    token = admin.create_annotator("bench-annotator", "annotator", [exp])["token"]
+    token = admin.create_account("bench-annotator", "annotator", [exp])["token"]
     ids = [admin.register_trajectory(experiment_id=exp, key=f"t{i}", policy_version=0,
                                      iteration=1, seed=i, length=1, reward_return=float(i),
                                      cost_return=0.0)["id"] for i in range(2)]
