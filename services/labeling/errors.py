@@ -12,3 +12,7 @@ class ServiceError(Exception):
 
 def not_found(what: str) -> ServiceError:
     return ServiceError(404, f"{what} not found")
+
+
+DATABASE_DOWN = "the database is unavailable; retry in a few seconds"
+RETRY_AFTER_S = "2"

@@ -16,10 +16,12 @@ from __future__ import annotations
 import json
 
 import h11
+from sqlalchemy.exc import DBAPIError, OperationalError
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from services.labeling.core.config import Settings
 from services.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token
+from services.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S
 
 # How long the server keeps an idle connection open. Longer than clients keep theirs in a pool
 # (httpx and requests: 5 s, uvicorn's default too): with equal timeouts a client can send a
@@ -102,7 +104,11 @@ class BodyGate:
             who = None
             if token is not None:
                 state = scope["app"].state
-                who = await state.principals.get(state.engine, token)
+                try:
+                    who = await state.principals.get(state.engine, token)
+                except (OperationalError, DBAPIError):  # as the routes answer it (main.py)
+                    return await _refuse(send, 503, DATABASE_DOWN,
+                                         [(b"retry-after", RETRY_AFTER_S.encode())])
             if who is None:  # the same answers as the routes' own check (api/deps.py)
                 return await _refuse(send, 401, BAD_TOKEN if header.strip() else NO_TOKEN)
         limit = self.limit(path)
@@ -132,10 +138,10 @@ class BodyGate:
         await self.app(scope, counted, send_unless_refused)
 
 
-async def _refuse(send, status: int, detail: str) -> None:
+async def _refuse(send, status: int, detail: str, extra: list | None = None) -> None:
     body = json.dumps({"detail": detail}).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-               (b"connection", b"close")]
+               (b"connection", b"close"), *(extra or [])]
     if status == 401:
         headers.append((b"www-authenticate", b"Bearer"))
     await send({"type": "http.response.start", "status": status, "headers": headers})

@@ -20,7 +20,7 @@ from services.labeling import db, identity
 from services.labeling.api.deps import PrincipalCache
 from services.labeling.api.routes import accounts, experiments, labels, queries, trajectories
 from services.labeling.core.config import Settings
-from services.labeling.errors import ServiceError
+from services.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S, ServiceError
 from services.labeling.label_writer import LabelWriter
 from services.labeling.limits import BodyGate
 from services.labeling.schemas import ERROR_RESPONSES
@@ -149,5 +149,5 @@ def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(OperationalError)
     async def database_down(_: Request, exc: OperationalError):
         log.warning("database unavailable: %s", type(exc.orig).__name__)
-        return JSONResponse({"detail": "the database is unavailable; retry in a few seconds"},
-                            503, headers={"Retry-After": "2"})
+        return JSONResponse({"detail": DATABASE_DOWN}, 503,
+                            headers={"Retry-After": RETRY_AFTER_S})
