@@ -188,7 +188,8 @@ function onKey(event) {
   updateSubmit();
 }
 
-document.addEventListener("DOMContentLoaded", () => {
+function start() {
+  warn(""); $("sign-in-error").textContent = "";  // nothing left over from an earlier visit
   $("sign-in-form").addEventListener("submit", (e) => { e.preventDefault(); signIn($("token").value.trim()); });
   $("sign-out").addEventListener("click", signOut);
   $("answers").addEventListener("change", updateSubmit);
@@ -198,5 +199,16 @@ document.addEventListener("DOMContentLoaded", () => {
   $("scrub").addEventListener("input", () => { playBoth(false); seek(); });
   $("clip0").addEventListener("timeupdate", syncScrub);
   document.addEventListener("keydown", onKey);
+  show("boot", false);
   if (Api.token()) signIn(Api.token()); else show("sign-in", true);
+}
+
+document.addEventListener("DOMContentLoaded", () => {
+  try {
+    start();
+  } catch (err) {  // the page must never be blank: say what stopped it
+    $("boot").textContent = `The labeling page could not start (${err.message}). Reload the ` +
+      "page, or tell whoever runs the service.";
+    show("boot", true);
+  }
 });

@@ -241,3 +241,21 @@ def test_dashboard_launch_button_says_why_it_cannot(server, page):
     page.click("#new-form button")
     playwright_api.expect(page.locator("#new-result")).to_contain_text("created experiment")
     playwright_api.expect(page.locator("#experiments")).to_contain_text("from-the-button")
+
+
+def test_the_page_is_never_blank_when_its_script_fails(server, page):
+    """label.js not loading, or throwing at start, leaves a message, not an empty page."""
+    page.route("**/label.js", lambda route: route.abort())
+    page.goto(server + "/")
+    playwright_api.expect(page.locator("#boot")).to_be_visible()
+    playwright_api.expect(page.locator("#boot")).to_contain_text("script did not start")
+    page.unroute("**/label.js")
+    page.route("**/api.js", lambda route: route.fulfill(
+        status=200, content_type="application/javascript",
+        body="var Api = { token() { throw new Error('storage is blocked'); } };"))
+    page.goto(server + "/")
+    playwright_api.expect(page.locator("#boot")).to_contain_text("could not start (storage is blocked)")
+    page.unroute("**/api.js")
+    page.goto(server + "/")  # and when it starts, the message goes
+    playwright_api.expect(page.locator("#sign-in")).to_be_visible()
+    playwright_api.expect(page.locator("#boot")).to_be_hidden()
