@@ -69,7 +69,7 @@ def test_a_poisoned_row_is_flagged_and_the_list_still_answers(service: Service):
 # ---- 3. credentials of the wrong form are invalid, not a 500
 @pytest.mark.parametrize("sig", ["%C3%A9", "a" * 31, "A" * 32, "g" * 32, "0" * 64, ""])
 def test_malformed_clip_signatures_are_401(service: Service, sig):
-    r = service.http.get(f"/api/v1/clips/1?exp={int(time.time()) + 60}&sig={sig}")
+    r = service.http.get(f"/api/v1/clips/1?expires={int(time.time()) + 60}&sig={sig}")
     assert r.status_code == 401, r.text
 
 

@@ -118,7 +118,7 @@ def test_no_secret_reaches_the_logs(tmp_path):
         secret = made["token"]
         httpx.get(url + "/api/v1/me", headers={"Authorization": f"Bearer {secret}"})
         httpx.get(url + "/api/v1/me", headers={"Authorization": "Bearer cbr_wrong-but-secret"})
-        httpx.get(url + f"/api/v1/clips/1?exp=99999999999&sig={'ab' * 16}")
+        httpx.get(url + f"/api/v1/clips/1?expires=99999999999&sig={'ab' * 16}")
     log = (data / "serve.log").read_text()
     assert "/api/v1/me" in log and "/api/v1/clips/1" in log  # the requests were logged
     for s in (ADMIN_TOKEN, secret, "cbr_wrong-but-secret", "ab" * 16):

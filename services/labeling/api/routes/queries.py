@@ -52,7 +52,7 @@ def next_query(session: SessionDep, settings: SettingsDep, who: Labeller,
         url = None
         if t.clip_file is not None:
             expires, sig = sign_clip(settings.signing_key, t.id, settings.clip_url_ttl_s)
-            url = f"/api/v1/clips/{t.id}?exp={expires}&sig={sig}"
+            url = f"/api/v1/clips/{t.id}?expires={expires}&sig={sig}"
         clips.append(schemas.Clip(trajectory_id=t.id, url=url, length=t.length))
     truth = batch_truth = None
     if who.role in ("oracle", "admin"):

@@ -55,13 +55,14 @@ def upload_clip(trajectory_id: IdPath, request: Request, session: SessionDep, se
                        206: {"description": "Partial content (a Range request)."}})
 def get_clip(trajectory_id: IdPath, session: SessionDep, settings: SettingsDep,
              who: Annotated[Principal | None, Depends(optional_principal)],
-             exp: Annotated[int | None, Query(ge=0, le=2**62)] = None,
+             expires: Annotated[int | None, Query(
+                 ge=0, le=2**62, description="When the signature expires (Unix seconds).")] = None,
              sig: str | None = None):
     """The clip, with HTTP range requests. Authorised by a bearer token or by the signature in
     the URL that `GET /queries/next` hands out (browsers send no header with <video src>)."""
     rec = session.get(models.TrajectoryRecord, trajectory_id)
-    signed = exp is not None and sig is not None and verify_clip(
-        settings.signing_key, trajectory_id, exp, sig)
+    signed = expires is not None and sig is not None and verify_clip(
+        settings.signing_key, trajectory_id, expires, sig)
     if not signed:
         if who is None:
             raise ServiceError(401, "this needs `Authorization: Bearer <token>` or a signed clip "
