@@ -31,6 +31,7 @@ async function signIn(token) {
     const me = await Api.call("GET", "/me");
     $("who").textContent = `${me.name} (${me.role})`;
     show("sign-in", false); show("labeling", true); $("sign-out").hidden = false;
+    $("sign-in-error").textContent = "";  // an earlier failed attempt's text must not linger
     const params = new URLSearchParams(location.search);
     state.experiment = params.get("experiment");
     await resendPending();
