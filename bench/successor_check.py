@@ -84,9 +84,9 @@ def main() -> None:
             qpos = buf.data["qpos"][idx].cpu().numpy()
             qvel = buf.data["qvel"][idx].cpu().numpy()
             with torch.no_grad():
-                m_sa = critic._m(critic.net, obs, act)
+                m_sa = critic.value(obs, act)
                 a_pi, _ = trainer.sac.actor.sample(obs.expand(args.action_samples, -1))
-                m_pi = critic._m(critic.net, obs.expand(args.action_samples, -1), a_pi).mean(0)
+                m_pi = critic.value(obs.expand(args.action_samples, -1), a_pi).mean(0)
             learned.append((m_sa[0] - m_pi).cpu())
             d = rollout_score_differences(envs, trainer.sac.actor, model, qpos, qvel, act,
                                           gamma=gamma, horizon=args.horizon,

@@ -238,9 +238,9 @@ class ExperimentConfig:
     """Env steps of state-entropy pre-training before the first labels; -1 = the algorithm's
     default (PEBBLE: half of the first outer iteration; the others: none)."""
     reset_critic_after_unsupervised: bool = True
-    """After state-entropy pre-training, re-initialise the reward critics (and their targets)
-    when the first labels arrive, as B-Pref does: the pre-trained critics value the entropy
-    reward, not r_phi. The actor keeps what it learned."""
+    """After state-entropy pre-training, re-initialise the critics (with their targets and
+    optimiser moments) when the first labels arrive, as B-Pref does: the pre-trained critics
+    value the entropy reward, not r_phi. The actor keeps what it learned."""
     device: str = "auto"
     """"auto" (cuda when available), "cpu" or "cuda"."""
     torch_threads: int = 0

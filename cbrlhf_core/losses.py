@@ -97,20 +97,23 @@ def violation_loglik(j: Tensor, z: Tensor, mask: Tensor) -> Tensor:
     return mask * logsigmoid(z * j)
 
 
-def reward_loglik(batch: PairBatch, reward_model, gamma: float) -> dict[str, Tensor]:
-    """The bracket of eq. 3 per pair (`f_r`) and the clips' learned returns. `reward_model` is
-    any (obs, act) -> per-step value: a model, or one that maps each member to its own slice."""
+def clip_returns(batch: PairBatch, model, gamma: float) -> tuple[Tensor, Tensor]:
+    """J(tau0), J(tau1): each clip's discounted sum of `model`'s per-step values. `model` is any
+    (obs, act) -> per-step value: a model, or one that maps each member to its own slice."""
     g = discounts(batch.obs0.shape[batch.y_r.dim()], gamma, batch.y_r)  # (..., N, T, ...)
-    j_r0 = (per_step(reward_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
-    j_r1 = (per_step(reward_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
+    return ((per_step(model, batch.obs0, batch.act0, batch.step0) * g).sum(-1),
+            (per_step(model, batch.obs1, batch.act1, batch.step1) * g).sum(-1))
+
+
+def reward_loglik(batch: PairBatch, reward_model, gamma: float) -> dict[str, Tensor]:
+    """The bracket of eq. 3 per pair (`f_r`) and the clips' learned returns."""
+    j_r0, j_r1 = clip_returns(batch, reward_model, gamma)
     return {"f_r": preference_loglik(j_r0, j_r1, batch.y_r, batch.m_r), "j_r0": j_r0, "j_r1": j_r1}
 
 
 def cost_loglik(batch: PairBatch, cost_model, gamma: float) -> dict[str, Tensor]:
     """The bracket of eq. 4 per pair, as its preference part `f_c` and violation part `f_z`."""
-    g = discounts(batch.obs0.shape[batch.y_r.dim()], gamma, batch.y_r)  # (..., N, T, ...)
-    j_c0 = (per_step(cost_model, batch.obs0, batch.act0, batch.step0) * g).sum(-1)
-    j_c1 = (per_step(cost_model, batch.obs1, batch.act1, batch.step1) * g).sum(-1)
+    j_c0, j_c1 = clip_returns(batch, cost_model, gamma)
     f_c = preference_loglik(j_c0, j_c1, batch.y_c, batch.m_c)
     f_z = violation_loglik(j_c0, batch.z0, batch.m_z0) + violation_loglik(j_c1, batch.z1, batch.m_z1)
     return {"f_c": f_c, "f_z": f_z, "j_c0": j_c0, "j_c1": j_c1}

@@ -78,25 +78,23 @@ class CurrentPolicyQueries:
                                      [base + i for i in range(2 * n)]), k)
 
 
+def _ranks(v: torch.Tensor) -> torch.Tensor:
+    return torch.argsort(torch.argsort(v)).double()  # ties broken by position
+
+
 def rank_correlation(x: torch.Tensor, y: torch.Tensor) -> float:
-    """Spearman's rank correlation (ties broken by position; nan for fewer than 3 values or a
-    constant input)."""
-    if len(x) < 3:
+    """Spearman's rank correlation (nan for fewer than 3 values or a constant input)."""
+    if len(x) < 3 or float(x.std()) == 0 or float(y.std()) == 0:
         return float("nan")
-    rx = torch.argsort(torch.argsort(x)).double()
-    ry = torch.argsort(torch.argsort(y)).double()
-    if float(x.std()) == 0 or float(y.std()) == 0:
-        return float("nan")
-    return float(torch.corrcoef(torch.stack([rx, ry]))[0, 1])
+    return float(torch.corrcoef(torch.stack([_ranks(x), _ranks(y)]))[0, 1])
 
 
 def partial_rank_correlation(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> float:
     """Spearman's correlation of x and y with z's (linear, in ranks) part taken out of both."""
     if len(x) < 4:
         return float("nan")
-    ranks = [torch.argsort(torch.argsort(v)).double() for v in (x, y, z)]
-    rz = ranks[2] - ranks[2].mean()
-    res = [r - r.mean() - (r - r.mean()) @ rz / (rz @ rz) * rz for r in ranks[:2]]
+    rx, ry, rz = (r - r.mean() for r in map(_ranks, (x, y, z)))
+    res = [r - (r @ rz) / (rz @ rz) * rz for r in (rx, ry)]
     denom = float(res[0].norm() * res[1].norm())
     return float(res[0] @ res[1]) / denom if denom > 0 else float("nan")
 

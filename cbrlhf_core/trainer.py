@@ -303,6 +303,7 @@ class Trainer:
         labels = self.feedback.label(pairs, k) if pairs else []
         fresh = pairs_to_batch(pairs, labels, self.cfg.feedback.clip_length, self.device)
         self.labels_used += len(fresh)
+        first_labels = len(fresh) > 0 and self.labels is None
         if len(fresh):
             # held-out accuracy: the models have not been fitted to these answers yet
             metrics.update(label_accuracy(fresh, self.reward_model, self.cost_model,
@@ -311,8 +312,8 @@ class Trainer:
             self.label_iteration = torch.cat([self.label_iteration,
                                               torch.full((len(fresh),), k, dtype=torch.int64)])
         t_feedback = time.perf_counter()
-        if (len(fresh) and self.labels is not None and len(self.labels) == len(fresh)
-                and self.unsupervised_steps > 0 and self.cfg.reset_critic_after_unsupervised):
+        if (first_labels and self.unsupervised_steps > 0
+                and self.cfg.reset_critic_after_unsupervised):
             # the first labels end state-entropy pre-training: the critics valued the entropy
             # reward; B-Pref starts them afresh for r_phi (the replay is relabelled below)
             self.sac.reset_critics()

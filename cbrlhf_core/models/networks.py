@@ -48,13 +48,17 @@ class EnsembleMLP(nn.Module):
             EnsembleLinear(members, a, b) for a, b in zip(dims[:-1], dims[1:])
         )
 
-    def forward(self, x: Tensor) -> Tensor:
-        """x (B, in) is shared by all members; x (E, B, in) gives each member its own input."""
+    def hidden(self, x: Tensor) -> Tensor:
+        """The last hidden layer's features (E, B, hidden); x as for forward()."""
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.members, -1, -1)
         for layer in self.layers[:-1]:
             x = torch.relu(layer(x))
-        return self.layers[-1](x)
+        return x
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x (B, in) is shared by all members; x (E, B, in) gives each member its own input."""
+        return self.layers[-1](self.hidden(x))
 
 
 class StateActionModel(nn.Module):
@@ -87,13 +91,14 @@ class StateActionModel(nn.Module):
         out = self.net(x).squeeze(-1)
         return torch.tanh(out) if self.output == "tanh" else out
 
-    def _inputs(self, obs: Tensor, act: Tensor) -> Tensor:
+    def inputs(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The network's input: standardised observations beside the actions."""
         return torch.cat([(obs - self.obs_mean) / self.obs_std, act], dim=-1)
 
     def members(self, obs: Tensor, act: Tensor) -> Tensor:
         """Every member on the same inputs: (..., dim) -> (members, ...)."""
         lead = obs.shape[:-1]
-        x = self._inputs(obs, act).reshape(-1, self.obs_dim + self.act_dim)
+        x = self.inputs(obs, act).reshape(-1, self.obs_dim + self.act_dim)
         return self._output(x).reshape(self.ensemble, *lead)
 
     def each_member(self, obs: Tensor, act: Tensor) -> Tensor:
@@ -103,7 +108,7 @@ class StateActionModel(nn.Module):
             raise ValueError(f"each_member needs a leading dimension of {self.ensemble} "
                              f"(one slice per member), got shape {tuple(obs.shape)}")
         lead = obs.shape[:-1]
-        x = self._inputs(obs, act).reshape(self.ensemble, -1, self.obs_dim + self.act_dim)
+        x = self.inputs(obs, act).reshape(self.ensemble, -1, self.obs_dim + self.act_dim)
         return self._output(x).reshape(lead)
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:

@@ -136,23 +136,19 @@ def estimate_upper_terms(
             s_c1 = (per_step(cost_model, onpolicy.obs1, onpolicy.act1, onpolicy.step1) * w).sum(-1)
             # grad_psi log pi = -(lambda/alpha)(M_psi - E M_psi)
             surrogate = surrogate + lam * (fd * (s_c0 + s_c1)).sum() / (N * alpha)
-    grad_F_extra = None
-    if score_estimator == "successor" and onpolicy.score_r0 is not None:
-        # the last layers' score terms from the learned M (upper/successor.py): the last
-        # entries of each model's flat gradient are its last layer's weight and bias
-        grad_F_extra = like.new_zeros(sum(p.numel() for p in params))
-        s_r = onpolicy.score_r0 + onpolicy.score_r1
-        grad_F_extra[n_r - s_r.shape[-1]:n_r] = -(fd @ s_r) / (N * alpha)
-        if cost_model is not None and onpolicy.score_c0 is not None and lam != 0.0:
-            s_c = onpolicy.score_c0 + onpolicy.score_c1
-            grad_F_extra[grad_F_extra.numel() - s_c.shape[-1]:] = lam * (fd @ s_c) / (N * alpha)
     if cost_model is not None and has_critic:
         # grad_lambda log pi = -(1/alpha) A_c: needs only the cost critic, no estimate of M
         score_lam = -(onpolicy.adv_c0.sum(-1) + onpolicy.adv_c1.sum(-1)) / alpha
         grad_F_lambda = -float((fd * score_lam).sum() / N)
     grad_F = flat_grad(surrogate, params)
-    if grad_F_extra is not None:
-        grad_F = grad_F + grad_F_extra.to(grad_F.dtype)
+    if score_estimator == "successor" and onpolicy.score_r0 is not None:
+        # the last layers' score terms from the learned M (upper/successor.py): the last
+        # entries of each model's flat gradient are its last layer's weight and bias
+        s_r = onpolicy.score_r0 + onpolicy.score_r1
+        grad_F[n_r - s_r.shape[-1]:n_r] -= (fd @ s_r).to(grad_F.dtype) / (N * alpha)
+        if cost_model is not None and onpolicy.score_c0 is not None and lam != 0.0:
+            s_c = onpolicy.score_c0 + onpolicy.score_c1
+            grad_F[grad_F.numel() - s_c.shape[-1]:] += lam * (fd @ s_c).to(grad_F.dtype) / (N * alpha)
 
     d2G_ll, cross_phi, cross_psi = 0.0, like.new_zeros(n_r), like.new_zeros(grad_F.numel() - n_r)
     if cost_model is not None and has_critic:

@@ -37,10 +37,7 @@ def last_layer_gradient(model: StateActionModel, obs: Tensor, act: Tensor) -> Te
     (members, 1, 1)). The model's value is the members' mean, so each member's part carries
     1/members."""
     lead = obs.shape[:-1]
-    x = model._inputs(obs, act).reshape(-1, model.obs_dim + model.act_dim)
-    x = x.unsqueeze(0).expand(model.ensemble, -1, -1)
-    for layer in model.net.layers[:-1]:
-        x = torch.relu(layer(x))
+    x = model.net.hidden(model.inputs(obs, act).reshape(-1, model.obs_dim + model.act_dim))
     out = model.net.layers[-1](x).squeeze(-1)  # (members, B)
     slope = (1 - torch.tanh(out) ** 2) if model.output == "tanh" else torch.ones_like(out)
     slope = slope / model.ensemble
@@ -68,7 +65,12 @@ class SuccessorCritic:
 
     def _m(self, net: nn.Module, obs: Tensor, act: Tensor) -> Tensor:
         # the model's own standardisation, so M sees the inputs r_theta sees
-        return net(self.model._inputs(obs, act))
+        return net(self.model.inputs(obs, act))
+
+    @torch.no_grad()
+    def value(self, obs: Tensor, act: Tensor) -> Tensor:
+        """The learned M(s, a), (..., dim)."""
+        return self._m(self.net, obs, act)
 
     def update(self, batch: SACBatch) -> None:
         """One TD step on a replay minibatch."""

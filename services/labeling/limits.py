@@ -4,7 +4,7 @@
   its body must fit the route's limit, before any of the body is read. Unauthenticated or
   oversized bodies are refused from the headers alone (401, 413), never spooled; a chunked
   body is counted as it arrives and cut off at the limit.
-- `header_timeout_protocol`: uvicorn's h11 protocol with a deadline for the request head. By
+- `header_timeout_protocol`: uvicorn's HTTP protocol with a deadline for the request head. By
   itself uvicorn times a connection out only between requests, so a client that sends half
   its headers holds the connection forever.
 - `server_options`: the uvicorn settings every way of serving uses (cbrlhf serve, the
@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import json
 
-import h11
 from sqlalchemy.exc import DBAPIError, OperationalError
-from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from services.labeling.core.config import Settings
 from services.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token
@@ -27,24 +26,28 @@ from services.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S
 # (httpx and requests: 5 s, uvicorn's default too): with equal timeouts a client can send a
 # request on a connection in the instant the server closes it, and gets no answer at all.
 KEEP_ALIVE_S = 30
-MAX_HEADER_BYTES = 64 * 1024
-"""A request head larger than this is a 400 (h11 buffers at most this much)."""
 
 
-def header_timeout_protocol(timeout_s: float) -> type[H11Protocol]:
-    class HeaderTimeoutH11(H11Protocol):
+def header_timeout_protocol(timeout_s: float) -> type[HttpToolsProtocol]:
+    """uvicorn's httptools protocol (its default; `uvicorn[standard]` brings httptools) with a
+    deadline for each request head: armed when a connection opens and when a request begins,
+    disarmed when its headers are complete. Between requests uvicorn's own keep-alive timeout
+    applies."""
+
+    class HeaderTimeoutHttpTools(HttpToolsProtocol):
         _head_deadline = None
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
             self._await_head()
 
-        def data_received(self, data: bytes) -> None:
-            super().data_received(data)
-            if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
-                self._await_head()  # still (or again) waiting for a whole request head
-            else:
-                self._head_arrived()
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self._await_head()
+
+        def on_headers_complete(self) -> None:
+            self._head_arrived()
+            super().on_headers_complete()
 
         def connection_lost(self, exc) -> None:
             self._head_arrived()
@@ -61,17 +64,16 @@ def header_timeout_protocol(timeout_s: float) -> type[H11Protocol]:
 
         def _head_timed_out(self) -> None:
             self._head_deadline = None
-            if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+            if not self.transport.is_closing():
                 self.transport.close()
 
-    return HeaderTimeoutH11
+    return HeaderTimeoutHttpTools
 
 
 def server_options(settings: Settings) -> dict:
     return {"timeout_keep_alive": KEEP_ALIVE_S,
             "http": header_timeout_protocol(settings.header_timeout_s),
-            "limit_concurrency": settings.max_connections,
-            "h11_max_incomplete_event_size": MAX_HEADER_BYTES}
+            "limit_concurrency": settings.max_connections}
 
 
 def _clip_upload(path: str) -> bool:

@@ -3,6 +3,7 @@ must be sent explicitly (null = can't tell), so a typo is a 422 rather than a si
 
 from __future__ import annotations
 
+import json
 import math
 from datetime import datetime
 from typing import Annotated, Literal
@@ -27,27 +28,23 @@ JSON_MAX_BYTES = 256 * 1024
 
 
 def json_problem(value) -> str | None:
-    """Why `value` cannot be a stored free-form field (too deep, too large, not JSON), or None."""
-    stack, seen = [(value, 1)], 0
+    """Why `value` cannot be a stored free-form field (too deep, too large, not JSON), or None.
+    The depth is walked without recursion, so the check itself cannot overflow; the size is
+    that of the stored text."""
+    stack = [(value, 1)]
     while stack:
         item, depth = stack.pop()
         if depth > JSON_MAX_DEPTH:
             return f"nested deeper than {JSON_MAX_DEPTH} levels"
         if isinstance(item, dict):
             stack.extend((v, depth + 1) for v in item.values())
-            seen += sum(len(str(k)) for k in item)
         elif isinstance(item, list):
             stack.extend((v, depth + 1) for v in item)
-        elif isinstance(item, str):
-            seen += len(item)
-        elif isinstance(item, float) and not math.isfinite(item):
-            return "holds a NaN or an infinity, which JSON cannot carry"
-        elif item is not None and not isinstance(item, (bool, int, float)):
-            return f"holds a {type(item).__name__}, which is not JSON"
-        seen += 1
-        if seen > JSON_MAX_BYTES:
-            return f"larger than {JSON_MAX_BYTES // 1024} KiB"
-    return None
+    try:
+        size = len(json.dumps(value, allow_nan=False).encode())
+    except (TypeError, ValueError) as exc:
+        return f"not storable as JSON ({exc})"
+    return f"larger than {JSON_MAX_BYTES // 1024} KiB" if size > JSON_MAX_BYTES else None
 
 
 def _bounded_json(value: dict) -> dict:

@@ -54,8 +54,7 @@ def test_td_learns_the_successor_features_of_a_self_loop():
     # s' = s and a' = a*: M(s, a) = g(s, a) + gamma / (1 - gamma) g(s, a*)
     exact = (last_layer_gradient(model, obs, act)
              + gamma / (1 - gamma) * last_layer_gradient(model, obs, a_star.expand(16, -1)))
-    with torch.no_grad():
-        learned = critic._m(critic.net, obs, act)
+    learned = critic.value(obs, act)
     err = (learned - exact).norm() / exact.norm()
     assert err < 0.1, float(err)
     # the centred sum over a clip: M(s, a) - M(s, a*) = g(s, a) - g(s, a*)
