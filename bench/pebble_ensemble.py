@@ -166,6 +166,10 @@ def main() -> None:
         "one, given that margin, asks whether disagreement says more than the mean does; "
         "'selected / candidates' is the mean error of the 50 most disagreed pairs against all.",
         "",
+        "What the figures say, and where they disagree with the paper (which reports a "
+        "violation rate of 0.06 for PEBBLE on HalfCheetah): docs/learning.md, \"PEBBLE's "
+        "ensemble fit\".",
+        "",
         "| variant | seed | GT reward | GT cost | violation | sampled: reward / violation | "
         "rank corr. logged during training (mean) | rank corr. (final) | partial | "
         "error selected / candidates | accuracy |",

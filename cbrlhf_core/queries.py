@@ -68,6 +68,8 @@ class CurrentPolicyQueries:
     """2N fresh clips of the current actor, seeded by (seed, k) so a retried iteration asks
     for the same clips."""
 
+    last_metrics: dict[str, float] = {}  # nothing to report about fresh clips
+
     def __init__(self, cfg: ExperimentConfig, rollout: RolloutFn, actor: nn.Module):
         self.cfg, self.rollout, self.actor = cfg, rollout, actor
 

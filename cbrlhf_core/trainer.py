@@ -298,8 +298,10 @@ class Trainer:
         metrics: dict = {"iteration": k}
         metrics.update(self._inner_loop(k))
         t_inner = time.perf_counter()
-        pairs = self.queries(k) if self.queries is not None else []
-        metrics.update(getattr(self.queries, "last_metrics", {}))
+        pairs = []
+        if self.queries is not None:
+            pairs = self.queries(k)
+            metrics.update(self.queries.last_metrics)  # what the selector measured
         labels = self.feedback.label(pairs, k) if pairs else []
         fresh = pairs_to_batch(pairs, labels, self.cfg.feedback.clip_length, self.device)
         self.labels_used += len(fresh)

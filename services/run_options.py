@@ -16,6 +16,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from cbrlhf_core.config import PRESETS, ExperimentConfig, build_config
+from services.rollout.render import RenderSettings
 
 Override = Annotated[str, Field(max_length=200, pattern=r"^[A-Za-z0-9_.]+=[^\s;&|`$]*$")]
 
@@ -78,7 +79,7 @@ def _to_args(options: BaseModel, model: type[BaseModel]) -> list[str]:
                 args += ["--set", item]
         elif isinstance(value, bool):
             if value != field.default:
-                args.append(flag_name(name) if value else f"--no-{name.replace('_', '-')}")
+                args.append(flag_name(name) if value else "--no-" + flag_name(name)[2:])
         elif value is not None and value != field.default:
             args += [flag_name(name), str(value)]
     return args
@@ -97,8 +98,7 @@ class PipelineOptions(BaseModel):
     trainer_cpus: float = Field(1.0, gt=0, le=1024, description="Ray CPUs of the trainer actor.")
     clips: bool = Field(True, description="Render clips of the queried pairs (people need "
                                           "them; the synthetic oracle reads the ground truth).")
-    clip_size: int = Field(256, ge=16, le=2048, multiple_of=16,
-                           description="Clip width and height in pixels.")
+    clip_size: int = Field(256, description="Clip width and height in pixels.")
     gl: str = Field("auto", description="Off-screen GL for the clips: auto, egl or osmesa.")
     label_timeout_s: float = Field(600.0, gt=0, le=7 * 86400, description=(
         "Seconds an iteration waits for its labels, then goes on with what it has."),
@@ -109,10 +109,14 @@ class PipelineOptions(BaseModel):
 
     _known_gl = field_validator("gl")(one_of("GL backend", GL_BACKENDS))
 
-    def render(self):
-        """The clips' RenderSettings, or None without clips."""
-        from services.rollout.render import RenderSettings
+    @field_validator("clip_size")
+    @classmethod
+    def _renderable(cls, v: int) -> int:
+        RenderSettings(width=v, height=v)  # the encoder's rule on sizes, written there once
+        return v
 
+    def render(self) -> RenderSettings | None:
+        """The clips' RenderSettings, or None without clips."""
         return RenderSettings(width=self.clip_size, height=self.clip_size) if self.clips else None
 
     def to_args(self) -> list[str]:

@@ -58,7 +58,7 @@ def test_run_takes_the_pipeline_flags_and_train_does_not():
 @pytest.mark.parametrize("flags, message", [
     (["--workers", "0"], "--workers: Input should be greater than or equal to 1"),
     (["--gl", "vulkan"], "--gl: unknown GL backend 'vulkan'"),
-    (["--clip-size", "100"], "--clip-size: Input should be a multiple of 16"),
+    (["--clip-size", "100"], "--clip-size: clip width must be a multiple of 16"),
 ])
 def test_a_bad_pipeline_flag_is_one_line_naming_it(flags, message):
     from typer.testing import CliRunner
