@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-sac-learning bench-learning lint clean
+.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-sac-learning bench-learning lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,11 @@ test: install system
 
 test-fast: install
 	$(PY) -m pytest -q -m "not slow"
+
+# The container test alone: the image built with the Dockerfile and docker-compose.yml run in
+# containers (needs root to start dockerd; ~6 min on 2 cores from cold, ~3 min cached)
+compose-test: install system
+	$(PY) -m pytest -q -m docker
 
 demo: install system
 	rm -rf runs/demo

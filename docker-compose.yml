@@ -38,7 +38,7 @@ services:
   api:
     <<: *image
     environment: *app-env
-    command: ["sh", "-c", "cbrlhf db upgrade && cbrlhf serve --host 0.0.0.0 --port 8000"]
+    command: ["sh", "-c", "cbrlhf db upgrade && exec cbrlhf serve --host 0.0.0.0 --port 8000"]
     ports:
       - "${CBRLHF_API_PORT:-8000}:8000"
     volumes:
@@ -118,10 +118,14 @@ services:
     environment:
       RAY_AUTH_MODE: disabled
       CBRLHF_TOKEN: ${CBRLHF_TRAINER_TOKEN:?set CBRLHF_TRAINER_TOKEN}
-    command: ["cbrlhf", "run", "--ray-address", "ray-head:6379", "--api", "http://api:8000",
-              "--env", "${CBRLHF_ENV:-Swimmer}", "--algo", "${CBRLHF_ALGO:-cb-rlhf}",
-              "--preset", "${CBRLHF_PRESET:-demo}", "--seed", "${CBRLHF_SEED:-0}",
-              "--workers", "${CBRLHF_WORKERS:-2}", "--no-clips", "--out", "/runs/compose"]
+    shm_size: 2gb
+    # A Ray driver needs a raylet on its own machine: the container joins the cluster as a
+    # node without CPUs (the trainer actor and the workers run on the others), then drives.
+    command: ["sh", "-c", "ray start --address=ray-head:6379 --num-cpus=0 --disable-usage-stats
+              && exec cbrlhf run --ray-address auto --api http://api:8000
+              --env ${CBRLHF_ENV:-Swimmer} --algo ${CBRLHF_ALGO:-cb-rlhf}
+              --preset ${CBRLHF_PRESET:-demo} --seed ${CBRLHF_SEED:-0}
+              --workers ${CBRLHF_WORKERS:-2} --no-clips --out /runs/compose"]
     volumes:
       - runs:/runs
     depends_on:

@@ -3,10 +3,11 @@
 #   postgresql          the service tests run on PostgreSQL as well as SQLite
 #   libosmesa6, libegl1 off-screen rendering of clips (OSMesa on a CPU, EGL on a GPU)
 #   chromium            the web UI tests drive a real headless Chromium
-#   docker-compose      validates docker-compose.yml against the Compose spec (no engine needed)
+#   docker.io, docker-compose  build the image and run docker-compose.yml in containers
+#   debootstrap         stand-in base images from Debian packages where no registry is reachable
 # Packages already present are left alone; without apt, say what to install and go on.
 set -euo pipefail
-PACKAGES=(postgresql libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 chromium docker-compose)
+PACKAGES=(postgresql libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 chromium docker.io docker-compose debootstrap)
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import ray
 from ray.util.placement_group import placement_group, remove_placement_group
-from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 
 from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
 from services.labeling.client import ApiError, LabelingClient
@@ -56,10 +56,41 @@ def start_ray(address: str | None) -> bool:
     address = address or os.environ.get("RAY_ADDRESS")  # set for drivers of Ray jobs
     if address:
         ray.init(address=address, **kwargs)
+        wait_until_nodes_ready()
         return False
     # address="local": a new cluster even where `ray start` left a cluster file behind
     ray.init(address="local", num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
     return True
+
+
+def wait_until_nodes_ready(timeout_s: float = 180, retry_s: float = 10) -> None:
+    """Wait until every live node of the cluster runs a task with a runtime_env, as the
+    rollout workers are started. A node that has only just joined (`docker compose up`
+    starts the trainer while the workers join) can take a placement-group bundle and then
+    leave the actor placed there pending for good; a node that never answers is an error."""
+
+    @ray.remote(num_cpus=0, max_retries=0)
+    def ping() -> str:
+        return ray.get_runtime_context().get_node_id()
+
+    def send(node: str):
+        return ping.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False),
+                            runtime_env={"env_vars": {"CBRLHF_NODE_CHECK": "1"}}).remote()
+
+    waiting = {send(n["NodeID"]): n for n in ray.nodes() if n["Alive"]}
+    deadline = time.monotonic() + timeout_s
+    while waiting:
+        ready, _ = ray.wait(list(waiting), num_returns=len(waiting), timeout=retry_s)
+        for ref in ready:
+            waiting.pop(ref)
+        if waiting and time.monotonic() > deadline:
+            late = ", ".join(f"{n['NodeID'][:8]} ({n['NodeManagerAddress']})"
+                             for n in waiting.values())
+            raise RuntimeError(f"Ray node(s) {late} joined but ran no task in {timeout_s:g} s: "
+                               f"see their raylet logs")
+        for ref in [r for r in waiting if r not in ready]:  # ask again: one may be stuck
+            ray.cancel(ref, force=True)
+            waiting[send(waiting[ref]["NodeID"])] = waiting.pop(ref)
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,

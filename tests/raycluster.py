@@ -16,6 +16,18 @@ from tests.pg import free_port
 BIN = Path(sys.executable).parent
 
 
+def node_flags(worker_port_base: int | None = None) -> list[str]:
+    """`ray start` flags for one more node on this machine's loopback. Every node gets ports
+    of its own: two nodes (or two clusters) left to Ray's defaults can collide on an agent
+    port, and actors then never start there."""
+    ports = [f"--{name}={free_port()}" for name in (
+        "node-manager-port", "object-manager-port", "dashboard-agent-listen-port",
+        "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port")]
+    base = worker_port_base or random.randrange(10000, 30000, 500)  # below ephemeral ports
+    return ["--node-ip-address=127.0.0.1", *ports,
+            f"--min-worker-port={base}", f"--max-worker-port={base + 499}"]
+
+
 class LoopbackCluster:
     def __init__(self, head_cpus: int = 1, dashboard: bool = False):
         self.env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0",
@@ -31,15 +43,8 @@ class LoopbackCluster:
         self._start(args)
 
     def _start(self, args: list[str]) -> None:
-        # Every node on this machine gets ports of its own: two nodes (or two clusters) left
-        # to Ray's defaults can collide on an agent port, and actors then never start there.
-        ports = [f"--{name}={free_port()}" for name in (
-            "node-manager-port", "object-manager-port", "dashboard-agent-listen-port",
-            "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port")]
-        base = random.randrange(10000, 30000, 500)  # below the kernel's ephemeral ports
-        ports += [f"--min-worker-port={base}", f"--max-worker-port={base + 499}"]
-        proc = subprocess.Popen([str(BIN / "ray"), "start", "--block", "--node-ip-address=127.0.0.1",
-                                 *ports, *args], env=self.env, stdout=subprocess.DEVNULL,
+        proc = subprocess.Popen([str(BIN / "ray"), "start", "--block", *node_flags(),
+                                 *args], env=self.env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL, start_new_session=True)
         self.procs.append(proc)
 
@@ -57,28 +62,11 @@ class LoopbackCluster:
         raise RuntimeError(f"the loopback cluster did not reach {n} nodes")
 
     def wait_until_ready(self, timeout_s: float = 90) -> None:
-        """Every node runs a task with a runtime_env (the agents of a node that just joined
-        may not take actors yet). Call after ray.init(address=self.address)."""
-        import ray
-        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+        """Every node runs a task (services.pipeline's rule for a cluster it joins). Call
+        after ray.init(address=self.address)."""
+        from services.pipeline import wait_until_nodes_ready
 
-        @ray.remote(num_cpus=0)
-        def ping() -> str:
-            return ray.get_runtime_context().get_node_id()
-
-        deadline = time.monotonic() + timeout_s
-        for node in [n["NodeID"] for n in ray.nodes() if n["Alive"]]:
-            while True:
-                try:
-                    strategy = NodeAffinitySchedulingStrategy(node, soft=False)
-                    ray.get(ping.options(scheduling_strategy=strategy,
-                                         runtime_env={"env_vars": {"CBRLHF_PING": "1"}}).remote(),
-                            timeout=30)
-                    break
-                except Exception:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(1)
+        wait_until_nodes_ready(timeout_s)
 
     def stop(self) -> None:
         for proc in reversed(self.procs):

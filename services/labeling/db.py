@@ -78,7 +78,10 @@ def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
             _release(record.info)
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=10)
+    # Text as text on any server encoding: on a database created as SQL_ASCII (initdb in the
+    # C locale) psycopg would otherwise hand back bytes, and SQLAlchemy fails on connect.
+    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=10,
+                         connect_args={"client_encoding": "utf8"})
 
 
 def alembic_config(engine: Engine) -> Config:

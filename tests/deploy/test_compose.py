@@ -86,6 +86,7 @@ def test_every_service_runs_a_real_command(env_file):
         else:
             parts = [command]
         for argv in parts:
+            argv = argv[1:] if argv[0] == "exec" else argv
             if argv[0] == "cbrlhf":
                 cmd, options = _click_command(argv[1:])
                 known = {o for p in cmd.params for o in p.opts + p.secondary_opts}

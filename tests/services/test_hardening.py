@@ -9,11 +9,12 @@ import socket
 import time
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlmodel import Session
 
 from services.labeling import models, reports
 from tests.servers import serving
-from tests.services.conftest import ADMIN_TOKEN, Service, auth
+from tests.services.conftest import ADMIN_TOKEN, Service, auth, make_service
 
 
 def nested(depth: int) -> dict:
@@ -179,3 +180,20 @@ def test_the_earlier_annotators_path_says_where_it_went(service: Service):
     assert r.status_code == 410 and "/api/v1/accounts" in r.json()["detail"]
     r = service.http.get("/api/v1/annotators/3/tokens", headers=service.admin)
     assert r.status_code == 410 and "/api/v1/accounts/3/tokens" in r.json()["detail"]
+
+
+@pytest.mark.postgres
+def test_a_sql_ascii_database_serves_text(postgres_server, tmp_path):
+    """initdb in the C locale makes SQL_ASCII databases, on which psycopg returns bytes for
+    text unless the client says UTF-8: the service must migrate and answer there too."""
+    import psycopg
+
+    with psycopg.connect(f"host=127.0.0.1 port={postgres_server.port} user=postgres "
+                         "dbname=postgres", autocommit=True) as conn:
+        conn.execute("CREATE DATABASE ascii_db ENCODING 'SQL_ASCII' TEMPLATE template0")
+    cfg, app = make_service(postgres_server.url("ascii_db"), tmp_path)
+    with TestClient(app) as http:
+        svc = Service(http, cfg)
+        exp = svc.experiment("ascii-db", config={"note": "café"})
+        got = svc.ok("GET", f"/experiments/{exp}")
+        assert got["name"] == "ascii-db" and got["config"]["note"] == "café"
