@@ -135,12 +135,13 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             oracle_thread.start()
         on_start(RunHandles(url, exp["id"], annotator_token))
         group = _reserve(pipeline, on_progress)
-        actor = TrainerActor.options(
+        actor = _start_trainer(lambda: TrainerActor.options(
             num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
             max_task_retries=target.trainer_restarts,
             scheduling_strategy=PlacementGroupSchedulingStrategy(
                 group, placement_group_capture_child_tasks=True)).remote(
-            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline)
+            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline),
+            on_progress)
         done = actor.run.remote()
         while True:
             ready, _ = ray.wait([done], timeout=0.5)
@@ -169,6 +170,33 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             service.stop()
         if started_ray:
             ray.shutdown()
+
+
+TRAINER_START_S = 120.0
+TRAINER_START_TRIES = 3
+
+
+def _start_trainer(make: Callable[[], ray.actor.ActorHandle],
+                   on_progress: Callable[[dict], None]) -> ray.actor.ActorHandle:
+    """The trainer actor, once it and its rollout workers have started. An actor that has not
+    started in TRAINER_START_S is killed and asked for again: Ray can leave an actor pending
+    for good in a placement group reserved just after the cluster came up (seen with the
+    stack of docker-compose.yml), and a new request is placed."""
+    for attempt in range(1, TRAINER_START_TRIES + 1):
+        actor = make()
+        started = actor.__ray_ready__.remote()
+        deadline = time.monotonic() + TRAINER_START_S
+        while time.monotonic() < deadline:
+            ready, _ = ray.wait([started], timeout=1.0)
+            if ready:
+                ray.get(started)  # raises what __init__ raised
+                return actor
+            on_progress({"starting": True})
+        log.warning("the trainer actor did not start in %.0f s (try %d of %d); asking again",
+                    TRAINER_START_S, attempt, TRAINER_START_TRIES)
+        ray.kill(actor, no_restart=True)
+    raise RuntimeError(f"the trainer actor did not start in {TRAINER_START_TRIES} tries of "
+                       f"{TRAINER_START_S:.0f} s: see `ray status` and the raylet logs")
 
 
 def _reserve(pipeline: PipelineOptions, on_progress: Callable[[dict], None]):

@@ -64,6 +64,9 @@ def test_compose_up_runs_an_experiment_in_containers_and_survives_an_api_crash(t
     artifacts.mkdir(parents=True, exist_ok=True)
     figures: dict = {}
     with ExitStack() as cleanup:
+        # the figures so far, whatever happens after (the last thing done on the way out)
+        cleanup.callback(lambda: (artifacts / "compose-run.json").write_text(
+            json.dumps(figures, indent=2)))
         try:
             cleanup.enter_context(docker_daemon(tmp_path / "dockerd.log"))
         except Unavailable as exc:
@@ -110,7 +113,6 @@ def test_compose_up_runs_an_experiment_in_containers_and_survives_an_api_crash(t
         trainer = stack.container("trainer")
         code = sh("docker", "wait", trainer, timeout=900).stdout.strip()
         figures["up_to_finished_s"] = round(time.monotonic() - start, 1)
-        (artifacts / "compose-run.json").write_text(json.dumps(figures, indent=2))
         print(json.dumps(figures))
         assert code == "0", stack.logs()
 

@@ -121,6 +121,33 @@ def test_cbrlhf_run_end_to_end(tmp_path):
 
 
 @pytest.mark.chaos
+def test_a_trainer_that_does_not_start_is_asked_for_again(local_ray, tmp_path, monkeypatch):
+    """An actor left pending (here: one whose start hangs) is killed and requested anew; one
+    that never starts is an error that says where to look."""
+    from services import pipeline
+
+    monkeypatch.setattr(pipeline, "TRAINER_START_S", 3.0)
+
+    @ray.remote(num_cpus=0)
+    class Hangs:
+        def __init__(self, marker: str, every_time: bool):
+            if every_time or not os.path.exists(marker):
+                Path(marker).touch()
+                time.sleep(600)
+
+        def ping(self) -> str:
+            return "up"
+
+    seen: list[dict] = []
+    marker = str(tmp_path / "tried")
+    actor = pipeline._start_trainer(lambda: Hangs.remote(marker, False), seen.append)
+    assert ray.get(actor.ping.remote()) == "up" and {"starting": True} in seen
+    monkeypatch.setattr(pipeline, "TRAINER_START_TRIES", 2)
+    with pytest.raises(RuntimeError, match="did not start in 2 tries"):
+        pipeline._start_trainer(lambda: Hangs.remote(marker, True), seen.append)
+
+
+@pytest.mark.chaos
 def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
     from services.pipeline import RunTarget, run_experiment
     from services.run_options import PipelineOptions
