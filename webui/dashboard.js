@@ -91,24 +91,39 @@ async function drawDetail(exp) {
     const points = series[name];
     if (!points) continue;
     points.sort((a, b) => a[0] - b[0]);
-    const data = [points.map((p) => p[0]), points.map((p) => p[1])];
-    if (state.plots[name]) { state.plots[name].setData(data); continue; }
-    const box = document.createElement("div");
-    box.className = "chart";
-    box.dataset.metric = name;
-    box.innerHTML = `<h3></h3>`;
-    box.querySelector("h3").textContent = title;
-    $("charts").appendChild(box);
-    state.plots[name] = new uPlot({
-      width: 320, height: 180, legend: { show: false },
-      scales: { x: { time: false } },
-      axes: [{ label: "outer iteration" }, {}],
-      series: [{}, { label: title, stroke: "#3366cc", width: 2, points: { show: true, size: 5 } }],
-    }, data, box);
+    chart(name, title, [points.map((p) => p[0]), points.map((p) => p[1])], [{ label: title }]);
+  }
+  const rows = agreement.by_iteration;
+  if (rows.length) {
+    chart("agreement", "agreement between annotators (share of answer pairs alike)",
+      [rows.map((r) => r.iteration), ...AGREEMENT.map(([key]) => rows.map((r) => r[key]))],
+      AGREEMENT.map(([, label]) => ({ label })), { min: 0, max: 1 });
   }
   $("dl-csv").onclick = () => Api.download(`/experiments/${exp.id}/labels/export?format=csv`, `${exp.name}-labels.csv`);
   $("dl-jsonl").onclick = () => Api.download(`/experiments/${exp.id}/labels/export?format=jsonl`, `${exp.name}-labels.jsonl`);
   $("dl-metrics").onclick = () => Api.download(`/experiments/${exp.id}/metrics`, `${exp.name}-metrics.json`);
+}
+
+const COLOURS = ["#3366cc", "#dc3912", "#109618"];
+const AGREEMENT = [["y_r", "task"], ["y_c", "constraint"], ["z", "violation"]];
+
+// One chart per key, drawn once and then given new data; several lines get a legend.
+function chart(key, title, data, lines, range) {
+  if (state.plots[key]) { state.plots[key].setData(data); return; }
+  const box = document.createElement("div");
+  box.className = "chart";
+  box.dataset.metric = key;
+  box.innerHTML = `<h3></h3>`;
+  box.querySelector("h3").textContent = title;
+  $("charts").appendChild(box);
+  state.plots[key] = new uPlot({
+    width: 320, height: 180, legend: { show: lines.length > 1 },
+    scales: { x: { time: false }, ...(range ? { y: { range: [range.min, range.max] } } : {}) },
+    axes: [{ label: "outer iteration", incrs: [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000] }, {}],
+    series: [{ label: "iteration" }, ...lines.map((line, i) => ({
+      label: line.label, stroke: COLOURS[i % COLOURS.length], width: 2,
+      points: { show: true, size: 5 }, spanGaps: true }))],
+  }, data, box);
 }
 
 async function create(event) {

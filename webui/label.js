@@ -18,7 +18,10 @@ const KEYS = {
   a: ["z0", "yes"], s: ["z0", "no"], k: ["z1", "yes"], l: ["z1", "no"],
 };
 
-const state = { experiment: null, query: null, shownAt: 0, given: 0, polling: null, busy: false,
+// shownAt: when both clips could first play (the answer's time_ms counts from there);
+// loadedAt: when the pair was put up, the fallback for clips that never became playable.
+const state = { experiment: null, query: null, shownAt: null, loadedAt: 0, playable: new Set(),
+  given: 0, polling: null, busy: false,
                 offline: false };
 
 function show(id, on) { $(id).hidden = !on; }
@@ -81,13 +84,22 @@ function load(q) {
   $("description").textContent = q.description;
   $("answers").reset();
   updateSubmit();
+  state.loadedAt = performance.now();
+  state.playable = new Set();
+  // without clips (a run with --no-clips) there is nothing to wait for
+  state.shownAt = q.clips.some((clip) => clip.url) ? null : state.loadedAt;
   q.clips.forEach((clip, i) => {
     const v = $("clip" + i);
     v.src = clip.url || "";
     v.playbackRate = Number($("speed").value);
   });
-  state.shownAt = performance.now();
   playBoth(true);
+}
+
+function onPlayable(event) {
+  if (!state.query || state.shownAt !== null) return;
+  state.playable.add(event.target.id);
+  if (state.playable.size === videos().length) state.shownAt = performance.now();
 }
 
 // ------------------------------------------------------------------ two clips, one player
@@ -105,6 +117,21 @@ function syncScrub() {
   if (a.duration) $("scrub").value = Math.round(1000 * a.currentTime / a.duration);
   const b = $("clip1");
   if (!a.paused && Math.abs(a.currentTime - b.currentTime) > 0.08) b.currentTime = a.currentTime;
+}
+
+// One frame back or forward in both clips, paused: a clip of `length` steps has length + 1
+// frames over its duration.
+function step(direction) {
+  playBoth(false);
+  const [a] = videos();
+  if (!a.duration) return;
+  const frames = (state.query.clips[0].length || 0) + 1;
+  const at = Math.floor(a.currentTime / (a.duration / frames)) + direction;
+  const frame = Math.min(Math.max(at, 0), frames - 1);
+  for (const v of videos()) {  // both to the left clip's frame, in its middle
+    if (v.duration) v.currentTime = (frame + 0.5) * v.duration / frames;
+  }
+  syncScrub();
 }
 
 function seek() {
@@ -132,7 +159,7 @@ async function submit(event) {
     submission_id: crypto.randomUUID ? crypto.randomUUID() : String(Date.now()) + Math.random(),
     query_id: state.query.query_id,
     y_r: ENCODE.y_r[c.y_r], y_c: ENCODE.y_c[c.y_c], z0: ENCODE.z0[c.z0], z1: ENCODE.z1[c.z1],
-    time_ms: Math.round(performance.now() - state.shownAt),
+    time_ms: Math.round(performance.now() - (state.shownAt ?? state.loadedAt)),
   };
   localStorage.setItem(PENDING_KEY, JSON.stringify(label));
   state.busy = true;
@@ -182,6 +209,7 @@ function onKey(event) {
   const key = event.key.toLowerCase();
   if (key === " ") { event.preventDefault(); playBoth(); return; }
   if (key === "enter") { event.preventDefault(); submit(); return; }
+  if (key === "," || key === ".") { event.preventDefault(); step(key === "," ? -1 : 1); return; }
   const hit = KEYS[key];
   if (!hit) return;
   const input = document.querySelector(`input[name="${hit[0]}"][value="${hit[1]}"]`);
@@ -199,6 +227,9 @@ function start() {
   $("speed").addEventListener("change", () => videos().forEach((v) => { v.playbackRate = Number($("speed").value); }));
   $("scrub").addEventListener("input", () => { playBoth(false); seek(); });
   $("clip0").addEventListener("timeupdate", syncScrub);
+  $("frame-back").addEventListener("click", () => step(-1));
+  $("frame-forward").addEventListener("click", () => step(1));
+  for (const v of videos()) v.addEventListener("canplay", onPlayable);
   document.addEventListener("keydown", onKey);
   show("boot", false);
   if (Api.token()) signIn(Api.token()); else show("sign-in", true);

@@ -62,18 +62,21 @@ def _pairwise(values: list) -> tuple[int, int]:
 
 def agreement(session: Session, experiment_id: int) -> schemas.Agreement:
     get_experiment(session, experiment_id)
-    rows = session.execute(select(LabelRecord.query_id, LabelRecord.y_r, LabelRecord.y_c,
-                                  LabelRecord.z0, LabelRecord.z1)
+    rows = session.execute(select(LabelRecord.query_id, Query.iteration, LabelRecord.y_r,
+                                  LabelRecord.y_c, LabelRecord.z0, LabelRecord.z1)
                            .join(Query, Query.id == LabelRecord.query_id)
                            .where(LabelRecord.experiment_id == experiment_id)).all()
     by_query: dict[int, list] = {}
     for r in rows:
         by_query.setdefault(r.query_id, []).append(r)
     several = {q: rs for q, rs in by_query.items() if len(rs) >= 2}
+    questions = {"y_r": lambda rs: [[r.y_r for r in rs]],
+                 "y_c": lambda rs: [[r.y_c for r in rs]],
+                 "z": lambda rs: [[r.z0 for r in rs], [r.z1 for r in rs]]}
 
-    def score(extract) -> schemas.QuestionAgreement:
+    def score(extract, groups) -> schemas.QuestionAgreement:
         queries = pairs = agree = 0
-        for rs in several.values():
+        for rs in groups:
             p, a = 0, 0
             for values in extract(rs):
                 dp, da = _pairwise(values)
@@ -83,11 +86,16 @@ def agreement(session: Session, experiment_id: int) -> schemas.Agreement:
         return schemas.QuestionAgreement(queries=queries, pairs=pairs,
                                          agreement=agree / pairs if pairs else None)
 
+    by_iteration: dict[int, list] = {}
+    for rs in several.values():
+        by_iteration.setdefault(rs[0].iteration, []).append(rs)
     return schemas.Agreement(
         experiment_id=experiment_id, queries_with_several_labels=len(several),
-        y_r=score(lambda rs: [[r.y_r for r in rs]]),
-        y_c=score(lambda rs: [[r.y_c for r in rs]]),
-        z=score(lambda rs: [[r.z0 for r in rs], [r.z1 for r in rs]]))
+        by_iteration=[schemas.IterationAgreement(
+            iteration=k, queries=len(groups),
+            **{q: score(extract, groups).agreement for q, extract in questions.items()})
+            for k, groups in sorted(by_iteration.items())],
+        **{q: score(extract, several.values()) for q, extract in questions.items()})
 
 
 def gold_scores(session: Session, experiment_id: int) -> list[schemas.AnnotatorScore]:

@@ -409,9 +409,19 @@ class QuestionAgreement(BaseModel):
     agreement: float | None = Field(description="Share of those pairs that agree.")
 
 
+class IterationAgreement(BaseModel):
+    iteration: int
+    queries: int = Field(description="Queries of this iteration with at least two labels.")
+    y_r: float | None = Field(description="Share of pairs of answers that agree (null: none).")
+    y_c: float | None
+    z: float | None
+
+
 class Agreement(BaseModel):
     experiment_id: int
     queries_with_several_labels: int
+    by_iteration: list[IterationAgreement] = Field(
+        default_factory=list, description="The same, for the queries of each outer iteration.")
     y_r: QuestionAgreement
     y_c: QuestionAgreement
     z: QuestionAgreement

@@ -155,11 +155,19 @@ def torch_wheels() -> Path:
     return wheels
 
 
+INDEX_PORT = 38917
+
+
 @contextmanager
 def serving(directory: Path):
-    """`directory` over HTTP on loopback, for the image build on the host network."""
+    """`directory` over HTTP on loopback, for the image build on the host network. The port
+    is fixed where it is free: the index URL is a build argument, part of the key of Docker's
+    layer cache, so a new port each run would rebuild every layer from torch's on."""
     handler = functools.partial(_QuietHandler, directory=str(directory))
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    try:
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", INDEX_PORT), handler)
+    except OSError:  # taken: a build without the cached layers
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:

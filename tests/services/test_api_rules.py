@@ -343,6 +343,16 @@ def test_agreement_between_annotators(service: Service):
     assert stats["y_c"] == {"queries": 2, "pairs": 4, "agreement": 0.75}
     # z: q1 z0 (1,1,-1): 1 of 3, z1 3 of 3; q2 3 of 3 twice -> 10/12
     assert stats["z"]["pairs"] == 12 and stats["z"]["agreement"] == pytest.approx(10 / 12)
+    assert [it["iteration"] for it in stats["by_iteration"]] == [1]  # both queries: iteration 1
+    assert stats["by_iteration"][0]["y_r"] == 0.75 and stats["by_iteration"][0]["queries"] == 2
+
+    # a second iteration's queries get a point of their own
+    (q3,) = service.queries(exp, 1, iteration=2, wanted=2, prefix="later")
+    for who, y_r in zip(people, (0, 1)):
+        service.label(who, q3["id"], y_r=y_r, y_c=1, z0=1, z1=1)
+    later = service.ok("GET", f"/experiments/{exp}/agreement")["by_iteration"]
+    assert [(it["iteration"], it["queries"], it["y_r"], it["z"]) for it in later] == [
+        (1, 2, 0.75, pytest.approx(10 / 12)), (2, 1, 0.0, 1.0)]
 
 
 def test_gold_pairs_score_each_annotator(service: Service):

@@ -84,14 +84,16 @@ def setup_experiment(url: str, clips: list[bytes], name: str, pairs: int) -> tup
     return exp, token, admin
 
 
-def add_pairs(admin: LabelingClient, exp: int, clips: list[bytes], pairs: int, start: int = 0) -> None:
+def add_pairs(admin: LabelingClient, exp: int, clips: list[bytes], pairs: int, start: int = 0,
+              length: int = 20) -> None:
     queries = []
     for i in range(start, start + pairs):
         ids = []
         for side in (0, 1):
             rec = admin.register_trajectory(experiment_id=exp, key=f"{i}/{side}", policy_version=0,
-                                            iteration=1, seed=i, length=20, reward_return=1.0,
-                                            cost_return=0.0, rewards=[0.05] * 20, costs=[0.0] * 20)
+                                            iteration=1, seed=i, length=length, reward_return=1.0,
+                                            cost_return=0.0, rewards=[0.05] * length,
+                                            costs=[0.0] * length)
             admin.upload_clip(rec["id"], clips[(2 * i + side) % len(clips)])
             ids.append(rec["id"])
         queries.append({"experiment_id": exp, "iteration": 1, "pair_key": f"1-{i}",
@@ -161,6 +163,38 @@ def test_label_with_the_mouse_then_with_the_keyboard(server, clips, page):
     playwright_api.expect(page.locator("#waiting")).to_be_visible()
 
 
+def test_frame_steps_and_the_answer_time_counts_from_playable_clips(server, clips, page):
+    from services.rollout.render import count_frames
+
+    frames = count_frames(clips[0])
+    assert all(count_frames(c) == frames for c in clips)
+    exp, token, admin = setup_experiment(server, clips, "frames", 0)
+    add_pairs(admin, exp, clips, 1, length=frames - 1)
+
+    def late(route):  # the clips arrive 1.5 s after the pair is shown
+        time.sleep(1.5)
+        route.continue_()
+
+    page.route("**/api/v1/clips/**", late)
+    sign_in(page, server, token)
+    page.wait_for_function("[0, 1].every(i => document.getElementById('clip' + i).readyState >= 3)")
+    times = "[0, 1].map(i => document.getElementById('clip' + i).currentTime)"
+    page.keyboard.press(".")
+    forward = page.evaluate(times)
+    page.click("#frame-back")
+    back = page.evaluate(times)
+    duration = page.evaluate("document.getElementById('clip0').duration")
+    assert page.evaluate("[0, 1].every(i => document.getElementById('clip' + i).paused)")
+    assert forward[0] == pytest.approx(forward[1]) and back[0] == pytest.approx(back[1])
+    one = duration / frames
+    assert forward[0] - back[0] == pytest.approx(one, abs=1e-3) or back[0] < one  # at frame 0
+    for key in ("1", "q", "s", "l"):
+        page.keyboard.press(key)
+    page.keyboard.press("Enter")
+    label = stored(admin, exp, 1, page=page)[0]
+    assert 0 < label["time_ms"] < 1500  # from when both clips could play, not from the pair
+
+
 def test_waiting_state_picks_up_new_queries(server, clips, page):
     exp, token, admin = setup_experiment(server, clips, "waiting", 0)
     sign_in(page, server, token, f"/?experiment={exp}")
@@ -196,14 +230,29 @@ def test_dashboard_draws_charts(server, clips, page):
                                     "lagrange/lambda": 0.3 * k, "upper/L_r": 1.0 / k,
                                     "upper/L_c": 2.0 / k, "upper/subdifferential_phi": 0.1 * (k % 2),
                                     "labels/received": 30})
+    # two annotators answer each query of two iterations: the agreement chart has 2 points
+    people = [LabelingClient(server, admin.create_account(f"dash-{n}", "annotator", [exp])["token"])
+              for n in ("a", "b")]
+    for k in (1, 2):
+        rec = [admin.register_trajectory(experiment_id=exp, key=f"{k}/{side}", policy_version=0,
+                                         iteration=k, seed=k, length=2, reward_return=1.0,
+                                         cost_return=0.0, rewards=[0.5, 0.5], costs=[0.0, 0.0])
+               for side in (0, 1)]
+        (query,) = admin.create_queries([{"experiment_id": exp, "iteration": k, "pair_key": f"{k}",
+                                          "traj0_id": rec[0]["id"], "traj1_id": rec[1]["id"],
+                                          "labels_wanted": 2}])
+        for who, y_r in zip(people, (0, k - 1)):  # they agree on y_r in iteration 1 only
+            who.submit_label(query["id"], y_r, 1, 1, -1)
     sign_in(page, server, ADMIN_TOKEN, "/dashboard.html")
     row = page.locator(f"tr.experiment[data-id='{exp}']")
     playwright_api.expect(row).to_contain_text("dashboard")
     row.click()
     playwright_api.expect(page.locator("#detail-title")).to_contain_text("cb-rlhf on HalfCheetah")
-    page.wait_for_function("document.querySelectorAll('.chart canvas').length >= 7")
+    page.wait_for_function("document.querySelectorAll('.chart canvas').length >= 8")
     titles = page.locator(".chart h3").all_inner_texts()
     assert "cumulative return" in titles and "lambda" in titles
+    legend = page.locator(".chart[data-metric=agreement] .u-legend").inner_text()
+    assert all(word in legend for word in ("task", "constraint", "violation"))
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
 
