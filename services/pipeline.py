@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import ray
-from ray.util.placement_group import placement_group, remove_placement_group
+from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 
 from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
@@ -134,13 +134,14 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                         "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
             oracle_thread.start()
         on_start(RunHandles(url, exp["id"], annotator_token))
-        group = _reserve(pipeline, on_progress)
-        actor = _start_trainer(lambda: TrainerActor.options(
-            num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
-            max_task_retries=target.trainer_restarts,
-            scheduling_strategy=PlacementGroupSchedulingStrategy(
-                group, placement_group_capture_child_tasks=True)).remote(
-            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline),
+        group, actor = _start_trainer(
+            lambda: _reserve(pipeline, on_progress),
+            lambda g: TrainerActor.options(
+                num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
+                max_task_retries=target.trainer_restarts,
+                scheduling_strategy=PlacementGroupSchedulingStrategy(
+                    g, placement_group_capture_child_tasks=True)).remote(
+                to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline),
             on_progress)
         done = actor.run.remote()
         while True:
@@ -176,25 +177,35 @@ TRAINER_START_S = 120.0
 TRAINER_START_TRIES = 3
 
 
-def _start_trainer(make: Callable[[], ray.actor.ActorHandle],
-                   on_progress: Callable[[dict], None]) -> ray.actor.ActorHandle:
-    """The trainer actor, once it and its rollout workers have started. An actor that has not
-    started in TRAINER_START_S is killed and asked for again: Ray can leave an actor pending
-    for good in a placement group reserved just after the cluster came up (seen with the
-    stack of docker-compose.yml), and a new request is placed."""
+def _start_trainer(reserve: Callable[[], PlacementGroup],
+                   make: Callable[[PlacementGroup], ray.actor.ActorHandle],
+                   on_progress: Callable[[dict], None]):
+    """(placement group, trainer actor) once the actor and its rollout workers have started.
+    Ray can leave an actor pending for good in a placement group reserved just after the
+    cluster came up (seen with the stack of docker-compose.yml): its lease waits in a raylet
+    for a view of the bundle's node that nothing refreshes. A new actor in the same group
+    waits the same way, so after TRAINER_START_S both go and the group is reserved again,
+    which changes the nodes' resources and refreshes the views."""
     for attempt in range(1, TRAINER_START_TRIES + 1):
-        actor = make()
+        group = reserve()
+        actor = make(group)
         started = actor.__ray_ready__.remote()
         deadline = time.monotonic() + TRAINER_START_S
-        while time.monotonic() < deadline:
-            ready, _ = ray.wait([started], timeout=1.0)
-            if ready:
-                ray.get(started)  # raises what __init__ raised
-                return actor
-            on_progress({"starting": True})
-        log.warning("the trainer actor did not start in %.0f s (try %d of %d); asking again",
+        try:
+            while time.monotonic() < deadline:
+                ready, _ = ray.wait([started], timeout=1.0)
+                if ready:
+                    ray.get(started)  # raises what __init__ raised
+                    return group, actor
+                on_progress({"starting": True})
+        except BaseException:
+            ray.kill(actor, no_restart=True)
+            remove_placement_group(group)
+            raise
+        log.warning("the trainer actor did not start in %.0f s (try %d of %d); reserving again",
                     TRAINER_START_S, attempt, TRAINER_START_TRIES)
         ray.kill(actor, no_restart=True)
+        remove_placement_group(group)
     raise RuntimeError(f"the trainer actor did not start in {TRAINER_START_TRIES} tries of "
                        f"{TRAINER_START_S:.0f} s: see `ray status` and the raylet logs")
 

@@ -343,16 +343,28 @@ def _violation(name: str):
     return check
 
 
+# The paper's encoding, written once for what comes in and what goes out. The types differ on
+# purpose: a preference is the probability that one clip wins (0, 0.5 or 1: a number), a
+# violation answer is a sign (1 or -1: an integer); null is "can't tell" for both.
+RewardAnswer = Annotated[float | None, Field(
+    description="0: clip 0 does the task better, 1: clip 1, 0.5: equally, null: can't tell.")]
+CostAnswer = Annotated[float | None, Field(
+    description="1: clip 0 respects the constraint better (safer), 0: clip 1, 0.5: equally, "
+                "null: can't tell.")]
+Violation0 = Annotated[int | None, Field(
+    description="Clip 0 violates the constraint: 1 yes, -1 no, null: can't tell.")]
+Violation1 = Annotated[int | None, Field(
+    description="Clip 1 violates the constraint: 1 yes, -1 no, null: can't tell.")]
+
+
 class LabelCreate(Request):
     submission_id: str = Field(min_length=8, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$",
                                description="Client-made; a retry with the same id is a no-op.")
     query_id: BigInt
-    y_r: float | None = Field(description="0: clip 0 does the task better, 1: clip 1, 0.5: "
-                                          "equally, null: can't tell.")
-    y_c: float | None = Field(description="1: clip 0 respects the constraint better (safer), 0: "
-                                          "clip 1, 0.5: equally, null: can't tell.")
-    z0: int | None = Field(description="Clip 0 violates the constraint: 1 yes, -1 no, null.")
-    z1: int | None = Field(description="Clip 1 violates the constraint: 1 yes, -1 no, null.")
+    y_r: RewardAnswer
+    y_c: CostAnswer
+    z0: Violation0
+    z1: Violation1
     time_ms: int | None = Field(None, ge=0, le=86_400_000, description="Time to answer.")
 
     _y_r = field_validator("y_r")(_answer("y_r", "0 (clip 0 better), 1 (clip 1 better)"))
@@ -370,10 +382,10 @@ class LabelPublic(BaseModel):
     pair_key: str
     annotator_id: int
     annotator: str
-    y_r: float | None
-    y_c: float | None
-    z0: int | None
-    z1: int | None
+    y_r: RewardAnswer
+    y_c: CostAnswer
+    z0: Violation0
+    z1: Violation1
     time_ms: int | None
     iteration: int
     policy_version: int

@@ -122,13 +122,16 @@ def test_cbrlhf_run_end_to_end(tmp_path):
 
 @pytest.mark.chaos
 def test_a_trainer_that_does_not_start_is_asked_for_again(local_ray, tmp_path, monkeypatch):
-    """An actor left pending (here: one whose start hangs) is killed and requested anew; one
-    that never starts is an error that says where to look."""
+    """An actor left pending (here: one whose start hangs) goes with its placement group, and
+    both are asked for anew; one that never starts is an error that says where to look, and
+    leaves no placement group behind."""
+    from ray.util.placement_group import placement_group, placement_group_table
+
     from services import pipeline
 
     monkeypatch.setattr(pipeline, "TRAINER_START_S", 3.0)
 
-    @ray.remote(num_cpus=0)
+    @ray.remote(num_cpus=0.25)
     class Hangs:
         def __init__(self, marker: str, every_time: bool):
             if every_time or not os.path.exists(marker):
@@ -138,13 +141,27 @@ def test_a_trainer_that_does_not_start_is_asked_for_again(local_ray, tmp_path, m
         def ping(self) -> str:
             return "up"
 
+    def reserve():
+        group = placement_group([{"CPU": 0.25}])
+        ray.get(group.ready())
+        return group
+
+    def make(every_time: bool):
+        from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+        return lambda g: Hangs.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
+            g)).remote(str(tmp_path / "tried"), every_time)
+
     seen: list[dict] = []
-    marker = str(tmp_path / "tried")
-    actor = pipeline._start_trainer(lambda: Hangs.remote(marker, False), seen.append)
+    group, actor = pipeline._start_trainer(reserve, make(False), seen.append)
     assert ray.get(actor.ping.remote()) == "up" and {"starting": True} in seen
+    states = [g["state"] for g in placement_group_table().values()]
+    assert states.count("CREATED") == 1 and states.count("REMOVED") == 1  # reserved again
+    ray.kill(actor)
+    ray.util.remove_placement_group(group)
     monkeypatch.setattr(pipeline, "TRAINER_START_TRIES", 2)
     with pytest.raises(RuntimeError, match="did not start in 2 tries"):
-        pipeline._start_trainer(lambda: Hangs.remote(marker, True), seen.append)
+        pipeline._start_trainer(reserve, make(True), seen.append)
+    assert "CREATED" not in [g["state"] for g in placement_group_table().values()]
 
 
 @pytest.mark.chaos
