@@ -396,6 +396,8 @@ def run(
                       f"(experiment {h.experiment_id}); run directory {out_dir}")
         if h.annotator_token:
             console.print(f"label in the browser: {h.url}/  token: {h.annotator_token}")
+        if h.admin_token_file:
+            console.print(f"dashboard: {h.url}/dashboard.html  (admin token in {h.admin_token_file})")
 
     def on_progress(p: dict) -> None:
         if p.get("waiting"):

@@ -46,6 +46,8 @@ class RunHandles:
     url: str
     experiment_id: int
     annotator_token: str | None = None
+    admin_token_file: Path | None = None
+    """The embedded service's admin token, for its dashboard."""
 
 
 def start_ray(address: str | None) -> bool:
@@ -133,7 +135,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                 kwargs={"client": oracle_client, "teacher": target.teacher, "seed": cfg.seed,
                         "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
             oracle_thread.start()
-        on_start(RunHandles(url, exp["id"], annotator_token))
+        on_start(RunHandles(url, exp["id"], annotator_token,
+                            service.settings.data_dir / "admin-token" if service else None))
         group, actor = _start_trainer(
             lambda: _reserve(pipeline, on_progress),
             lambda g: TrainerActor.options(

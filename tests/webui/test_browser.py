@@ -3,6 +3,7 @@ against a real `cbrlhf serve` on loopback with real H.264 clips."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -308,3 +309,79 @@ def test_the_page_is_never_blank_when_its_script_fails(server, page):
     page.goto(server + "/")  # and when it starts, the message goes
     playwright_api.expect(page.locator("#sign-in")).to_be_visible()
     playwright_api.expect(page.locator("#boot")).to_be_hidden()
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+@pytest.mark.render
+def test_a_whole_human_run_labelled_through_the_page(tmp_path, browser):
+    """`cbrlhf run --human` on the embedded default: a person (Playwright, keyboard only)
+    signs in with the printed token and answers every pair of 2 outer iterations; the
+    dashboard shows the run's metrics meanwhile; the run finishes and its labels are stored
+    in the page's encoding."""
+    import re
+    import sqlite3
+    import threading
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [str(BIN / "cbrlhf"), "run", "--human", "--env", "Swimmer", "--preset", "test",
+         "--steps", "400", "--pairs-per-iter", "3", "--workers", "1", "--label-timeout", "600",
+         "--no-tensorboard", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "COLUMNS": "250"})
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
+
+    def printed(pattern: str) -> re.Match:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            found = re.search(pattern, "".join(lines))
+            if found:
+                return found
+            assert proc.poll() is None, "".join(lines)
+            time.sleep(0.2)
+        raise AssertionError(f"not printed: {pattern}\n{''.join(lines)}")
+
+    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    try:
+        url, token = printed(r"label in the browser: (\S+)/\s+token: (\S+)").groups()
+        admin_token = Path(printed(r"admin token in (\S+)\)").group(1)).read_text().strip()
+        page = context.new_page()
+        sign_in(page, url, token)
+        shown = ""
+        for n in range(6):
+            # the next pair: a new one once the previous answer is in (iteration 2's pairs
+            # come after iteration 1's update, minutes at most)
+            page.wait_for_function(
+                "s => !document.getElementById('query').hidden && "
+                "document.getElementById('status').textContent !== s", arg=shown, timeout=180_000)
+            shown = page.locator("#status").inner_text()
+            if n == 3:  # iteration 1 is done: its metrics are on the dashboard
+                watcher = browser.new_context(viewport={"width": 1200, "height": 1000})
+                board = watcher.new_page()  # a context of its own: the token is per origin
+                sign_in(board, url, admin_token, "/dashboard.html")
+                board.locator("tr.experiment").first.click()
+                board.wait_for_function("document.querySelectorAll('.chart canvas').length >= 3",
+                                        timeout=30_000)
+                board.screenshot(path=str(ARTIFACTS / "dashboard-human-run.png"), full_page=True)
+                assert "cumulative return" in board.locator(".chart h3").all_inner_texts()
+                watcher.close()
+            for key in ("1", "w", "s", "k"):
+                page.keyboard.press(key)
+            page.keyboard.press("Enter")
+            playwright_api.expect(page.locator("#given")).to_have_text(str(n + 1))
+        assert proc.wait(300) == 0, "".join(lines)
+    finally:
+        context.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+    with sqlite3.connect(out / "service" / "cbrlhf.db") as db:
+        labels = db.execute("select y_r, y_c, z0, z1, time_ms from label").fetchall()
+    # left does the task better (y_r 0), the right is safer (y_c 0), left no, right yes
+    assert [row[:4] for row in labels] == [(0.0, 0.0, -1, 1)] * 6
+    assert all(row[4] > 0 for row in labels)
+    metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["iteration"] for m in metrics] == [1, 2]
+    assert all(m["labels/received"] == 3 for m in metrics)
