@@ -187,30 +187,46 @@ def _start_trainer(reserve: Callable[[], PlacementGroup],
     Ray can leave an actor pending for good in a placement group reserved just after the
     cluster came up (seen with the stack of docker-compose.yml): its lease waits in a raylet
     for a view of the bundle's node that nothing refreshes. A new actor in the same group
-    waits the same way, so after TRAINER_START_S both go and the group is reserved again,
-    which changes the nodes' resources and refreshes the views."""
+    waits the same way, so an actor that Ray has not placed in TRAINER_START_S goes with its
+    group, and the group is reserved again, which changes the nodes' resources and refreshes
+    the views. A placed actor is never killed, however slow its start (Ray runs its workers
+    at a low priority, so a busy machine can hold an __init__ back for minutes)."""
     for attempt in range(1, TRAINER_START_TRIES + 1):
         group = reserve()
         actor = make(group)
         started = actor.__ray_ready__.remote()
         deadline = time.monotonic() + TRAINER_START_S
         try:
-            while time.monotonic() < deadline:
+            while True:
                 ready, _ = ray.wait([started], timeout=1.0)
                 if ready:
                     ray.get(started)  # raises what __init__ raised
                     return group, actor
                 on_progress({"starting": True})
+                if time.monotonic() > deadline and not _placed(actor):
+                    break
         except BaseException:
             ray.kill(actor, no_restart=True)
             remove_placement_group(group)
             raise
-        log.warning("the trainer actor did not start in %.0f s (try %d of %d); reserving again",
+        log.warning("the trainer actor was not placed in %.0f s (try %d of %d); reserving again",
                     TRAINER_START_S, attempt, TRAINER_START_TRIES)
         ray.kill(actor, no_restart=True)
         remove_placement_group(group)
-    raise RuntimeError(f"the trainer actor did not start in {TRAINER_START_TRIES} tries of "
+    raise RuntimeError(f"the trainer actor was not placed in {TRAINER_START_TRIES} tries of "
                        f"{TRAINER_START_S:.0f} s: see `ray status` and the raylet logs")
+
+
+def _placed(actor: ray.actor.ActorHandle) -> bool:
+    """Whether Ray has given the actor a worker process (its __init__ runs or has run), from
+    the GCS actor table (Ray has no public call for it without the dashboard). Where the
+    table cannot be read the answer is yes, so that nothing is killed on a guess."""
+    try:
+        from ray._private import state
+
+        return state.actors(actor._actor_id.hex()).get("Pid", 1) != 0
+    except Exception:  # noqa: BLE001 - a private API that may change
+        return True
 
 
 def _reserve(pipeline: PipelineOptions, on_progress: Callable[[dict], None]):

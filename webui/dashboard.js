@@ -107,6 +107,14 @@ async function drawDetail(exp) {
 const COLOURS = ["#3366cc", "#dc3912", "#109618"];
 const AGREEMENT = [["y_r", "task"], ["y_c", "constraint"], ["z", "violation"]];
 
+// The y range of a chart: a little around the values; around a single value (the first
+// iteration, a constant) +-1 or +-10 %, rather than uPlot's 0 to 100.
+function padded(u, min, max) {
+  if (min === null || max === null) return [0, 1];
+  if (min === max) { const d = Math.abs(min) * 0.1 || 1; return [min - d, max + d]; }
+  return uPlot.rangeNum(min, max, 0.1, true);
+}
+
 // One chart per key, drawn once and then given new data; several lines get a legend.
 function chart(key, title, data, lines, range) {
   if (state.plots[key]) { state.plots[key].setData(data); return; }
@@ -118,7 +126,7 @@ function chart(key, title, data, lines, range) {
   $("charts").appendChild(box);
   state.plots[key] = new uPlot({
     width: 320, height: 180, legend: { show: lines.length > 1 },
-    scales: { x: { time: false }, ...(range ? { y: { range: [range.min, range.max] } } : {}) },
+    scales: { x: { time: false }, y: { range: range ? [range.min, range.max] : padded } },
     axes: [{ label: "outer iteration", incrs: [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000] }, {}],
     series: [{ label: "iteration" }, ...lines.map((line, i) => ({
       label: line.label, stroke: COLOURS[i % COLOURS.length], width: 2,

@@ -353,9 +353,14 @@ def test_a_whole_human_run_labelled_through_the_page(tmp_path, browser):
         for n in range(6):
             # the next pair: a new one once the previous answer is in (iteration 2's pairs
             # come after iteration 1's update, minutes at most)
-            page.wait_for_function(
-                "s => !document.getElementById('query').hidden && "
-                "document.getElementById('status').textContent !== s", arg=shown, timeout=180_000)
+            try:
+                page.wait_for_function(
+                    "s => !document.getElementById('query').hidden && "
+                    "document.getElementById('status').textContent !== s", arg=shown,
+                    timeout=180_000)
+            except playwright_api.TimeoutError:
+                raise AssertionError(f"pair {n + 1} never came; the run printed:\n"
+                                     f"{''.join(lines)}") from None
             shown = page.locator("#status").inner_text()
             if n == 3:  # iteration 1 is done: its metrics are on the dashboard
                 watcher = browser.new_context(viewport={"width": 1200, "height": 1000})
