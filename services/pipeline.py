@@ -142,8 +142,12 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             lambda g: TrainerActor.options(
                 num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
                 max_task_retries=target.trainer_restarts,
+                # bundle 0 by name: "any bundle" is matched against the sum of a node's
+                # bundles, so two workers' halves on one node looked like room for the
+                # trainer's whole CPU, and its lease waited there for good
                 scheduling_strategy=PlacementGroupSchedulingStrategy(
-                    g, placement_group_capture_child_tasks=True)).remote(
+                    g, placement_group_bundle_index=0,
+                    placement_group_capture_child_tasks=True)).remote(
                 to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline),
             on_progress)
         done = actor.run.remote()
@@ -176,21 +180,19 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             ray.shutdown()
 
 
-TRAINER_START_S = 120.0
-TRAINER_START_TRIES = 3
+TRAINER_START_S = 60.0
+TRAINER_START_TRIES = 5
 
 
 def _start_trainer(reserve: Callable[[], PlacementGroup],
                    make: Callable[[PlacementGroup], ray.actor.ActorHandle],
                    on_progress: Callable[[dict], None]):
     """(placement group, trainer actor) once the actor and its rollout workers have started.
-    Ray can leave an actor pending for good in a placement group reserved just after the
-    cluster came up (seen with the stack of docker-compose.yml): its lease waits in a raylet
-    for a view of the bundle's node that nothing refreshes. A new actor in the same group
-    waits the same way, so an actor that Ray has not placed in TRAINER_START_S goes with its
-    group, and the group is reserved again, which changes the nodes' resources and refreshes
-    the views. A placed actor is never killed, however slow its start (Ray runs its workers
-    at a low priority, so a busy machine can hold an __init__ back for minutes)."""
+    A guard for an actor that Ray never places (as happened before the trainer named its
+    bundle, see run_experiment): one that is not placed in TRAINER_START_S goes with its
+    group, and the group is reserved again, since a new actor in the same group would wait
+    the same way. A placed actor is never killed, however slow its start (Ray runs its
+    workers at a low priority, so a busy machine can hold an __init__ back for minutes)."""
     for attempt in range(1, TRAINER_START_TRIES + 1):
         group = reserve()
         actor = make(group)

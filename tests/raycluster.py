@@ -16,7 +16,7 @@ from tests.pg import free_port
 BIN = Path(sys.executable).parent
 
 
-def node_flags(worker_port_base: int | None = None) -> list[str]:
+def node_flags(worker_port_base: int | None = None, ip: str = "127.0.0.1") -> list[str]:
     """`ray start` flags for one more node on this machine's loopback. Every node gets ports
     of its own: two nodes (or two clusters) left to Ray's defaults can collide on an agent
     port, and actors then never start there."""
@@ -24,7 +24,7 @@ def node_flags(worker_port_base: int | None = None) -> list[str]:
         "node-manager-port", "object-manager-port", "dashboard-agent-listen-port",
         "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port")]
     base = worker_port_base or random.randrange(10000, 30000, 500)  # below ephemeral ports
-    return ["--node-ip-address=127.0.0.1", *ports,
+    return [f"--node-ip-address={ip}", *ports,
             f"--min-worker-port={base}", f"--max-worker-port={base + 499}"]
 
 

@@ -31,6 +31,7 @@ STANDINS = Path(__file__).parent / "standins"
 CACHE = Path(os.environ.get("CBRLHF_DOCKER_CACHE", Path.home() / ".cache" / "cbrlhf-docker"))
 BOOKWORM = "cbrlhf-test/bookworm:minbase"
 STAND_IN_LABEL = "org.cbrlhf.stand-in"
+HEAD_IP = "127.0.0.2"  # the Ray head's address on loopback (ray-head)
 # image name -> the Dockerfile of its stand-in
 STAND_INS = {"python:3.11-slim": "python.Dockerfile", "postgres:15": "postgres.Dockerfile"}
 
@@ -193,12 +194,13 @@ def host_network_rewrite(spec: dict) -> tuple[dict, dict]:
     cannot remove them, so the test runs the resolved file rather than an override."""
     ports = {"postgres": free_port(), "api": free_port(), "ray": free_port(),
              "dashboard": free_port(), "ray_client": free_port()}
-    swaps = [("0.0.0.0", "127.0.0.1"), ("@postgres:5432/", f"@postgres:{ports['postgres']}/"),
+    swaps = [("--dashboard-host=0.0.0.0", f"--dashboard-host={HEAD_IP}"), ("0.0.0.0", "127.0.0.1"),
+             ("@postgres:5432/", f"@postgres:{ports['postgres']}/"),
              ("api:8000", f"api:{ports['api']}"), ("localhost:8000", f"localhost:{ports['api']}"),
              ("--port 8000", f"--port {ports['api']}"),
              ("ray-head:8265", f"ray-head:{ports['dashboard']}"),
              ("ray-head:6379", f"ray-head:{ports['ray']}"),
-             ("localhost:6379", f"localhost:{ports['ray']}"), ("--port=6379", f"--port={ports['ray']}")]
+             ("localhost:6379", f"{HEAD_IP}:{ports['ray']}"), ("--port=6379", f"--port={ports['ray']}")]
 
     def swap(text: str) -> str:
         for old, new in swaps:
@@ -206,9 +208,12 @@ def host_network_rewrite(spec: dict) -> tuple[dict, dict]:
         return text
 
     worker_port_bases = iter(range(20000, 30000, 500))
+    # Every Ray node an address of its own on loopback, as on machines of their own (the
+    # head's is ray-head's).
+    node_ips = iter(f"127.0.0.{i}" for i in range(3, 250))
 
     def ray_start(text: str, head: bool) -> str:
-        flags = node_flags(next(worker_port_bases))
+        flags = node_flags(next(worker_port_bases), ip=HEAD_IP if head else next(node_ips))
         if head:
             flags += [f"--dashboard-port={ports['dashboard']}",
                       f"--ray-client-server-port={ports['ray_client']}"]
@@ -221,7 +226,7 @@ def host_network_rewrite(spec: dict) -> tuple[dict, dict]:
         service.pop("ports", None)
         service.pop("networks", None)
         service["network_mode"] = "host"
-        service["extra_hosts"] = [f"{host}:127.0.0.1" for host in ("postgres", "api", "ray-head")]
+        service["extra_hosts"] = ["postgres:127.0.0.1", "api:127.0.0.1", f"ray-head:{HEAD_IP}"]
         if "build" in service:
             service["build"] = {**service["build"], "network": "host"}
         command = service.get("command")

@@ -94,7 +94,7 @@ def test_compose_up_runs_an_experiment_in_containers_and_survives_an_api_crash(t
         start = time.monotonic()
         stack("up", "-d")
         labels = _wait("the first label", lambda: int(stack.psql("select count(*) from label")),
-                       timeout=480, every=0.5)  # up to 3 tries of the trainer
+                       timeout=480, every=0.5)  # up to 5 tries of the trainer
         figures["up_to_first_label_s"] = round(time.monotonic() - start, 1)
 
         # A crash of the labeling service mid-run: its process dies under the daemon's feet.
