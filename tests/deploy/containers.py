@@ -186,9 +186,10 @@ class _QuietHandler(http.server.SimpleHTTPRequestHandler):
 # ------------------------------------------------------------------ the stack on the host network
 def host_network_rewrite(spec: dict) -> tuple[dict, dict]:
     """docker-compose.yml's resolved services (`docker-compose config`) with every service on
-    the host network: each listens on 127.0.0.1 at a port of its own, the service names map
-    to 127.0.0.1, and each Ray node gets ports of its own. Only hosts and ports change; the
-    commands are the file's own. Returns the new spec and the ports chosen.
+    the host network: each listens on loopback at a port of its own, postgres and api map to
+    127.0.0.1, and each Ray node gets an address and ports of its own (ray-head: HEAD_IP).
+    Only hosts and ports change; the commands are the file's own. Returns the new spec and
+    the ports chosen.
 
     Published ports go: Docker refuses them on the host network, and a compose override
     cannot remove them, so the test runs the resolved file rather than an override."""
