@@ -403,9 +403,6 @@ def run(
         if p.get("waiting"):
             progress.update(task, status="waiting for free CPUs on the cluster")
             return
-        if p.get("starting"):
-            progress.update(task, status="starting the trainer and its rollout workers")
-            return
         last = p.get("last") or {}
         status = (f"steps {p['env_steps']}  labels {p['labels_received']}/{p['labels_wanted']}  "
                   f"return {last.get('eval/return', float('nan')):.1f}  "

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import ray
-from ray.util.placement_group import PlacementGroup, placement_group, remove_placement_group
-from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
+from ray.util.placement_group import placement_group, remove_placement_group
+from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
 from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
 from services.labeling.client import ApiError, LabelingClient
@@ -58,41 +58,10 @@ def start_ray(address: str | None) -> bool:
     address = address or os.environ.get("RAY_ADDRESS")  # set for drivers of Ray jobs
     if address:
         ray.init(address=address, **kwargs)
-        wait_until_nodes_ready()
         return False
     # address="local": a new cluster even where `ray start` left a cluster file behind
     ray.init(address="local", num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
     return True
-
-
-def wait_until_nodes_ready(timeout_s: float = 180, retry_s: float = 10) -> None:
-    """Wait until every live node of the cluster runs a task with a runtime_env, as the
-    rollout workers are started. A node that has only just joined (`docker compose up`
-    starts the trainer while the workers join) can take a placement-group bundle and then
-    leave the actor placed there pending for good; a node that never answers is an error."""
-
-    @ray.remote(num_cpus=0, max_retries=0)
-    def ping() -> str:
-        return ray.get_runtime_context().get_node_id()
-
-    def send(node: str):
-        return ping.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False),
-                            runtime_env={"env_vars": {"CBRLHF_NODE_CHECK": "1"}}).remote()
-
-    waiting = {send(n["NodeID"]): n for n in ray.nodes() if n["Alive"]}
-    deadline = time.monotonic() + timeout_s
-    while waiting:
-        ready, _ = ray.wait(list(waiting), num_returns=len(waiting), timeout=retry_s)
-        for ref in ready:
-            waiting.pop(ref)
-        if waiting and time.monotonic() > deadline:
-            late = ", ".join(f"{n['NodeID'][:8]} ({n['NodeManagerAddress']})"
-                             for n in waiting.values())
-            raise RuntimeError(f"Ray node(s) {late} joined but ran no task in {timeout_s:g} s: "
-                               f"see their raylet logs")
-        for ref in [r for r in waiting if r not in ready]:  # ask again: one may be stuck
-            ray.cancel(ref, force=True)
-            waiting[send(waiting[ref]["NodeID"])] = waiting.pop(ref)
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
@@ -136,20 +105,18 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                         "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
             oracle_thread.start()
         on_start(RunHandles(url, exp["id"], annotator_token,
-                            service.settings.data_dir / "admin-token" if service else None))
-        group, actor = _start_trainer(
-            lambda: _reserve(pipeline, on_progress),
-            lambda g: TrainerActor.options(
-                num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
-                max_task_retries=target.trainer_restarts,
-                # bundle 0 by name: "any bundle" is matched against the sum of a node's
-                # bundles, so two workers' halves on one node looked like room for the
-                # trainer's whole CPU, and its lease waited there for good
-                scheduling_strategy=PlacementGroupSchedulingStrategy(
-                    g, placement_group_bundle_index=0,
-                    placement_group_capture_child_tasks=True)).remote(
-                to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline),
-            on_progress)
+                            service.settings.admin_token_path if service else None))
+        group = _reserve(pipeline, on_progress)
+        actor = TrainerActor.options(
+            num_cpus=pipeline.trainer_cpus, max_restarts=target.trainer_restarts,
+            max_task_retries=target.trainer_restarts,
+            # bundle 0 by name: "any bundle" is matched against the sum of a node's bundles,
+            # so a node holding two workers' halves looked like room for the trainer's whole
+            # CPU, and its lease waited there for good (docs/deployment.md)
+            scheduling_strategy=PlacementGroupSchedulingStrategy(
+                group, placement_group_bundle_index=0,
+                placement_group_capture_child_tasks=True)).remote(
+            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline)
         done = actor.run.remote()
         while True:
             ready, _ = ray.wait([done], timeout=0.5)
@@ -178,57 +145,6 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             service.stop()
         if started_ray:
             ray.shutdown()
-
-
-TRAINER_START_S = 60.0
-TRAINER_START_TRIES = 5
-
-
-def _start_trainer(reserve: Callable[[], PlacementGroup],
-                   make: Callable[[PlacementGroup], ray.actor.ActorHandle],
-                   on_progress: Callable[[dict], None]):
-    """(placement group, trainer actor) once the actor and its rollout workers have started.
-    A guard for an actor that Ray never places (as happened before the trainer named its
-    bundle, see run_experiment): one that is not placed in TRAINER_START_S goes with its
-    group, and the group is reserved again, since a new actor in the same group would wait
-    the same way. A placed actor is never killed, however slow its start (Ray runs its
-    workers at a low priority, so a busy machine can hold an __init__ back for minutes)."""
-    for attempt in range(1, TRAINER_START_TRIES + 1):
-        group = reserve()
-        actor = make(group)
-        started = actor.__ray_ready__.remote()
-        deadline = time.monotonic() + TRAINER_START_S
-        try:
-            while True:
-                ready, _ = ray.wait([started], timeout=1.0)
-                if ready:
-                    ray.get(started)  # raises what __init__ raised
-                    return group, actor
-                on_progress({"starting": True})
-                if time.monotonic() > deadline and not _placed(actor):
-                    break
-        except BaseException:
-            ray.kill(actor, no_restart=True)
-            remove_placement_group(group)
-            raise
-        log.warning("the trainer actor was not placed in %.0f s (try %d of %d); reserving again",
-                    TRAINER_START_S, attempt, TRAINER_START_TRIES)
-        ray.kill(actor, no_restart=True)
-        remove_placement_group(group)
-    raise RuntimeError(f"the trainer actor was not placed in {TRAINER_START_TRIES} tries of "
-                       f"{TRAINER_START_S:.0f} s: see `ray status` and the raylet logs")
-
-
-def _placed(actor: ray.actor.ActorHandle) -> bool:
-    """Whether Ray has given the actor a worker process (its __init__ runs or has run), from
-    the GCS actor table (Ray has no public call for it without the dashboard). Where the
-    table cannot be read the answer is yes, so that nothing is killed on a guess."""
-    try:
-        from ray._private import state
-
-        return state.actors(actor._actor_id.hex()).get("Pid", 1) != 0
-    except Exception:  # noqa: BLE001 - a private API that may change
-        return True
 
 
 def _reserve(pipeline: PipelineOptions, on_progress: Callable[[dict], None]):

@@ -129,7 +129,6 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
             def progress(p: dict) -> None:
                 with lock:
                     state["active"][name] = ("queued" if p.get("waiting") else
-                                             "starting" if p.get("starting") else
                                              f"{p['iteration']}/{p['iterations']}")
                 on_update(dict(state))
 

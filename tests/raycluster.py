@@ -62,11 +62,28 @@ class LoopbackCluster:
         raise RuntimeError(f"the loopback cluster did not reach {n} nodes")
 
     def wait_until_ready(self, timeout_s: float = 90) -> None:
-        """Every node runs a task (services.pipeline's rule for a cluster it joins). Call
-        after ray.init(address=self.address)."""
-        from services.pipeline import wait_until_nodes_ready
+        """Every node runs a task with a runtime_env (the agents of a node that just joined
+        may not take actors yet). Call after ray.init(address=self.address)."""
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        wait_until_nodes_ready(timeout_s)
+        @ray.remote(num_cpus=0)
+        def ping() -> str:
+            return ray.get_runtime_context().get_node_id()
+
+        deadline = time.monotonic() + timeout_s
+        for node in [n["NodeID"] for n in ray.nodes() if n["Alive"]]:
+            while True:
+                try:
+                    strategy = NodeAffinitySchedulingStrategy(node, soft=False)
+                    ray.get(ping.options(scheduling_strategy=strategy,
+                                         runtime_env={"env_vars": {"CBRLHF_PING": "1"}}).remote(),
+                            timeout=30)
+                    break
+                except Exception:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(1)
 
     def stop(self) -> None:
         for proc in reversed(self.procs):

@@ -21,8 +21,7 @@ const KEYS = {
 // shownAt: when both clips could first play (the answer's time_ms counts from there);
 // loadedAt: when the pair was put up, the fallback for clips that never became playable.
 const state = { experiment: null, query: null, shownAt: null, loadedAt: 0, playable: new Set(),
-  given: 0, polling: null, busy: false,
-                offline: false };
+                given: 0, polling: null, busy: false, offline: false };
 
 function show(id, on) { $(id).hidden = !on; }
 function say(text) { $("status").textContent = text || ""; }

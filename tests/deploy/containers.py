@@ -40,10 +40,11 @@ class Unavailable(RuntimeError):
     """Docker cannot run here (not installed, or not root to start the daemon)."""
 
 
-def sh(*args: str, timeout: float = 600, **kwargs) -> subprocess.CompletedProcess:
+def sh(*args: str, timeout: float = 600, check: bool = True,
+       **kwargs) -> subprocess.CompletedProcess:
     """Run a command; a failure raises with its output, so the test says what broke."""
     out = subprocess.run(args, capture_output=True, text=True, timeout=timeout, **kwargs)
-    if out.returncode != 0:
+    if check and out.returncode != 0:
         raise RuntimeError(f"{' '.join(args[:4])} ... failed ({out.returncode}):\n"
                            f"{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
     return out
@@ -160,7 +161,7 @@ INDEX_PORT = 38917
 
 
 @contextmanager
-def serving(directory: Path):
+def serving_directory(directory: Path):
     """`directory` over HTTP on loopback, for the image build on the host network. The port
     is fixed where it is free: the index URL is a build argument, part of the key of Docker's
     layer cache, so a new port each run would rebuild every layer from torch's on."""
@@ -184,12 +185,11 @@ class _QuietHandler(http.server.SimpleHTTPRequestHandler):
 
 
 # ------------------------------------------------------------------ the stack on the host network
-def host_network_rewrite(spec: dict) -> tuple[dict, dict]:
+def host_network_rewrite(spec: dict) -> dict:
     """docker-compose.yml's resolved services (`docker-compose config`) with every service on
     the host network: each listens on loopback at a port of its own, postgres and api map to
     127.0.0.1, and each Ray node gets an address and ports of its own (ray-head: HEAD_IP).
-    Only hosts and ports change; the commands are the file's own. Returns the new spec and
-    the ports chosen.
+    Only hosts and ports change; the commands are the file's own.
 
     Published ports go: Docker refuses them on the host network, and a compose override
     cannot remove them, so the test runs the resolved file rather than an override."""
@@ -248,7 +248,7 @@ def host_network_rewrite(spec: dict) -> tuple[dict, dict]:
             service["environment"]["PGPORT"] = str(ports["postgres"])  # server and pg_isready
             service["command"] = ["postgres", "-c", "listen_addresses=127.0.0.1"]
         out["services"][name] = service
-    return out, ports
+    return out
 
 
 class Stack:
@@ -256,19 +256,21 @@ class Stack:
 
     def __init__(self, workdir: Path, env_file: Path, profile: str = "cpu",
                  project: str = "cbrlhf-test"):
-        self.workdir, self.env_file, self.profile, self.project = workdir, env_file, profile, project
+        self.env_file, self.profile, self.project = env_file, profile, project
         resolved = self._compose(["-f", str(ROOT / "docker-compose.yml"), "config"]).stdout
-        spec, self.ports = host_network_rewrite(yaml.safe_load(resolved))
+        spec = host_network_rewrite(yaml.safe_load(resolved))
         self.file = workdir / "docker-compose.host-network.yml"
         self.file.write_text(yaml.safe_dump(spec, sort_keys=False))
 
-    def _compose(self, args: list[str], timeout: float = 900) -> subprocess.CompletedProcess:
+    def _compose(self, args: list[str], timeout: float = 900,
+                 check: bool = True) -> subprocess.CompletedProcess:
         return sh("docker-compose", "--env-file", str(self.env_file), "--project-directory",
                   str(ROOT), "-p", self.project, "--profile", self.profile, *args,
-                  timeout=timeout, cwd=ROOT)
+                  timeout=timeout, check=check, cwd=ROOT)
 
-    def __call__(self, *args: str, timeout: float = 900) -> subprocess.CompletedProcess:
-        return self._compose(["-f", str(self.file), *args], timeout=timeout)
+    def __call__(self, *args: str, timeout: float = 900,
+                 check: bool = True) -> subprocess.CompletedProcess:
+        return self._compose(["-f", str(self.file), *args], timeout=timeout, check=check)
 
     def container(self, service: str) -> str:
         return self("ps", "-q", service).stdout.strip()
@@ -284,8 +286,5 @@ class Stack:
                     "-c", query).stdout.strip()
 
     def logs(self) -> str:
-        out = subprocess.run(["docker-compose", "--env-file", str(self.env_file), "-p",
-                              self.project, "--profile", self.profile, "-f", str(self.file),
-                              "logs", "--no-color", "--tail", "200"],
-                             capture_output=True, text=True, cwd=ROOT, timeout=120)
+        out = self("logs", "--no-color", "--tail", "200", timeout=120, check=False)
         return out.stdout + out.stderr

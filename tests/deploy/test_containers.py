@@ -22,7 +22,7 @@ from tests.deploy.containers import (
     docker_daemon,
     ensure_base_images,
     image_labels,
-    serving,
+    serving_directory,
     sh,
     torch_wheels,
 )
@@ -76,7 +76,7 @@ def test_compose_up_runs_an_experiment_in_containers_and_survives_an_api_crash(t
         start = time.monotonic()
         figures["stand_ins_built"] = ensure_base_images()
         figures["base_images_s"] = round(time.monotonic() - start, 1)
-        index = cleanup.enter_context(serving(torch_wheels()))
+        index = cleanup.enter_context(serving_directory(torch_wheels()))
         stack = Stack(tmp_path, _env_file(tmp_path / ".env", f"{index}/simple"))
         figures["image_was_cached"] = image_labels(IMAGE) is not None
         start = time.monotonic()
@@ -94,7 +94,7 @@ def test_compose_up_runs_an_experiment_in_containers_and_survives_an_api_crash(t
         start = time.monotonic()
         stack("up", "-d")
         labels = _wait("the first label", lambda: int(stack.psql("select count(*) from label")),
-                       timeout=480, every=0.5)  # up to 5 tries of the trainer
+                       timeout=300, every=0.5)
         figures["up_to_first_label_s"] = round(time.monotonic() - start, 1)
 
         # A crash of the labeling service mid-run: its process dies under the daemon's feet.

@@ -121,67 +121,6 @@ def test_cbrlhf_run_end_to_end(tmp_path):
 
 
 @pytest.mark.chaos
-def test_a_trainer_that_is_not_placed_is_reserved_again(local_ray, monkeypatch):
-    """An actor that Ray never places (here: it asks for a resource no node has) goes with its
-    placement group, and both are asked for anew; one that is never placed is an error that
-    says where to look and leaves no group behind; one that is placed but slow to start is
-    waited for, never killed."""
-    from ray.util.placement_group import placement_group, placement_group_table
-    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
-
-    from services import pipeline
-
-    monkeypatch.setattr(pipeline, "TRAINER_START_S", 2.0)
-
-    @ray.remote(num_cpus=0.25)
-    class Trainer:
-        def __init__(self, start_s: float = 0.0):
-            time.sleep(start_s)
-
-        def ping(self) -> str:
-            return "up"
-
-    def reserve():
-        group = placement_group([{"CPU": 0.25}])
-        ray.get(group.ready())
-        return group
-
-    def make(unplaced_tries: int, start_s: float = 0.0):
-        tries = []
-
-        def one(group):
-            tries.append(group)
-            if len(tries) <= unplaced_tries:  # pending for good (Ray checks a group's fit)
-                return Trainer.options(resources={"no-such-resource": 1}).remote(start_s)
-            return Trainer.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
-                group)).remote(start_s)
-        return one, tries
-
-    def live_groups() -> int:
-        return [g["state"] for g in placement_group_table().values()].count("CREATED")
-
-    seen: list[dict] = []
-    one, tries = make(unplaced_tries=1)
-    group, actor = pipeline._start_trainer(reserve, one, seen.append)
-    assert ray.get(actor.ping.remote()) == "up" and {"starting": True} in seen
-    assert len(tries) == 2 and live_groups() == 1  # the first group went with its actor
-    ray.kill(actor)
-    ray.util.remove_placement_group(group)
-
-    one, tries = make(unplaced_tries=0, start_s=5.0)  # placed, slower than TRAINER_START_S
-    group, actor = pipeline._start_trainer(reserve, one, seen.append)
-    assert ray.get(actor.ping.remote()) == "up" and len(tries) == 1
-    ray.kill(actor)
-    ray.util.remove_placement_group(group)
-
-    monkeypatch.setattr(pipeline, "TRAINER_START_TRIES", 2)
-    one, tries = make(unplaced_tries=99)
-    with pytest.raises(RuntimeError, match="not placed in 2 tries"):
-        pipeline._start_trainer(reserve, one, seen.append)
-    assert len(tries) == 2 and live_groups() == 0
-
-
-@pytest.mark.chaos
 def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
     from services.pipeline import RunTarget, run_experiment
     from services.run_options import PipelineOptions

@@ -70,6 +70,11 @@ class Settings(BaseSettings):
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{self.data_dir / 'cbrlhf.db'}"
 
+    @property
+    def admin_token_path(self) -> Path:
+        """Where dev mode writes the generated admin token."""
+        return self.data_dir / "admin-token"
+
     @cached_property
     def admin_token_value(self) -> str:
         """The admin token to install; generated (and written down) in dev mode."""
@@ -86,7 +91,7 @@ class Settings(BaseSettings):
             raise SettingsError(
                 "CBRLHF_ADMIN_TOKEN is not set. Set it to a long random string, or run in "
                 "local/dev mode (--dev or CBRLHF_DEV=1), where one is generated for you.")
-        path = self.data_dir / "admin-token"
+        path = self.admin_token_path
         if path.exists():
             return path.read_text().strip()
         self.data_dir.mkdir(parents=True, exist_ok=True)
