@@ -209,7 +209,28 @@ class FeedbackConfig:
     """How PEBBLE ranks its candidates: "disagreement" (std over the reward ensemble of
     P(tau1 > tau0)) or "entropy" (the members' mean entropy of that preference), B-Pref's two
     samplers. The first query, before any label, is uniform (no fitted model to rank with)."""
+    mode: str = "sync"
+    """"sync": each outer iteration waits for its labels (or the label timeout), as
+    Algorithm 1 does. "async": it never waits -- the queries wait in a bounded queue while the
+    inner loop trains on the current r and c, and each upper-level update uses the labels that
+    have arrived (docs/pipeline.md has which terms use which labels)."""
+    max_pending: int = -1
+    """Async: the most pairs waiting for labels at once; each iteration tops the queue up to
+    it, never beyond (-1 = pairs_per_iter, one iteration's worth)."""
+    max_staleness: int = 1
+    """Async: the oldest clips, in policy versions (outer iterations) behind the current
+    policy, whose labels enter the hypergradient's score terms, which assume clips of the
+    current policy; the direct term uses every label. Sync uses exactly the iteration's own
+    clips (staleness 0). Unlabelled queries of the current policy past it are withdrawn to
+    make room for fresh ones, unless someone is labelling them."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
+
+    @property
+    def pending_bound(self) -> int:
+        return self.pairs_per_iter if self.max_pending < 0 else self.max_pending
+
+
+FEEDBACK_MODES = ("sync", "async")
 
 
 @dataclass
@@ -315,6 +336,12 @@ class ExperimentConfig:
         if self.feedback.query_ranking not in ("disagreement", "entropy"):
             raise ConfigError("feedback.query_ranking must be 'disagreement' or 'entropy', "
                               f"got {self.feedback.query_ranking!r}")
+        if self.feedback.mode not in FEEDBACK_MODES:
+            raise ConfigError(f"feedback.mode must be 'sync' or 'async', got {self.feedback.mode!r}")
+        if self.feedback.max_pending == 0 or self.feedback.max_pending < -1:
+            raise ConfigError("feedback.max_pending must be at least 1 (or -1 for pairs_per_iter)")
+        if self.feedback.max_staleness < 0:
+            raise ConfigError("feedback.max_staleness must be >= 0 (policy versions)")
         if self.feedback.candidates_factor < 1:
             raise ConfigError("feedback.candidates_factor must be at least 1")
         if self.feedback.teacher.convention not in ("b-pref", "absolute"):

@@ -73,8 +73,9 @@ class CurrentPolicyQueries:
     def __init__(self, cfg: ExperimentConfig, rollout: RolloutFn, actor: nn.Module):
         self.cfg, self.rollout, self.actor = cfg, rollout, actor
 
-    def __call__(self, k: int) -> list[TrajectoryPair]:
-        n = self.cfg.feedback.pairs_per_iter
+    def __call__(self, k: int, n: int | None = None) -> list[TrajectoryPair]:
+        """`n` pairs (default feedback.pairs_per_iter): the first n of the iteration's."""
+        n = self.cfg.feedback.pairs_per_iter if n is None else n
         base = self.cfg.seed * 1_000_003 + k * 10_007
         return _pair_up(self.rollout(self.actor.state_dict(), k,
                                      [base + i for i in range(2 * n)]), k)
@@ -149,8 +150,9 @@ class ReplayQueries:
         self.reward_model, self.disagreement, self.fitted = reward_model, disagreement, fitted
         self.last_metrics: dict[str, float] = {}
 
-    def __call__(self, k: int) -> list[TrajectoryPair]:
-        fb, n = self.cfg.feedback, self.cfg.feedback.pairs_per_iter
+    def __call__(self, k: int, n: int | None = None) -> list[TrajectoryPair]:
+        fb = self.cfg.feedback
+        n = fb.pairs_per_iter if n is None else n
         ranked = self.disagreement and self.fitted()
         factor = fb.candidates_factor if ranked else 1
         cands = _pair_up(self.buffer.segments(2 * n * factor, fb.clip_length, self.rng,

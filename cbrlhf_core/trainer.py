@@ -28,12 +28,13 @@ import torch
 
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import load_checkpoint, save_checkpoint
-from cbrlhf_core.config import ExperimentConfig, from_dict, to_dict
+from cbrlhf_core.config import ConfigError, ExperimentConfig, from_dict, to_dict
 from cbrlhf_core.data.replay import ReplayBuffer
 from cbrlhf_core.device import pick_device
 from cbrlhf_core.diagnostics import cost_agreement, label_accuracy, worst_clip_cost
 from cbrlhf_core.evaluation import run_episodes, summarize
-from cbrlhf_core.feedback.base import FeedbackSource
+from cbrlhf_core.data.trajectory import TrajectoryPair
+from cbrlhf_core.feedback.base import AsyncFeedbackSource, FeedbackSource
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
@@ -110,6 +111,14 @@ class Trainer:
         self.start_obs: list[np.ndarray] = []
         self.labels: PairBatch | None = None
         self.label_iteration = torch.zeros(0, dtype=torch.int64)
+        """The iteration whose query each label answers: its clips' policy version, for
+        clips of the current policy."""
+        self.pending: dict[str, TrajectoryPair] = {}
+        """Async feedback: the pairs asked whose labels may still come, by key."""
+        if cfg.feedback.mode == "async" and not isinstance(feedback, AsyncFeedbackSource):
+            raise ConfigError(f"feedback.mode 'async' needs a source that takes queries without "
+                              f"waiting (the labeling service: `cbrlhf run`); "
+                              f"{type(feedback).__name__} answers synchronously")
         self.rollout = rollout or LocalRollout(
             cfg, lambda: Actor(obs_dim, act_dim, cfg.sac.hidden, low, high))
         self.iteration = 0
@@ -251,6 +260,56 @@ class Trainer:
             out["lagrange/j_c_hat"] = float(np.mean(dual_jc))
         return out
 
+    # ------------------------------------------------------------------ 2. feedback
+    def _feedback(self, k: int, metrics: dict) -> tuple[int, PairBatch, torch.Tensor]:
+        """(pairs asked, the labels that arrived as rows, the iteration each one's query was
+        asked in). Sync: the iteration's pairs and their labels. Async: the labels that
+        arrived since the last iteration, for any pending pair; then stale unstarted queries
+        of the current policy are withdrawn and the queue is topped up to its bound (the
+        last iteration asks nothing: no update would use the answers)."""
+        fb = self.cfg.feedback
+        if self.queries is None:
+            return 0, pairs_to_batch([], [], fb.clip_length, self.device), self.label_iteration[:0]
+        if fb.mode == "sync":
+            pairs = self.queries(k)
+            metrics.update(self.queries.last_metrics)  # what the selector measured
+            labels = self.feedback.label(pairs, k) if pairs else []
+            arrived = pairs_to_batch(pairs, labels, fb.clip_length, self.device)
+            return len(pairs), arrived, torch.full((len(arrived),), k, dtype=torch.int64)
+        labels = [lab for lab in self.feedback.collect()
+                  if lab.pair_key in self.pending and not lab.empty]
+        arrived = pairs_to_batch(list(self.pending.values()), labels, fb.clip_length, self.device)
+        asked_at = torch.tensor([self.pending[lab.pair_key].iteration for lab in labels],
+                                dtype=torch.int64)
+        waiting = self.feedback.pending()
+        last = k == self.cfg.iterations
+        stale = [key for key in waiting if last or (
+            self.spec.queries == "current-policy"
+            and k - self.pending[key].iteration >= fb.max_staleness)]
+        withdrawn = set(self.feedback.withdraw(stale, keep_started=not last)) if stale else set()
+        still = set(waiting) - withdrawn
+        self.pending = {key: p for key, p in self.pending.items() if key in still}
+        room = 0 if last else fb.pending_bound - len(self.pending)
+        pairs = self.queries(k, min(fb.pairs_per_iter, room)) if room > 0 else []
+        if pairs:
+            metrics.update(self.queries.last_metrics)
+            self.feedback.submit(pairs, k)
+            self.pending.update({p.pair_key: p for p in pairs})
+        metrics.update({"labels/pending": float(len(self.pending)),
+                        "labels/withdrawn": float(len(withdrawn))})
+        if len(labels):
+            metrics["labels/staleness_mean"] = float((k - asked_at).double().mean())
+        return len(pairs), arrived, asked_at
+
+    def _current_policy_labels(self, k: int, arrived: PairBatch) -> PairBatch:
+        """The labels the hypergradient's score terms may use, which assume clips of the
+        current policy: sync, the iteration's own; async, every label whose clips are at most
+        `feedback.max_staleness` policy versions old."""
+        if self.cfg.feedback.mode == "sync":
+            return arrived
+        recent = self.label_iteration >= k - self.cfg.feedback.max_staleness
+        return self.labels.index(recent.nonzero().squeeze(-1))
+
     # ------------------------------------------------------------------ 3. upper level
     def _upper_update(self, k: int, fresh: PairBatch) -> dict:
         """`upper.updates_per_iter` steps of the algorithm's upper-level gradient
@@ -298,21 +357,15 @@ class Trainer:
         metrics: dict = {"iteration": k}
         metrics.update(self._inner_loop(k))
         t_inner = time.perf_counter()
-        pairs = []
-        if self.queries is not None:
-            pairs = self.queries(k)
-            metrics.update(self.queries.last_metrics)  # what the selector measured
-        labels = self.feedback.label(pairs, k) if pairs else []
-        fresh = pairs_to_batch(pairs, labels, self.cfg.feedback.clip_length, self.device)
-        self.labels_used += len(fresh)
-        first_labels = len(fresh) > 0 and self.labels is None
-        if len(fresh):
+        asked, arrived, asked_at = self._feedback(k, metrics)
+        self.labels_used += len(arrived)
+        first_labels = len(arrived) > 0 and self.labels is None
+        if len(arrived):
             # held-out accuracy: the models have not been fitted to these answers yet
-            metrics.update(label_accuracy(fresh, self.reward_model, self.cost_model,
+            metrics.update(label_accuracy(arrived, self.reward_model, self.cost_model,
                                           self.cfg.sac.gamma))
-            self.labels = fresh if self.labels is None else self.labels.concat(fresh)
-            self.label_iteration = torch.cat([self.label_iteration,
-                                              torch.full((len(fresh),), k, dtype=torch.int64)])
+            self.labels = arrived if self.labels is None else self.labels.concat(arrived)
+            self.label_iteration = torch.cat([self.label_iteration, asked_at])
         t_feedback = time.perf_counter()
         if (first_labels and self.unsupervised_steps > 0
                 and self.cfg.reset_critic_after_unsupervised):
@@ -321,11 +374,13 @@ class Trainer:
             self.sac.reset_critics()
             metrics["train/critic_reset"] = 1.0
         if self.labels is not None:
-            metrics.update(self._upper_update(k, fresh))
+            on_policy = self._current_policy_labels(k, arrived)
+            metrics["labels/current_policy"] = float(len(on_policy))
+            metrics.update(self._upper_update(k, on_policy))
             self._relabel()
         t_upper = time.perf_counter()
         metrics.update({"env_steps": self.env_steps, "labels/used": self.labels_used,
-                        "labels/received": len(fresh), "labels/asked": len(pairs)})
+                        "labels/received": len(arrived), "labels/asked": asked})
         if self.spec.lagrangian:
             metrics["diag/train_j_c_hat"] = self._j_c_hat()
             metrics["diag/train_j_c_gt"] = self._j_c_hat("c_gt")  # the same measure, true cost
@@ -396,7 +451,7 @@ class Trainer:
             "cost_opt": None if self.cost_opt is None else self.cost_opt.state_dict(),
             "buffer": self.buffer.state_dict(), "start_obs": self.start_obs,
             "labels": None if self.labels is None else dataclasses.asdict(self.labels),
-            "label_iteration": self.label_iteration,
+            "label_iteration": self.label_iteration, "pending": self.pending,
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "python": random.getstate(), "np_global": np.random.get_state()},
             # e.g. the HTTP source's label cursor: saved with the models it produced, so a
@@ -424,6 +479,7 @@ class Trainer:
         self.start_obs = list(state["start_obs"])
         self.labels = None if state["labels"] is None else PairBatch(**state["labels"])
         self.label_iteration = state["label_iteration"]
+        self.pending = dict(state.get("pending", {}))
         self.rng.bit_generator.state = state["rng"]["numpy"]
         torch.set_rng_state(state["rng"]["torch"])
         random.setstate(state["rng"]["python"])

@@ -316,6 +316,9 @@ def oracle(
         help="Stop after this many seconds with nothing to label.")] = None,
     retry: Annotated[float, typer.Option(
         help="Seconds to keep retrying while the service is unreachable.")] = 60.0,
+    delay_s: Annotated[float, typer.Option(
+        min=0, max=3600, help="Seconds spent on each pair before answering (a slow "
+                              "annotator).")] = 0.0,
 ) -> None:
     """Label pending queries over HTTP with the synthetic oracle (a token with role oracle)."""
     from cbrlhf_core.feedback.oracle import teacher_from_names
@@ -337,7 +340,7 @@ def oracle(
                       f"role oracle")
             console.print(f"oracle {me['name']} labelling at {api} ({cfg})")
             n = run_oracle(client, cfg, seed=seed, experiment=experiment, max_labels=max_labels,
-                           idle_exit_s=idle_exit)
+                           idle_exit_s=idle_exit, delay_s=delay_s)
         except ApiError as exc:
             _fail(str(exc))
         except KeyboardInterrupt:
@@ -362,12 +365,30 @@ def run(
     token: Annotated[str | None, typer.Option(
         help="With --api: a trainer or admin token.", envvar="CBRLHF_TOKEN")] = None,
     out: Annotated[str | None, typer.Option(help="Run directory.")] = None,
+    feedback: Annotated[str | None, typer.Option(
+        help="sync: each outer iteration waits for its labels (Algorithm 1); async: training "
+             "never waits, and each update uses the labels that have arrived. Default: async "
+             "with --human, sync with the oracle.")] = None,
+    oracle_annotators: Annotated[int, typer.Option(
+        min=1, max=64, help="Embedded oracle: annotators labelling in parallel.")] = 1,
+    oracle_delay_s: Annotated[float, typer.Option(
+        min=0, max=3600, help="Embedded oracle: seconds each annotator spends on a pair "
+                              "(a slow annotator).")] = 0.0,
     *,
     pipeline: PipelineOptions,
 ) -> None:
     """Run one experiment on Ray: rollout workers render clips, the labeling service collects
     labels (oracle or people), the trainer actor runs Algorithm 1."""
+    from cbrlhf_core.config import ConfigError
     from services.rollout.gl import choose_backend, configure_gl
+
+    explicit = any(o.startswith("feedback.mode=") for o in options.overrides)
+    if feedback is not None or not (oracle or explicit):
+        cfg.feedback.mode = feedback or "async"
+        try:
+            cfg.validate()
+        except ConfigError as exc:
+            _fail(f"--feedback: {exc}")
 
     try:
         backend = configure_gl(pipeline.gl)
@@ -386,7 +407,8 @@ def run(
 
     out_dir = Path(out) if out else Path("runs") / cfg.run_name
     target = RunTarget(ray_address=ray_address, api=api, token=token, human=not oracle,
-                       teacher=cfg.feedback.teacher)
+                       teacher=cfg.feedback.teacher, annotators=oracle_annotators,
+                       label_delay_s=oracle_delay_s)
     progress = _progress()
     task = progress.add_task("outer iterations", total=cfg.iterations, status="starting")
 
@@ -404,7 +426,10 @@ def run(
             progress.update(task, status="waiting for free CPUs on the cluster")
             return
         last = p.get("last") or {}
-        status = (f"steps {p['env_steps']}  labels {p['labels_received']}/{p['labels_wanted']}  "
+        labels = (f"labels {p['labels_received']} used, {p['labels_pending']} pending"
+                  if "labels_pending" in p else
+                  f"labels {p['labels_received']}/{p['labels_wanted']}")
+        status = (f"steps {p['env_steps']}  {labels}  "
                   f"return {last.get('eval/return', float('nan')):.1f}  "
                   f"viol {last.get('eval/violation_rate', float('nan')):.2f}")
         progress.update(task, completed=p["iteration"], status=status)

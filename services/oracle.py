@@ -33,9 +33,10 @@ def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
                experiment: int | None = None, max_labels: int | None = None,
                idle_exit_s: float | None = None, poll_s: float | None = None,
                on_label: Callable[[dict], None] | None = None,
-               should_stop: Callable[[], bool] = lambda: False) -> int:
+               should_stop: Callable[[], bool] = lambda: False, delay_s: float = 0.0) -> int:
     """Label pending queries until `max_labels` are given, nothing was pending for `idle_exit_s`
-    seconds, or `should_stop()`; returns the number of labels given."""
+    seconds, or `should_stop()`; returns the number of labels given. `delay_s`: seconds spent
+    on each pair before answering, as a person watching the clips would (a slow annotator)."""
     oracle = SyntheticOracle(teacher, seed=seed)
     given = 0
     idle_since = time.monotonic()
@@ -48,6 +49,8 @@ def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
             time.sleep(poll_s if poll_s is not None else nxt["retry_after_s"])
             continue
         lab = answer(oracle, leased)
+        if delay_s > 0:
+            time.sleep(delay_s)
         try:
             stored = client.submit_label(leased["query_id"], lab.y_r, lab.y_c, lab.z0, lab.z1,
                                          submission_id=new_submission_id())

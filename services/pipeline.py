@@ -38,6 +38,10 @@ class RunTarget:
     human: bool = False
     """Wait for people in the browser instead of starting the oracle."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    annotators: int = 1
+    """The embedded oracle's annotators, labelling in parallel (one account each)."""
+    label_delay_s: float = 0.0
+    """Seconds each of them spends on a pair (a slow annotator)."""
     trainer_restarts: int = 3
 
 
@@ -75,7 +79,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
     started_ray = start_ray(target.ray_address)
     service = None
     stop = threading.Event()
-    oracle_thread = None
+    oracle_threads: list[threading.Thread] = []
     actor = None
     group = None
     try:
@@ -98,12 +102,16 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
         if target.human and admin_token:
             annotator_token = _token(boss, f"annotator-{exp['id']}", "annotator", [exp["id"]])
         elif admin_token and (target.api is None or not target.human):
-            oracle_client = LabelingClient(url, _token(boss, f"oracle-{exp['id']}", "oracle", []))
-            oracle_thread = threading.Thread(
-                target=run_oracle, name="oracle", daemon=True,
-                kwargs={"client": oracle_client, "teacher": target.teacher, "seed": cfg.seed,
-                        "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set})
-            oracle_thread.start()
+            for i in range(target.annotators):  # an account each: leases are per annotator
+                name = f"oracle-{exp['id']}" + (f"-{i}" if i else "")
+                oracle_client = LabelingClient(url, _token(boss, name, "oracle", []))
+                oracle_threads.append(threading.Thread(
+                    target=run_oracle, name=name, daemon=True,
+                    kwargs={"client": oracle_client, "teacher": target.teacher, "seed": cfg.seed,
+                            "experiment": exp["id"], "poll_s": 0.2, "should_stop": stop.is_set,
+                            "delay_s": target.label_delay_s}))
+            for thread in oracle_threads:
+                thread.start()
         on_start(RunHandles(url, exp["id"], annotator_token,
                             service.settings.admin_token_path if service else None))
         group = _reserve(pipeline, on_progress)
@@ -139,8 +147,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             ray.kill(actor, no_restart=True)
         if group is not None:
             remove_placement_group(group)
-        if oracle_thread is not None:
-            oracle_thread.join(10)
+        for thread in oracle_threads:
+            thread.join(10 + target.label_delay_s)
         if service is not None:
             service.stop()
         if started_ray:

@@ -48,3 +48,26 @@ class FeedbackSource(Protocol):
         """Labels for (a subset of) `pairs`; a pair may come back unanswered (not in the list)
         when a source gives up waiting. Blocking is the source's business."""
         ...
+
+
+@runtime_checkable
+class AsyncFeedbackSource(Protocol):
+    """A source that can take queries without waiting for their answers (`feedback.mode`
+    "async"): the trainer submits pairs, goes on training, and collects what has arrived."""
+
+    def submit(self, pairs: Sequence[TrajectoryPair], iteration: int) -> None:
+        """Ask for labels of `pairs`; returns without waiting for any."""
+        ...
+
+    def collect(self) -> list[Label]:
+        """The labels that arrived since the last call, without waiting."""
+        ...
+
+    def pending(self) -> list[str]:
+        """Keys of the submitted pairs still waiting for (some of) their labels."""
+        ...
+
+    def withdraw(self, pair_keys: Sequence[str], *, keep_started: bool = True) -> list[str]:
+        """Stop waiting for these pairs; returns the keys withdrawn. With `keep_started`, a
+        pair someone is labelling now, or has partly answered, stays."""
+        ...

@@ -126,8 +126,9 @@ class LabelingClient:
         params = {"experiment": experiment_id, "iteration": iteration, "status": status}
         return self._json("GET", "/queries", params={k: v for k, v in params.items() if v is not None})
 
-    def cancel_queries(self, query_ids: list[int]) -> dict:
-        return self._json("POST", "/queries/cancel", json={"query_ids": query_ids})
+    def cancel_queries(self, query_ids: list[int], keep_leased: bool = False) -> dict:
+        return self._json("POST", "/queries/cancel",
+                          json={"query_ids": query_ids, "keep_leased": keep_leased})
 
     def next_query(self, experiment_id: int | None = None) -> dict:
         params = {} if experiment_id is None else {"experiment": experiment_id}

@@ -102,13 +102,19 @@ def list_queries(session: Session, experiment_id: int, iteration: int | None,
     return list(session.execute(stmt).scalars())
 
 
-def cancel_queries(session: Session, query_ids: list[int]) -> int:
-    n = session.execute(update(Query).where(Query.id.in_(query_ids), Query.status == "pending")
-                        .values(status="cancelled")).rowcount
-    session.execute(update(Lease).where(Lease.query_id.in_(query_ids), Lease.active)
-                    .values(active=False))
+def cancel_queries(session: Session, query_ids: list[int], keep_leased: bool = False) -> list[int]:
+    """Withdraw the pending queries among `query_ids`; with `keep_leased`, not one that
+    someone holds a live lease on (they are labelling it now). Returns the ids withdrawn."""
+    cond = [Query.id.in_(query_ids), Query.status == "pending"]
+    if keep_leased:
+        cond.append(_live_leases(Query.id, utcnow()) == 0)
+    ids = list(session.execute(update(Query).where(*cond).values(status="cancelled")
+                               .returning(Query.id)).scalars())
+    if ids:
+        session.execute(update(Lease).where(Lease.query_id.in_(ids), Lease.active)
+                        .values(active=False))
     session.commit()
-    return n
+    return sorted(ids)
 
 
 def _live_leases(query_id_col, now, exclude_annotator: int | None = None):

@@ -283,6 +283,12 @@ class QueryPublic(BaseModel):
 
 class QueryCancel(Request):
     query_ids: list[BigInt] = Field(min_length=1, max_length=10_000)
+    keep_leased: bool = Field(False, description="Leave the queries someone holds a live "
+                                                 "lease on (is labelling now).")
+
+
+class Cancelled(Status):
+    cancelled: list[int] = Field(description="The queries withdrawn (pending ones only).")
 
 
 class Clip(BaseModel):

@@ -68,11 +68,12 @@ class TrainerActor:
 
     def _on_iteration(self, metrics: dict) -> None:
         k = metrics["iteration"]
-        round_ = self.source.last_round
+        round_, self.source.last_round = self.source.last_round, {}  # this iteration's only
         metrics["labels/timed_out"] = float(bool(round_.get("timed_out")))
-        for key in ("register_s", "clips_s", "wait_s"):
+        for key in ("register_s", "clips_s"):
             if key in round_:
                 metrics[f"time/feedback_{key}"] = round_[key]
+        metrics["time/feedback_wait_s"] = round_.get("wait_s", 0.0)  # async never waits
         metrics["time/feedback_render_s"] = self.source.render_s
         self.source.post_metrics(k, metrics)
         if self.tb is not None:
@@ -83,6 +84,9 @@ class TrainerActor:
         with self._lock:
             self._progress.update(iteration=k, env_steps=metrics.get("env_steps", 0),
                                   last=dict(metrics))
+            if self.cfg.feedback.mode == "async":  # no round to wait for: what is in flight
+                self._progress.update(labels_received=int(metrics.get("labels/used", 0)),
+                                      labels_pending=int(metrics.get("labels/pending", 0)))
 
     def progress(self) -> dict:
         with self._lock:

@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 from services.labeling.core.config import Settings
 from services.labeling.main import create_app
 from tests.pg import PostgresServer
+from tests.servers import serving
 
 ADMIN_TOKEN = "admin-token-for-tests-0123456789"
 _db_numbers = itertools.count()
@@ -101,3 +102,11 @@ def service(database_url, tmp_path):
     cfg, app = make_service(database_url, tmp_path)
     with TestClient(app) as http:
         yield Service(http, cfg)
+
+
+@pytest.fixture
+def server(database_url, tmp_path):
+    """A real `cbrlhf serve` process on a free loopback port."""
+    with serving(tmp_path / "data", {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
+                                     "CBRLHF_DATABASE_URL": database_url}) as url:
+        yield url

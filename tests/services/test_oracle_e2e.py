@@ -17,17 +17,9 @@ from cbrlhf_core.trainer import Trainer
 from services.labeling.client import LabelingClient
 from services.oracle import run_oracle
 from services.trainer.feedback import HttpFeedbackSource
-from tests.servers import CBRLHF, serving
+from tests.servers import CBRLHF
 from tests.services.conftest import ADMIN_TOKEN
 from tests.services.http_run import same_numbers, train_over_http
-
-
-@pytest.fixture
-def server(database_url, tmp_path):
-    """A real `cbrlhf serve` process on a free loopback port."""
-    with serving(tmp_path / "data", {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
-                                     "CBRLHF_DATABASE_URL": database_url}) as url:
-        yield url
 
 
 def random_pairs(n: int, iteration: int, rng: np.random.Generator,

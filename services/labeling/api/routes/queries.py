@@ -26,11 +26,12 @@ def list_queries(session: SessionDep, _: Insider, experiment: IdQuery,
     return query_queue.list_queries(session, experiment, iteration, status)
 
 
-@router.post("/cancel", response_model=schemas.Status)
+@router.post("/cancel", response_model=schemas.Cancelled)
 def cancel_queries(body: schemas.QueryCancel, session: SessionDep, _: Trainer):
-    """Withdraw pending queries (a trainer that stopped waiting for them)."""
-    n = query_queue.cancel_queries(session, body.query_ids)
-    return schemas.Status(status=f"cancelled {n} query(ies)")
+    """Withdraw pending queries (a trainer that stopped waiting for them); with
+    `keep_leased`, not those someone is labelling now."""
+    ids = query_queue.cancel_queries(session, body.query_ids, body.keep_leased)
+    return schemas.Cancelled(status=f"cancelled {len(ids)} query(ies)", cancelled=ids)
 
 
 @router.get("/next", response_model=schemas.NextQuery)
