@@ -30,10 +30,10 @@ from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import load_checkpoint, save_checkpoint
 from cbrlhf_core.config import ConfigError, ExperimentConfig, from_dict, to_dict
 from cbrlhf_core.data.replay import ReplayBuffer
+from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.device import pick_device
 from cbrlhf_core.diagnostics import cost_agreement, label_accuracy, worst_clip_cost
 from cbrlhf_core.evaluation import run_episodes, summarize
-from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback.base import AsyncFeedbackSource, FeedbackSource
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
