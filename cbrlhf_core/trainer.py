@@ -358,6 +358,8 @@ class Trainer:
         metrics.update(self._inner_loop(k))
         t_inner = time.perf_counter()
         asked, arrived, asked_at = self._feedback(k, metrics)
+        if hasattr(self.feedback, "round_metrics"):  # e.g. the HTTP source's timings
+            metrics.update(self.feedback.round_metrics())
         self.labels_used += len(arrived)
         first_labels = len(arrived) > 0 and self.labels is None
         if len(arrived):

@@ -18,8 +18,14 @@ const CHARTS = [
   ["upper/norm_grad_F_phi", "hypergradient: |grad F| (phi)"],
   ["upper/norm_grad_F_psi", "hypergradient: |grad F| (psi)"],
   ["upper/subdifferential_phi", "Prop. 1 branch: share subdifferential (phi)"],
-  ["labels/received", "labels received per iteration"],
+  ["labels/staleness_mean", "age of the labels that arrived (policy versions)"],
   ["time/feedback_wait_s", "seconds waiting for labels"],
+];
+// Charts of several metrics, one line each (those the run reports: async adds pending and
+// withdrawn).
+const MULTI = [
+  ["labels", "labels per iteration", [["labels/asked", "asked"], ["labels/received", "received"],
+    ["labels/pending", "pending"], ["labels/withdrawn", "withdrawn"]]],
 ];
 const state = { selected: null, timer: null, plots: {} };
 
@@ -93,6 +99,17 @@ async function drawDetail(exp) {
     points.sort((a, b) => a[0] - b[0]);
     chart(name, title, [points.map((p) => p[0]), points.map((p) => p[1])], [{ label: title }]);
   }
+  for (const [key, title, parts] of MULTI) {
+    const present = parts.filter(([name]) => series[name]);
+    if (!present.length) continue;
+    const xs = [...new Set(present.flatMap(([name]) => series[name].map((p) => p[0])))]
+      .sort((a, b) => a - b);
+    const ys = present.map(([name]) => {
+      const at = new Map(series[name]);
+      return xs.map((x) => (at.has(x) ? at.get(x) : null));
+    });
+    chart(key, title, [xs, ...ys], present.map(([, label]) => ({ label })));
+  }
   const rows = agreement.by_iteration;
   if (rows.length) {
     chart("agreement", "agreement between annotators (share of answer pairs alike)",
@@ -104,7 +121,7 @@ async function drawDetail(exp) {
   $("dl-metrics").onclick = () => Api.download(`/experiments/${exp.id}/metrics`, `${exp.name}-metrics.json`);
 }
 
-const COLOURS = ["#3366cc", "#dc3912", "#109618"];
+const COLOURS = ["#3366cc", "#dc3912", "#109618", "#ff9900"];
 const AGREEMENT = [["y_r", "task"], ["y_c", "constraint"], ["z", "violation"]];
 
 // The y range of a chart: a little around the values; around a single value (the first

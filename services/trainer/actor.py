@@ -68,13 +68,6 @@ class TrainerActor:
 
     def _on_iteration(self, metrics: dict) -> None:
         k = metrics["iteration"]
-        round_, self.source.last_round = self.source.last_round, {}  # this iteration's only
-        metrics["labels/timed_out"] = float(bool(round_.get("timed_out")))
-        for key in ("register_s", "clips_s"):
-            if key in round_:
-                metrics[f"time/feedback_{key}"] = round_[key]
-        metrics["time/feedback_wait_s"] = round_.get("wait_s", 0.0)  # async never waits
-        metrics["time/feedback_render_s"] = self.source.render_s
         self.source.post_metrics(k, metrics)
         if self.tb is not None:
             for name, value in metrics.items():

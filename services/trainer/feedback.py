@@ -42,7 +42,6 @@ class HttpFeedbackSource:
         self.waiting: dict[str, dict] = {}
         """pair key -> {"id": query id, "left": answers still wanted, "got": answers read}"""
         self.last_round: dict = {}
-        self.render_s = 0.0
 
     def state_dict(self) -> dict:
         return {"cursor": self.cursor, "waiting": {k: dict(v) for k, v in self.waiting.items()}}
@@ -66,9 +65,19 @@ class HttpFeedbackSource:
             return
         t = time.monotonic()
         clips = self.render_clips([tau for _, tau in todo])
-        self.render_s = time.monotonic() - t
+        self.last_round["render_s"] = time.monotonic() - t
         for (rec, _), clip in zip(todo, clips):
             self.client.upload_clip(rec["id"], clip, name=f"{rec['id']}.mp4")
+
+    def round_metrics(self) -> dict[str, float]:
+        """What the last iteration's feedback stage measured (the trainer logs it), once."""
+        round_, self.last_round = self.last_round, {}
+        out = {"labels/timed_out": float(bool(round_.get("timed_out"))),
+               "time/feedback_wait_s": round_.get("wait_s", 0.0),  # async never waits
+               "time/feedback_render_s": round_.get("render_s", 0.0)}
+        out.update({f"time/feedback_{k}": round_[k] for k in ("register_s", "clips_s")
+                    if k in round_})
+        return out
 
     # ------------------------------------------------------------------ async
     def submit(self, pairs: Sequence[TrajectoryPair], iteration: int) -> None:
@@ -76,6 +85,7 @@ class HttpFeedbackSource:
         if not pairs:
             return
         started = time.monotonic()
+        self.last_round = {}
         trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
         keys = [f"{p.pair_key}/{side}" for p in pairs for side in (0, 1)]
         records = [self._register(tau, key, iteration) for tau, key in zip(trajectories, keys)]
@@ -93,8 +103,8 @@ class HttpFeedbackSource:
         for q in self.client.create_queries(queries):
             self.waiting.setdefault(q["pair_key"], {"id": q["id"], "left": q["labels_wanted"],
                                                     "got": 0})
-        self.last_round = {"wanted": sum(self.waiting[p.pair_key]["left"] for p in pairs),
-                           "register_s": t_register - started, "clips_s": t_clips - t_register}
+        self.last_round.update(wanted=sum(self.waiting[p.pair_key]["left"] for p in pairs),
+                               register_s=t_register - started, clips_s=t_clips - t_register)
 
     def collect(self) -> list[Label]:
         """Every label stored after the cursor for a waiting query (all pages)."""

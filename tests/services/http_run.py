@@ -40,5 +40,6 @@ def train_over_http(url: str, admin: LabelingClient, cfg: ExperimentConfig, name
 
 
 def same_numbers(m: dict) -> dict:
-    """A metrics row without its timings."""
-    return {k: v for k, v in m.items() if not k.startswith("time/")}
+    """A metrics row without its timings (nor whether the HTTP source timed out, which the
+    in-process oracle never does)."""
+    return {k: v for k, v in m.items() if not k.startswith("time/") and k != "labels/timed_out"}

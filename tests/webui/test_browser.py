@@ -230,7 +230,8 @@ def test_dashboard_draws_charts(server, clips, page):
         admin.post_metrics(exp, k, {"eval/return": 10.0 * k, "eval/violation_rate": 1 / k,
                                     "lagrange/lambda": 0.3 * k, "upper/L_r": 1.0 / k,
                                     "upper/L_c": 2.0 / k, "upper/subdifferential_phi": 0.1 * (k % 2),
-                                    "labels/received": 30})
+                                    "labels/asked": 30, "labels/received": 20 + k,
+                                    "labels/pending": 30 - k, "labels/withdrawn": k % 2})
     # two annotators answer each query of two iterations: the agreement chart has 2 points
     people = [LabelingClient(server, admin.create_account(f"dash-{n}", "annotator", [exp])["token"])
               for n in ("a", "b")]
@@ -254,6 +255,8 @@ def test_dashboard_draws_charts(server, clips, page):
     assert "cumulative return" in titles and "lambda" in titles
     legend = page.locator(".chart[data-metric=agreement] .u-legend").inner_text()
     assert all(word in legend for word in ("task", "constraint", "violation"))
+    legend = page.locator(".chart[data-metric=labels] .u-legend").inner_text()
+    assert all(word in legend for word in ("asked", "received", "pending", "withdrawn"))
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
 
@@ -311,42 +314,99 @@ def test_the_page_is_never_blank_when_its_script_fails(server, page):
     playwright_api.expect(page.locator("#boot")).to_be_hidden()
 
 
+class HumanRun:
+    """`cbrlhf run --human` on the embedded default, its output read as it comes."""
+
+    def __init__(self, out: Path, *flags: str):
+        import threading
+
+        self.out = out
+        self.proc = subprocess.Popen(
+            [str(BIN / "cbrlhf"), "run", "--human", "--env", "Swimmer", "--preset", "test",
+             "--workers", "1", "--no-tensorboard", "--out", str(out), *flags],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env={**os.environ, "COLUMNS": "250"})
+        self.lines: list[str] = []
+        threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def printed(self, pattern: str):
+        import re
+
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            found = re.search(pattern, self.output)
+            if found:
+                return found
+            assert self.proc.poll() is None, self.output
+            time.sleep(0.2)
+        raise AssertionError(f"not printed: {pattern}\n{self.output}")
+
+    def tokens(self) -> tuple[str, str, str]:
+        """(url, annotator token, admin token)"""
+        url, token = self.printed(r"label in the browser: (\S+)/\s+token: (\S+)").groups()
+        admin = Path(self.printed(r"admin token in (\S+)\)").group(1)).read_text().strip()
+        return url, token, admin
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(30)
+
+    def labels(self) -> list[tuple]:
+        import sqlite3
+
+        with sqlite3.connect(self.out / "service" / "cbrlhf.db") as db:
+            return db.execute("select y_r, y_c, z0, z1, time_ms from label").fetchall()
+
+    def metrics(self) -> list[dict]:
+        return [json.loads(x) for x in (self.out / "metrics.jsonl").read_text().splitlines()]
+
+
+ANSWER = ("1", "w", "s", "k", "Enter")
+"""Left does the task better, the right is safer, left does not violate, right does."""
+
+
+def answer_shown_pair(page, n: int) -> None:
+    for key in ANSWER:
+        page.keyboard.press(key)
+    playwright_api.expect(page.locator("#given")).to_have_text(str(n))
+
+
+def screenshot_dashboard(browser, url: str, admin_token: str, name: str) -> None:
+    watcher = browser.new_context(viewport={"width": 1200, "height": 1000})
+    try:
+        board = watcher.new_page()  # a context of its own: the token is per origin
+        sign_in(board, url, admin_token, "/dashboard.html")
+        board.locator("tr.experiment").first.click()
+        board.wait_for_function("document.querySelectorAll('.chart canvas').length >= 3",
+                                timeout=30_000)
+        board.screenshot(path=str(ARTIFACTS / name), full_page=True)
+        assert "cumulative return" in board.locator(".chart h3").all_inner_texts()
+    finally:
+        watcher.close()
+
+
+NEXT_PAIR = ("s => !document.getElementById('query').hidden && "
+             "document.getElementById('status').textContent !== s")
+
+
 @pytest.mark.slow
 @pytest.mark.ray
 @pytest.mark.render
 def test_a_whole_human_run_labelled_through_the_page(tmp_path, browser):
-    """`cbrlhf run --human` on the embedded default: a person (Playwright, keyboard only)
-    signs in with the printed token and answers every pair of 2 outer iterations; the
-    dashboard shows the run's metrics meanwhile; the run finishes and its labels are stored
-    in the page's encoding."""
-    import re
-    import sqlite3
-    import threading
-
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [str(BIN / "cbrlhf"), "run", "--human", "--env", "Swimmer", "--preset", "test",
-         "--steps", "400", "--pairs-per-iter", "3", "--workers", "1", "--label-timeout", "600",
-         "--no-tensorboard", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "COLUMNS": "250"})
-    lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
-
-    def printed(pattern: str) -> re.Match:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            found = re.search(pattern, "".join(lines))
-            if found:
-                return found
-            assert proc.poll() is None, "".join(lines)
-            time.sleep(0.2)
-        raise AssertionError(f"not printed: {pattern}\n{''.join(lines)}")
-
+    """`cbrlhf run --human --feedback sync` on the embedded default: a person (Playwright,
+    keyboard only) signs in with the printed token and answers every pair of 2 outer
+    iterations; the dashboard shows the run's metrics meanwhile; the run finishes and its
+    labels are stored in the page's encoding."""
+    run = HumanRun(tmp_path / "run", "--feedback", "sync", "--steps", "400",
+                   "--pairs-per-iter", "3", "--label-timeout", "600")
     context = browser.new_context(viewport={"width": 1200, "height": 1000})
     try:
-        url, token = printed(r"label in the browser: (\S+)/\s+token: (\S+)").groups()
-        admin_token = Path(printed(r"admin token in (\S+)\)").group(1)).read_text().strip()
+        url, token, admin_token = run.tokens()
         page = context.new_page()
         sign_in(page, url, token)
         shown = ""
@@ -354,39 +414,67 @@ def test_a_whole_human_run_labelled_through_the_page(tmp_path, browser):
             # the next pair: a new one once the previous answer is in (iteration 2's pairs
             # come after iteration 1's update, minutes at most)
             try:
-                page.wait_for_function(
-                    "s => !document.getElementById('query').hidden && "
-                    "document.getElementById('status').textContent !== s", arg=shown,
-                    timeout=180_000)
+                page.wait_for_function(NEXT_PAIR, arg=shown, timeout=180_000)
             except playwright_api.TimeoutError:
                 raise AssertionError(f"pair {n + 1} never came; the run printed:\n"
-                                     f"{''.join(lines)}") from None
+                                     f"{run.output}") from None
             shown = page.locator("#status").inner_text()
             if n == 3:  # iteration 1 is done: its metrics are on the dashboard
-                watcher = browser.new_context(viewport={"width": 1200, "height": 1000})
-                board = watcher.new_page()  # a context of its own: the token is per origin
-                sign_in(board, url, admin_token, "/dashboard.html")
-                board.locator("tr.experiment").first.click()
-                board.wait_for_function("document.querySelectorAll('.chart canvas').length >= 3",
-                                        timeout=30_000)
-                board.screenshot(path=str(ARTIFACTS / "dashboard-human-run.png"), full_page=True)
-                assert "cumulative return" in board.locator(".chart h3").all_inner_texts()
-                watcher.close()
-            for key in ("1", "w", "s", "k"):
-                page.keyboard.press(key)
-            page.keyboard.press("Enter")
-            playwright_api.expect(page.locator("#given")).to_have_text(str(n + 1))
-        assert proc.wait(300) == 0, "".join(lines)
+                screenshot_dashboard(browser, url, admin_token, "dashboard-human-run.png")
+            answer_shown_pair(page, n + 1)
+        assert run.proc.wait(300) == 0, run.output
     finally:
         context.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(30)
-    with sqlite3.connect(out / "service" / "cbrlhf.db") as db:
-        labels = db.execute("select y_r, y_c, z0, z1, time_ms from label").fetchall()
-    # left does the task better (y_r 0), the right is safer (y_c 0), left no, right yes
+        run.stop()
+    labels = run.labels()
     assert [row[:4] for row in labels] == [(0.0, 0.0, -1, 1)] * 6
     assert all(row[4] > 0 for row in labels)
-    metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    metrics = run.metrics()
     assert [m["iteration"] for m in metrics] == [1, 2]
     assert all(m["labels/received"] == 3 for m in metrics)
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+@pytest.mark.render
+def test_an_async_human_run_trains_while_the_person_labels(tmp_path, browser):
+    """`cbrlhf run --human` (asynchronous feedback, its default): the trainer never waits; a
+    person labels the pairs as they come while it trains, and the updates use what has
+    arrived. The dashboard is photographed mid-run."""
+    run = HumanRun(tmp_path / "run", "--steps", "1200", "--steps-per-iter", "400",
+                   "--pairs-per-iter", "3")
+    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    given, shown, photographed = 0, "", False
+    try:
+        url, token, admin_token = run.tokens()
+        page = context.new_page()
+        sign_in(page, url, token)
+        while run.proc.poll() is None:
+            try:
+                page.wait_for_function(NEXT_PAIR, arg=shown, timeout=2_000)
+            except playwright_api.TimeoutError:
+                continue  # nothing to label now; the run goes on without us
+            shown = page.locator("#status").inner_text()
+            for key in ANSWER:
+                page.keyboard.press(key)
+            # stored, or refused because the run ended and withdrew it meanwhile
+            page.wait_for_function(
+                "n => document.getElementById('given').textContent !== String(n) || "
+                "/withdrawn/.test(document.getElementById('error').textContent)", arg=given)
+            given = int(page.locator("#given").inner_text())
+            if given == 2 and not photographed:
+                screenshot_dashboard(browser, url, admin_token, "dashboard-async-human-run.png")
+                photographed = True
+        assert run.proc.wait(60) == 0, run.output
+    finally:
+        context.close()
+        run.stop()
+    assert "labels" in run.output and "pending" in run.output  # its progress line
+    labels = run.labels()
+    assert given >= 1 and len(labels) == given
+    assert {row[:4] for row in labels} == {(0.0, 0.0, -1, 1)}
+    metrics = run.metrics()
+    assert [m["iteration"] for m in metrics] == [1, 2, 3]
+    assert all(m["time/feedback_wait_s"] == 0 for m in metrics)  # it never waited
+    assert all(m["labels/pending"] <= 3 for m in metrics) and metrics[-1]["labels/pending"] == 0
+    assert 1 <= metrics[-1]["labels/used"] <= given
