@@ -126,6 +126,7 @@ def train(
     """Run one experiment in this process with the synthetic oracle (no Ray, no HTTP)."""
     from pathlib import Path
 
+    from cbrlhf_core.config import ConfigError
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.trainer import Trainer
 
@@ -146,10 +147,13 @@ def train(
                   f"lambda {m.get('lagrange/lambda', 0.0):.3f}")
         progress.update(task, completed=m["iteration"], status=status)
 
-    if resume:
-        trainer = Trainer.resume(checkpoint, oracle, out_dir=out_dir, on_iteration=on_iteration)
-    else:
-        trainer = Trainer(cfg, oracle, out_dir=out_dir, on_iteration=on_iteration)
+    try:
+        if resume:
+            trainer = Trainer.resume(checkpoint, oracle, out_dir=out_dir, on_iteration=on_iteration)
+        else:
+            trainer = Trainer(cfg, oracle, out_dir=out_dir, on_iteration=on_iteration)
+    except ConfigError as exc:  # e.g. async feedback, which the in-process oracle cannot give
+        _fail(str(exc))
     console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations of "
                   f"{cfg.steps_per_iter} env steps, {cfg.feedback.pairs_per_iter} pairs each; "
                   f"device {trainer.device}; run directory {out_dir}")

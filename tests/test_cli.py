@@ -29,6 +29,10 @@ def test_bad_input_gives_a_message_not_a_traceback(tmp_path):
         (("train", "--preset", "test", "--steps", "0"), "--steps: Input should be greater"),
         (("train", "--preset", "huge"), "unknown preset"),
         (("train", "--preset", "test", "--resume", "--out", str(tmp_path / "x")), "no checkpoint"),
+        (("train", "--preset", "test", "--set", "feedback.mode=async", "--out", str(tmp_path / "y")),
+         "needs a source that takes queries without waiting"),
+        (("run", "--preset", "test", "--feedback", "later"), "--feedback: feedback.mode must be"),
+        (("run", "--preset", "test", "--oracle-annotators", "0"), "--oracle-annotators"),
     ]:
         out = cbrlhf(*args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
