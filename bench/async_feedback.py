@@ -44,7 +44,8 @@ def run_one(out: Path, mode: str, annotators: int, seed: int, delay: float) -> d
     where = out / cell(mode, annotators, delay, seed)
     done = where / "result.json"
     if done.exists():
-        return json.loads(done.read_text())
+        kept = json.loads(done.read_text())
+        return summarize(where, mode, annotators, seed, delay, kept["wall_s"])
     shutil.rmtree(where, ignore_errors=True)  # a half-run's wall time means nothing
     where.mkdir(parents=True)
     cmd = [str(Path(sys.executable).parent / "cbrlhf"), "run", *BUDGET, "--seed", str(seed),
@@ -56,19 +57,26 @@ def run_one(out: Path, mode: str, annotators: int, seed: int, delay: float) -> d
     wall = time.monotonic() - started
     if code != 0:
         raise SystemExit(f"{cell(mode, annotators, delay, seed)} failed ({code}); see {where / 'run.log'}")
+    result = summarize(where, mode, annotators, seed, delay, wall)
+    done.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def summarize(where: Path, mode: str, annotators: int, seed: int, delay: float,
+              wall: float) -> dict:
+    """One run's figures from its metrics.jsonl and its measured wall time."""
     rows = [json.loads(x) for x in (where / "run" / "metrics.jsonl").read_text().splitlines()]
     trainer_s = sum(m["time/iteration_s"] for m in rows)
     wait_s = sum(m.get("time/feedback_wait_s", 0.0) for m in rows)
     last = rows[-1]
-    result = {"mode": mode, "annotators": annotators, "seed": seed, "delay_s": delay,
-              "wall_s": wall, "trainer_s": trainer_s, "wait_s": wait_s,
-              "idle_share": wait_s / trainer_s, "labels_used": last["labels/used"],
-              "labels_asked": sum(m["labels/asked"] for m in rows),
-              "withdrawn": sum(m.get("labels/withdrawn", 0.0) for m in rows),
-              "return": last["eval/return"], "violation_rate": last["eval/violation_rate"],
-              "reward_return": last["eval/reward_return"], "cost_return": last["eval/cost_return"]}
-    done.write_text(json.dumps(result, indent=1))
-    return result
+    return {"mode": mode, "annotators": annotators, "seed": seed, "delay_s": delay,
+            "wall_s": wall, "trainer_s": trainer_s, "wait_s": wait_s,
+            "feedback_s": sum(m["time/feedback_s"] for m in rows),
+            "idle_share": wait_s / trainer_s, "labels_used": last["labels/used"],
+            "labels_asked": sum(m["labels/asked"] for m in rows),
+            "withdrawn": sum(m.get("labels/withdrawn", 0.0) for m in rows),
+            "return": last["eval/return"], "violation_rate": last["eval/violation_rate"],
+            "reward_return": last["eval/reward_return"], "cost_return": last["eval/cost_return"]}
 
 
 def mean_std(values) -> str:
@@ -86,10 +94,15 @@ def report(results: list[dict]) -> str:
              "iteration's pairs about 10 times as long as its training here; 0.3 s makes them "
              "about equal. The whole command's wall time includes starting Ray and the service.",
              "",
-             f"Machine: {machine.describe()}", "",
-             "| s per pair | annotators | feedback | wall time (s) | trainer idle | labels used | "
-             "asked | withdrawn | return | violation rate |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "Trainer idle is the share of the trainer's time spent waiting for labels "
+             "(`time/feedback_wait_s` over `time/iteration_s`); the feedback stage is all of "
+             "the trainer's time on feedback, waiting included (rolling out the pairs, "
+             "registering them, reading labels).", "",
+             "Machine: {cpu}, {cpus} CPUs, Python {python}, {date}.".format(**machine.describe()),
+             "",
+             "| s per pair | annotators | feedback | wall time (s) | trainer idle | feedback stage "
+             "(s) | labels used | asked | withdrawn | return | violation rate |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         groups.setdefault((-r["delay_s"], r["annotators"], r["mode"] == "async"), []).append(r)
@@ -97,6 +110,7 @@ def report(results: list[dict]) -> str:
         lines.append(f"| {rs[0]['delay_s']:g} | {annotators} | {rs[0]['mode']} | "
                      f"{mean_std([r['wall_s'] for r in rs])} | "
                      f"{mean_std([100 * r['idle_share'] for r in rs])} % | "
+                     f"{mean_std([r['feedback_s'] for r in rs])} | "
                      f"{mean_std([r['labels_used'] for r in rs])} | "
                      f"{mean_std([r['labels_asked'] for r in rs])} | "
                      f"{mean_std([r['withdrawn'] for r in rs])} | "
