@@ -10,7 +10,6 @@ import pytest
 
 from services.labeling.client import LabelingClient
 from tests.services.conftest import ADMIN_TOKEN
-from tests.services.test_oracle_e2e import server  # noqa: F401  (fixture)
 
 
 def cbrlhf(*args, env=None, timeout=60):
