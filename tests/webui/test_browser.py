@@ -441,7 +441,9 @@ def test_an_async_human_run_trains_while_the_person_labels(tmp_path, browser):
     """`cbrlhf run --human` (asynchronous feedback, its default): the trainer never waits; a
     person labels the pairs as they come while it trains, and the updates use what has
     arrived. The dashboard is photographed mid-run."""
-    run = HumanRun(tmp_path / "run", "--steps", "1200", "--steps-per-iter", "400",
+    # 4 iterations of 1,500 steps: a pair asked at iteration k is labelled during k+1's
+    # inner loop (seconds), and the page polls for pairs every 2 s
+    run = HumanRun(tmp_path / "run", "--steps", "6000", "--steps-per-iter", "1500",
                    "--pairs-per-iter", "3")
     context = browser.new_context(viewport={"width": 1200, "height": 1000})
     given, shown, photographed = 0, "", False
@@ -474,7 +476,7 @@ def test_an_async_human_run_trains_while_the_person_labels(tmp_path, browser):
     assert given >= 1 and len(labels) == given
     assert {row[:4] for row in labels} == {(0.0, 0.0, -1, 1)}
     metrics = run.metrics()
-    assert [m["iteration"] for m in metrics] == [1, 2, 3]
+    assert [m["iteration"] for m in metrics] == [1, 2, 3, 4]
     assert all(m["time/feedback_wait_s"] == 0 for m in metrics)  # it never waited
     assert all(m["labels/pending"] <= 3 for m in metrics) and metrics[-1]["labels/pending"] == 0
     assert 1 <= metrics[-1]["labels/used"] <= given
