@@ -62,12 +62,20 @@ def _rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / scale)
 
 
+def _finite_differences(cmdp: TabularCMDP, phi, psi, settings: GradcheckSettings,
+                        clip_start: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def objective(p, q):
+        return cmdp.upper_objective(p, q, clip_start=clip_start)
+
+    return (_richardson_gradient(lambda p: objective(p, psi), phi, settings.fd_step),
+            _richardson_gradient(lambda q: objective(phi, q), psi, settings.fd_step))
+
+
 def _case(cmdp: TabularCMDP, phi, psi, settings: GradcheckSettings) -> dict:
     lam = cmdp.lambda_star(phi, psi)
     terms = cmdp.exact_upper_terms(phi, psi, lam)
     hyper = combine(terms, eps=settings.eps)
-    fd_phi = _richardson_gradient(lambda p: cmdp.upper_objective(p, psi), phi, settings.fd_step)
-    fd_psi = _richardson_gradient(lambda q: cmdp.upper_objective(phi, q), psi, settings.fd_step)
+    fd_phi, fd_psi = _finite_differences(cmdp, phi, psi, settings)
     return {
         "lambda_star": lam,
         "nu": terms.nu,
@@ -157,6 +165,24 @@ def _sampled_terms(cmdp, phi, psi, lam, n_pairs, rng, estimator) -> UpperTerms:
     return out
 
 
+def _lead_in(cmdp: TabularCMDP, phi, psi, settings: GradcheckSettings) -> dict:
+    """Clips that start after a lead-in of unrecorded steps (as the MuJoCo clips do): the
+    exact hypergradient sums the scores of every step from the start and must match finite
+    differences; summing the clip's steps only leaves out how the policy moves the clip's
+    start state. Per lead-in length, the relative error of both against finite differences."""
+    lam = cmdp.lambda_star(phi, psi)
+    out = {}
+    for start in range(1, cmdp.horizon):
+        fd = np.concatenate(_finite_differences(cmdp, phi, psi, settings, start))
+        errs = {}
+        for name, whole in (("lead-in and clip", True), ("clip only", False)):
+            h = combine(cmdp.exact_upper_terms(phi, psi, lam, start, lead_in_scores=whole),
+                        eps=settings.eps)
+            errs[name] = _rel_err(np.concatenate([h.H_phi, h.H_psi]), fd)
+        out[str(start)] = errs
+    return out
+
+
 def run_gradcheck(settings: GradcheckSettings) -> dict:
     rng = np.random.default_rng(settings.seed)
     cmdp = random_cmdp(rng, settings.states, settings.actions, settings.horizon,
@@ -205,9 +231,11 @@ def run_gradcheck(settings: GradcheckSettings) -> dict:
             "kappa_psi": kink_hyper.kappa_psi,
         },
         "sampled": sampled,
+        "lead_in": _lead_in(cmdp, phi, with_bias(b0 + 0.3 * (b1 - b0)), settings),
     }
     worst = max(interior["rel_err_phi"], interior["rel_err_psi"],
-                boundary["rel_err_phi"], boundary["rel_err_psi"])
+                boundary["rel_err_phi"], boundary["rel_err_psi"],
+                *(errs["lead-in and clip"] for errs in result["lead_in"].values()))
     result["max_rel_err"] = worst
     result["passed"] = bool(
         worst <= settings.tolerance

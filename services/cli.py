@@ -85,6 +85,13 @@ def gradcheck(
         for name, errs in result["sampled"]["estimators"].items():
             est.add_row(name, *(f"{errs[str(n)]:.3f}" for n in counts))
         console.print(est)
+        lead = Table(title="clips after a lead-in of unrecorded steps: exact hypergradient vs "
+                           "finite differences, by what the score sum covers")
+        for col in ("lead-in steps", "lead-in and clip", "clip only"):
+            lead.add_column(col)
+        for start, errs in result["lead_in"].items():
+            lead.add_row(start, f"{errs['lead-in and clip']:.2e}", f"{errs['clip only']:.3f}")
+        console.print(lead)
         verdict = "[green]PASSED[/]" if result["passed"] else "[red]FAILED[/]"
         console.print(f"max exact relative error {result['max_rel_err']:.2e} (tolerance 1e-6): "
                       f"{verdict}")

@@ -169,12 +169,16 @@ class TabularCMDP:
                 s[:, h + 1] = np.minimum((rng.random((n, 1)) > cdf).sum(-1), S - 1)
         return s, a
 
-    def discounts(self) -> np.ndarray:
-        return self.gamma ** np.arange(self.horizon)
+    def discounts(self, clip_start: int = 0) -> np.ndarray:
+        """The weight of each step in a clip's return: a clip is steps clip_start..H-1 of a
+        trajectory (the steps before it are its lead-in, unrecorded, as on MuJoCo), discounted
+        from its first step."""
+        h = np.arange(self.horizon)
+        return np.where(h >= clip_start, self.gamma ** np.maximum(h - clip_start, 0), 0.0)
 
-    def oracle_labels(self, s0, a0, s1, a1) -> dict[str, np.ndarray]:
+    def oracle_labels(self, s0, a0, s1, a1, clip_start: int = 0) -> dict[str, np.ndarray]:
         """The paper's oracle on ground-truth returns; ties give 0.5 (algorithm.md section 2)."""
-        g = self.discounts()
+        g = self.discounts(clip_start)
         r0 = (self.true_r[s0, a0] * g).sum(-1)
         r1 = (self.true_r[s1, a1] * g).sum(-1)
         c0 = (self.true_c[s0, a0] * g).sum(-1)
@@ -186,40 +190,49 @@ class TabularCMDP:
         return {"y_r": y_r, "y_c": y_c, "z0": z0, "z1": z1}
 
     # ---------------------------------------------------------------- upper level, exactly
-    def returns(self, phi, psi, s, a):
-        g = self.discounts()
+    def returns(self, phi, psi, s, a, clip_start: int = 0):
+        g = self.discounts(clip_start)
         j_r = (self.feat_r[s, a] @ phi * g).sum(-1)
         j_c = (self.feat_c[s, a] @ psi * g).sum(-1)
         grad_j_r = np.einsum("nh,nhk->nk", np.broadcast_to(g, s.shape), self.feat_r[s, a])
         grad_j_c = np.einsum("nh,nhk->nk", np.broadcast_to(g, s.shape), self.feat_c[s, a])
         return j_r, j_c, grad_j_r, grad_j_c
 
-    def upper_objective(self, phi: np.ndarray, psi: np.ndarray, lam: float | None = None) -> float:
-        """F(phi, psi, lambda) = -E_{tau0, tau1 ~ pi}[f] (eq. 5) by enumeration; lambda* if None."""
+    def upper_objective(self, phi: np.ndarray, psi: np.ndarray, lam: float | None = None,
+                        clip_start: int = 0) -> float:
+        """F(phi, psi, lambda) = -E_{tau0, tau1 ~ pi}[f] (eq. 5) by enumeration; lambda* if None.
+        With `clip_start`, f is of the clips (steps clip_start.. of each trajectory)."""
         if lam is None:
             lam = self.lambda_star(phi, psi)
         sol = self.solve(phi, psi, lam)
         s, a = self.enumerate_trajectories()
         p = self.trajectory_probs(sol, s, a)
-        j_r, j_c, _, _ = self.returns(phi, psi, s, a)
-        f = _pair_loglik(j_r, j_c, self._all_labels(s, a))
+        j_r, j_c, _, _ = self.returns(phi, psi, s, a, clip_start)
+        f = _pair_loglik(j_r, j_c, self._all_labels(s, a, clip_start))
         return float(-(p[:, None] * p[None, :] * f).sum())
 
-    def _all_labels(self, s, a):
+    def _all_labels(self, s, a, clip_start: int = 0):
         n = s.shape[0]
         i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-        lab = self.oracle_labels(s[i.ravel()], a[i.ravel()], s[j.ravel()], a[j.ravel()])
+        lab = self.oracle_labels(s[i.ravel()], a[i.ravel()], s[j.ravel()], a[j.ravel()],
+                                 clip_start)
         return {k: v.reshape(n, n) for k, v in lab.items()}
 
-    def exact_upper_terms(self, phi: np.ndarray, psi: np.ndarray, lam: float) -> UpperTerms:
-        """Every piece of eq. 7-8 from the formulas of algorithm.md section 4, evaluated exactly."""
+    def exact_upper_terms(self, phi: np.ndarray, psi: np.ndarray, lam: float,
+                          clip_start: int = 0, lead_in_scores: bool = True) -> UpperTerms:
+        """Every piece of eq. 7-8 from the formulas of algorithm.md section 4, evaluated exactly.
+        With `clip_start`, F is of clips that start after a lead-in of that many steps. The
+        clip's probability depends on the lead-in's actions too, so the exact score sum runs
+        over every step from the start; `lead_in_scores=False` sums the clip's steps only (what
+        an estimator that records only the clip can do), to measure what that leaves out."""
         sol = self.solve(phi, psi, lam)
         alpha, H = self.alpha, self.horizon
         s, a = self.enumerate_trajectories()
         hs = np.arange(H)
+        scored = hs if lead_in_scores else hs[clip_start:]
         p = self.trajectory_probs(sol, s, a)
-        j_r, j_c, grad_j_r, grad_j_c = self.returns(phi, psi, s, a)
-        lab = self._all_labels(s, a)
+        j_r, j_c, grad_j_r, grad_j_c = self.returns(phi, psi, s, a, clip_start)
+        lab = self._all_labels(s, a, clip_start)
         f = _pair_loglik(j_r, j_c, lab)
         w = p[:, None] * p[None, :]
 
@@ -236,10 +249,10 @@ class TabularCMDP:
         # score terms: sum_h grad log pi_h(a_h | s_h) per trajectory (from eq. 11)
         m_phi_centred = sol.m_phi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_phi)[:, :, None]
         m_psi_centred = sol.m_psi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_psi)[:, :, None]
-        score_phi = m_phi_centred[hs, s, a].sum(1) / alpha
-        score_psi = -lam * m_psi_centred[hs, s, a].sum(1) / alpha
+        score_phi = m_phi_centred[scored, s[:, scored], a[:, scored]].sum(1) / alpha
+        score_psi = -lam * m_psi_centred[scored, s[:, scored], a[:, scored]].sum(1) / alpha
         adv_c = sol.adv_c()
-        score_lam = -adv_c[hs, s, a].sum(1) / alpha
+        score_lam = -adv_c[scored, s[:, scored], a[:, scored]].sum(1) / alpha
         f_weight = (w * f).sum(1) + (w * f).sum(0)  # E over the partner, trajectory as either side
 
         grad_F_phi = -(direct_phi + f_weight @ score_phi)

@@ -28,6 +28,18 @@ def test_exact_hypergradients_match_finite_differences(seed, states, actions, ho
     assert r["passed"]
 
 
+@pytest.mark.parametrize("seed,states", [(0, 3), (1, 4)])
+def test_clips_after_a_lead_in_need_the_lead_in_scores(seed, states):
+    """A clip that starts after unrecorded steps: the exact hypergradient with the scores of
+    every step from the episode's start matches finite differences of F of the clips; the
+    clip's steps alone miss how the policy moves the clip's start state."""
+    lead_in = run_gradcheck(GradcheckSettings(seed=seed, states=states, samples=(50,)))["lead_in"]
+    assert set(lead_in) == {"1", "2"}  # horizon 3: lead-ins of 1 and 2 steps
+    for errs in lead_in.values():
+        assert errs["lead-in and clip"] <= 1e-6, lead_in
+        assert errs["clip only"] > 1e-2, lead_in
+
+
 def test_sampled_estimators_converge_and_lambda_only_beats_mc():
     errs = run_gradcheck(GradcheckSettings(seed=3, samples=(200, 50_000)))["sampled"]["estimators"]
     # exact per-step scores: only sampling noise remains, and it shrinks with samples
