@@ -132,6 +132,13 @@ function padded(u, min, max) {
   return uPlot.rangeNum(min, max, 0.1, true);
 }
 
+// The x range: the iterations shown, and one either side of a single one (uPlot widens a
+// single x to 0..6 before it asks, so the data says which case this is).
+function around(u, min, max) {
+  const xs = u.data && u.data[0];
+  return xs && xs.length === 1 ? [xs[0] - 1, xs[0] + 1] : [min, max];
+}
+
 // One chart per key, drawn once and then given new data; several lines get a legend.
 function chart(key, title, data, lines, range) {
   if (state.plots[key]) { state.plots[key].setData(data); return; }
@@ -143,7 +150,7 @@ function chart(key, title, data, lines, range) {
   $("charts").appendChild(box);
   state.plots[key] = new uPlot({
     width: 320, height: 180, legend: { show: lines.length > 1 },
-    scales: { x: { time: false }, y: { range: range ? [range.min, range.max] : padded } },
+    scales: { x: { time: false, range: around }, y: { range: range ? [range.min, range.max] : padded } },
     axes: [{ label: "outer iteration", incrs: [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000] }, {}],
     series: [{ label: "iteration" }, ...lines.map((line, i) => ({
       label: line.label, stroke: COLOURS[i % COLOURS.length], width: 2,

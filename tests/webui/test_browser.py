@@ -231,7 +231,8 @@ def test_dashboard_draws_charts(server, clips, page):
                                     "lagrange/lambda": 0.3 * k, "upper/L_r": 1.0 / k,
                                     "upper/L_c": 2.0 / k, "upper/subdifferential_phi": 0.1 * (k % 2),
                                     "labels/asked": 30, "labels/received": 20 + k,
-                                    "labels/pending": 30 - k, "labels/withdrawn": k % 2})
+                                    "labels/pending": 30 - k, "labels/withdrawn": k % 2,
+                                    **({"labels/staleness_mean": 1.0} if k == 3 else {})})
     # two annotators answer each query of two iterations: the agreement chart has 2 points
     people = [LabelingClient(server, admin.create_account(f"dash-{n}", "annotator", [exp])["token"])
               for n in ("a", "b")]
@@ -257,6 +258,9 @@ def test_dashboard_draws_charts(server, clips, page):
     assert all(word in legend for word in ("task", "constraint", "violation"))
     legend = page.locator(".chart[data-metric=labels] .u-legend").inner_text()
     assert all(word in legend for word in ("asked", "received", "pending", "withdrawn"))
+    # a metric with one point: the x axis is around it, not uPlot's 0 to 6
+    single = page.evaluate("(({ min, max }) => [min, max])(state.plots['labels/staleness_mean'].scales.x)")
+    assert single == [2, 4]
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
 
