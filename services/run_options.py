@@ -101,7 +101,8 @@ class PipelineOptions(BaseModel):
     clip_size: int = Field(256, description="Clip width and height in pixels.")
     gl: str = Field("auto", description="Off-screen GL for the clips: auto, egl or osmesa.")
     label_timeout_s: float = Field(600.0, gt=0, le=7 * 86400, description=(
-        "Seconds an iteration waits for its labels, then goes on with what it has."),
+        "Seconds an iteration waits for its labels, then goes on with what it has (sync "
+        "feedback; async never waits)."),
         json_schema_extra={"aliases": ["--label-timeout"]})
     labels_per_query: int | None = Field(None, ge=1, le=100, description=(
         "Answers wanted per pair (default: the experiment's, 1)."))
