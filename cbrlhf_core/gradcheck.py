@@ -169,8 +169,11 @@ def _lead_in(cmdp: TabularCMDP, phi, psi, settings: GradcheckSettings) -> dict:
     """Clips that start after a lead-in of unrecorded steps (as the MuJoCo clips do): the
     exact hypergradient sums the scores of every step from the start and must match finite
     differences; summing the clip's steps only leaves out how the policy moves the clip's
-    start state. Per lead-in length, the relative error of both against finite differences."""
+    start state. Per lead-in length, the relative error of both against finite differences,
+    exactly and from sampled pairs (exact per-step scores: the sampling error, plus the
+    truncation for the clip only)."""
     lam = cmdp.lambda_star(phi, psi)
+    sol = cmdp.solve(phi, psi, lam)
     out = {}
     for start in range(1, cmdp.horizon):
         fd = np.concatenate(_finite_differences(cmdp, phi, psi, settings, start))
@@ -179,6 +182,14 @@ def _lead_in(cmdp: TabularCMDP, phi, psi, settings: GradcheckSettings) -> dict:
             h = combine(cmdp.exact_upper_terms(phi, psi, lam, start, lead_in_scores=whole),
                         eps=settings.eps)
             errs[name] = _rel_err(np.concatenate([h.H_phi, h.H_psi]), fd)
+            errs[f"sampled, {name}"] = {}
+            for n in settings.samples:
+                rng = np.random.default_rng(settings.seed + 2000 + n)
+                s0, a0 = cmdp.sample_trajectories(sol, n, rng)
+                s1, a1 = cmdp.sample_trajectories(sol, n, rng)
+                h = combine(cmdp.sampled_upper_terms(phi, psi, lam, s0, a0, s1, a1, start, whole),
+                            eps=settings.eps)
+                errs[f"sampled, {name}"][str(n)] = _rel_err(np.concatenate([h.H_phi, h.H_psi]), fd)
         out[str(start)] = errs
     return out
 

@@ -87,10 +87,13 @@ def gradcheck(
         console.print(est)
         lead = Table(title="clips after a lead-in of unrecorded steps: exact hypergradient vs "
                            "finite differences, by what the score sum covers")
-        for col in ("lead-in steps", "lead-in and clip", "clip only"):
+        for col in ("lead-in steps", "scores summed over", "exact",
+                    *(f"{n} pairs" for n in counts)):
             lead.add_column(col)
         for start, errs in result["lead_in"].items():
-            lead.add_row(start, f"{errs['lead-in and clip']:.2e}", f"{errs['clip only']:.3f}")
+            for name, fmt in (("lead-in and clip", ".2e"), ("clip only", ".3f")):
+                lead.add_row(start, name, format(errs[name], fmt),
+                             *(f"{errs['sampled, ' + name][str(n)]:.3f}" for n in counts))
         console.print(lead)
         verdict = "[green]PASSED[/]" if result["passed"] else "[red]FAILED[/]"
         console.print(f"max exact relative error {result['max_rel_err']:.2e} (tolerance 1e-6): "

@@ -11,7 +11,7 @@ soft-optimal policy is time-dependent, so pi, Q and M carry a step index h.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -246,13 +246,7 @@ class TabularCMDP:
         direct_phi = coef_r @ grad_j_r
         direct_psi = coef_c @ grad_j_c
 
-        # score terms: sum_h grad log pi_h(a_h | s_h) per trajectory (from eq. 11)
-        m_phi_centred = sol.m_phi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_phi)[:, :, None]
-        m_psi_centred = sol.m_psi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_psi)[:, :, None]
-        score_phi = m_phi_centred[scored, s[:, scored], a[:, scored]].sum(1) / alpha
-        score_psi = -lam * m_psi_centred[scored, s[:, scored], a[:, scored]].sum(1) / alpha
-        adv_c = sol.adv_c()
-        score_lam = -adv_c[scored, s[:, scored], a[:, scored]].sum(1) / alpha
+        score_phi, score_psi, score_lam = self._scores(sol, lam, s, a, scored)
         f_weight = (w * f).sum(1) + (w * f).sum(0)  # E over the partner, trajectory as either side
 
         grad_F_phi = -(direct_phi + f_weight @ score_phi)
@@ -260,6 +254,7 @@ class TabularCMDP:
         grad_F_lambda = -float(f_weight @ score_lam)
 
         # lower level: second derivatives of G over the discounted visitation
+        adv_c = sol.adv_c()
         g = self.discounts()
         dvis = g[:, None] * sol.d  # (H, S)
         mean_qc = (sol.pi * sol.q_c).sum(-1)
@@ -273,6 +268,46 @@ class TabularCMDP:
         nu = -self.solve(phi, psi, 0.0).j_c if lam == 0.0 else 0.0
         return UpperTerms(grad_F_phi, grad_F_psi, grad_F_lambda, d2G_ll, d2G_phil, d2G_psil,
                           lam, nu)
+
+
+    def _scores(self, sol: SoftSolution, lam: float, s, a, scored: np.ndarray):
+        """sum_h grad log pi_h(a_h | s_h) over the steps `scored` of each trajectory, for phi,
+        psi and lambda (from eq. 11), with the exact M of the tabular solution."""
+        m_phi = sol.m_phi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_phi)[:, :, None]
+        m_psi = sol.m_psi - np.einsum("hsa,hsak->hsk", sol.pi, sol.m_psi)[:, :, None]
+        at = (scored, s[:, scored], a[:, scored])
+        return (m_phi[at].sum(1) / self.alpha, -lam * m_psi[at].sum(1) / self.alpha,
+                -sol.adv_c()[at].sum(1) / self.alpha)
+
+    def sampled_upper_terms(self, phi, psi, lam: float, s0, a0, s1, a1, clip_start: int = 0,
+                            lead_in_scores: bool = True) -> UpperTerms:
+        """grad F of `exact_upper_terms` estimated from sampled pairs (tau0, tau1) of the
+        soft-optimal policy, with exact per-step scores and the batch-mean f as REINFORCE
+        baseline; the lower level's second derivatives stay exact. What is left is the
+        sampling error, plus the truncation when `lead_in_scores` is False."""
+        exact = self.exact_upper_terms(phi, psi, lam, clip_start)
+        sol = self.solve(phi, psi, lam)
+        lab = self.oracle_labels(s0, a0, s1, a1, clip_start)
+        j_r0, j_c0, g_r0, g_c0 = self.returns(phi, psi, s0, a0, clip_start)
+        j_r1, j_c1, g_r1, g_c1 = self.returns(phi, psi, s1, a1, clip_start)
+        f = pair_loglik(j_r0, j_c0, j_r1, j_c1, lab)
+        dr = (1 - lab["y_r"]) - _sigmoid(j_r0 - j_r1)
+        dc = (1 - lab["y_c"]) - _sigmoid(j_c0 - j_c1)
+        dz0 = lab["z0"] * _sigmoid(-lab["z0"] * j_c0)
+        dz1 = lab["z1"] * _sigmoid(-lab["z1"] * j_c1)
+        direct_phi = (dr[:, None] * (g_r0 - g_r1)).mean(0)
+        direct_psi = (dc[:, None] * (g_c0 - g_c1) + dz0[:, None] * g_c0
+                      + dz1[:, None] * g_c1).mean(0)
+        hs = np.arange(self.horizon)
+        scored = hs if lead_in_scores else hs[clip_start:]
+        fd = f - f.mean()
+        (p0, q0, l0), (p1, q1, l1) = (self._scores(sol, lam, s0, a0, scored),
+                                      self._scores(sol, lam, s1, a1, scored))
+        n = len(f)
+        return replace(
+            exact, grad_F_phi=-(direct_phi + fd @ (p0 + p1) / n),
+            grad_F_psi=-(direct_psi + fd @ (q0 + q1) / n),
+            grad_F_lambda=-float(fd @ (l0 + l1) / n))
 
 
 def pair_loglik(j_r0, j_c0, j_r1, j_c1, lab: dict[str, np.ndarray]) -> np.ndarray:

@@ -33,11 +33,17 @@ def test_clips_after_a_lead_in_need_the_lead_in_scores(seed, states):
     """A clip that starts after unrecorded steps: the exact hypergradient with the scores of
     every step from the episode's start matches finite differences of F of the clips; the
     clip's steps alone miss how the policy moves the clip's start state."""
-    lead_in = run_gradcheck(GradcheckSettings(seed=seed, states=states, samples=(50,)))["lead_in"]
+    lead_in = run_gradcheck(GradcheckSettings(seed=seed, states=states,
+                                              samples=(200, 50_000)))["lead_in"]
     assert set(lead_in) == {"1", "2"}  # horizon 3: lead-ins of 1 and 2 steps
     for errs in lead_in.values():
         assert errs["lead-in and clip"] <= 1e-6, lead_in
         assert errs["clip only"] > 1e-2, lead_in
+        # from samples: with the lead-in's scores the error shrinks towards 0; without them
+        # it stays near the truncation's
+        sampled = errs["sampled, lead-in and clip"]
+        assert sampled["50000"] < sampled["200"] and sampled["50000"] < 0.1, lead_in
+        assert abs(errs["sampled, clip only"]["50000"] - errs["clip only"]) < 0.1, lead_in
 
 
 def test_sampled_estimators_converge_and_lambda_only_beats_mc():
