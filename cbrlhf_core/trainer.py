@@ -4,7 +4,8 @@ Each outer iteration k:
   1. inner loop: `steps_per_iter` env steps of Lagrangian SAC on r_phi - lambda c_psi, with
      projected dual steps on lambda (lines 4-6);
   2. feedback: the pairs the algorithm's query selector picks (cbrlhf_core.queries: fresh
-     clips of the current policy, or replay clips), labelled by the feedback source;
+     clips of the current policy, or replay clips), labelled by the feedback source; with
+     `feedback.mode=async` the iteration does not wait, and uses the labels that arrived;
   3. upper level: steps of the algorithm's upper-level gradient (cbrlhf_core.upper.steps: the
      hypergradient of eq. 7-10 with Proposition 1, or plain Bradley-Terry fits) with
      alpha_k, beta_k ~ 1/sqrt(k) and eps_k = 1/k^2;
@@ -301,13 +302,13 @@ class Trainer:
             metrics["labels/staleness_mean"] = float((k - asked_at).double().mean())
         return len(pairs), arrived, asked_at
 
-    def _current_policy_labels(self, k: int, arrived: PairBatch) -> PairBatch:
+    def _current_policy_labels(self, k: int) -> PairBatch:
         """The labels the hypergradient's score terms may use, which assume clips of the
-        current policy: sync, the iteration's own; async, every label whose clips are at most
-        `feedback.max_staleness` policy versions old."""
-        if self.cfg.feedback.mode == "sync":
-            return arrived
-        recent = self.label_iteration >= k - self.cfg.feedback.max_staleness
+        current policy: those whose clips are at most `feedback.max_staleness` policy versions
+        old in async, and 0 (the iteration's own) in sync."""
+        fb = self.cfg.feedback
+        limit = fb.max_staleness if fb.mode == "async" else 0
+        recent = self.label_iteration >= k - limit
         return self.labels.index(recent.nonzero().squeeze(-1))
 
     # ------------------------------------------------------------------ 3. upper level
@@ -376,7 +377,7 @@ class Trainer:
             self.sac.reset_critics()
             metrics["train/critic_reset"] = 1.0
         if self.labels is not None:
-            on_policy = self._current_policy_labels(k, arrived)
+            on_policy = self._current_policy_labels(k)
             metrics["labels/current_policy"] = float(len(on_policy))
             metrics.update(self._upper_update(k, on_policy))
             self._relabel()

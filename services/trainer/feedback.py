@@ -40,7 +40,7 @@ class HttpFeedbackSource:
         self.on_progress = on_progress
         self.cursor = 0
         self.waiting: dict[str, dict] = {}
-        """pair key -> {"id": query id, "left": answers still wanted, "got": answers read}"""
+        """pair key -> {"id": query id, "wanted": answers it asks for, "got": answers read}"""
         self.last_round: dict = {}
 
     def state_dict(self) -> dict:
@@ -101,9 +101,10 @@ class HttpFeedbackSource:
                 q["labels_wanted"] = self.labels_per_query
             queries.append(q)
         for q in self.client.create_queries(queries):
-            self.waiting.setdefault(q["pair_key"], {"id": q["id"], "left": q["labels_wanted"],
+            self.waiting.setdefault(q["pair_key"], {"id": q["id"], "wanted": q["labels_wanted"],
                                                     "got": 0})
-        self.last_round.update(wanted=sum(self.waiting[p.pair_key]["left"] for p in pairs),
+        self.last_round.update(wanted=sum(self.waiting[p.pair_key]["wanted"]
+                                          - self.waiting[p.pair_key]["got"] for p in pairs),
                                register_s=t_register - started, clips_s=t_clips - t_register)
 
     def collect(self) -> list[Label]:
@@ -118,8 +119,7 @@ class HttpFeedbackSource:
                 out.append(Label(lab["pair_key"], lab["y_r"], lab["y_c"], lab["z0"], lab["z1"],
                                  lab["annotator"]))
                 entry["got"] += 1
-                entry["left"] -= 1
-                if entry["left"] <= 0:
+                if entry["got"] >= entry["wanted"]:
                     del self.waiting[lab["pair_key"]]
             self.cursor = page["cursor"]
             if not page["labels"]:
