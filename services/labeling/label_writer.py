@@ -19,7 +19,7 @@ import logging
 import queue
 import threading
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import datetime
 
 from sqlalchemy import Engine
 from sqlmodel import Session
@@ -27,6 +27,7 @@ from sqlmodel import Session
 from services.labeling import db, labels, schemas
 from services.labeling.acceptance import LeaseView, label_refusal
 from services.labeling.errors import ServiceError
+from services.labeling.models import utcnow
 from services.labeling.principal import Principal
 
 log = logging.getLogger("cbrlhf.labeling")
@@ -139,7 +140,7 @@ class LabelWriter:
             if row is None or not who.may_see(row[1]):
                 raise _Fallback  # the reference gives the 404
             qid, experiment_id, status, gold, done, wanted, iteration, policy_version, pair_key = row
-            now = datetime.now(UTC)
+            now = utcnow()
             cur.execute(sql["leases"], (self._time(now), qid))
             leases = cur.fetchall()  # (id, annotator_id, live)
             mine = next((lease for lease in leases if lease[1] == who.id), None)

@@ -5,17 +5,17 @@ from __future__ import annotations
 import csv
 import io
 import json
-import time
+from datetime import timedelta
 
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlmodel import Session
 
-from services.labeling import db
+from services.labeling import db, label_writer, labels, query_queue
 from services.labeling.core.config import Settings, SettingsError
 from services.labeling.main import create_app
-from services.labeling.models import LabelRecord
+from services.labeling.models import LabelRecord, utcnow
 from tests.services.conftest import ADMIN_TOKEN, Service, auth, make_service
 
 MP4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00mp42isom" + bytes(range(256)) * 8
@@ -171,8 +171,13 @@ def test_clip_upload_checks_and_range_requests(service: Service):
 
 
 # ------------------------------------------------------------------ queries and leases
-def test_a_lease_holds_a_query_until_it_expires(database_url, tmp_path):
-    _, app = make_service(database_url, tmp_path, lease_ttl_s=0.5)
+def test_a_lease_holds_a_query_until_it_expires(database_url, tmp_path, monkeypatch):
+    # The service's clock is stopped and moved by hand: on a busy machine, wall time between
+    # two requests can exceed any short lease.
+    now = [utcnow()]
+    for module in (query_queue, labels, label_writer):
+        monkeypatch.setattr(module, "utcnow", lambda: now[0])
+    _, app = make_service(database_url, tmp_path, lease_ttl_s=60)
     with TestClient(app) as http:
         s = Service(http, _)
         exp = s.experiment()
@@ -187,7 +192,7 @@ def test_a_lease_holds_a_query_until_it_expires(database_url, tmp_path):
             "submission_id": "bob-label-1", "query_id": q["id"], "y_r": 1, "y_c": 1, "z0": 1,
             "z1": 1})
         assert r.status_code == 409 and "leased to another annotator" in r.json()["detail"]
-        time.sleep(0.7)  # alice walks away; the query goes back to the queue
+        now[0] += timedelta(seconds=61)  # alice walks away; the query goes back to the queue
         assert s.ok("GET", "/queries/next", bob)["query"]["query_id"] == q["id"]
         r = http.post("/api/v1/labels", headers=alice, json={
             "submission_id": "alice-label-1", "query_id": q["id"], "y_r": 1, "y_c": 1, "z0": 1,
