@@ -35,7 +35,7 @@ def main() -> None:
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.rollout import make_experiment_env
     from cbrlhf_core.trainer import Trainer
-    from cbrlhf_core.upper.successor import rollout_score_differences
+    from cbrlhf_core.upper.rollout_scores import rollout_score_differences
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path)
@@ -88,9 +88,9 @@ def main() -> None:
                 a_pi, _ = trainer.sac.actor.sample(obs.expand(args.action_samples, -1))
                 m_pi = critic.value(obs.expand(args.action_samples, -1), a_pi).mean(0)
             learned.append((m_sa[0] - m_pi).cpu())
-            d = rollout_score_differences(envs, trainer.sac.actor, model, qpos, qvel, act,
+            d = rollout_score_differences(envs, trainer.sac.actor, [model], qpos, qvel, act,
                                           gamma=gamma, horizon=args.horizon,
-                                          seed=args.seed * 7919 + k).cpu()
+                                          seed=args.seed * 7919 + k)[0].cpu()
             rolled.append(d.mean(0))
             half = args.rollouts // 2
             halves.append(cosine(d[:half].mean(0), d[half:].mean(0)))

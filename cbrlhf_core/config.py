@@ -139,12 +139,21 @@ class UpperConfig:
     Monte-Carlo successor gradients along the clip (biased: docs/hypergradient-estimators.md);
     "successor" learns M for the last layers of r_phi and c_psi with a successor-gradient
     critic (cbrlhf_core.upper.successor), exact up to its fit there, the other layers keep
-    only the direct term; "auto" = the algorithm's default (lambda-only). Algorithms without a
-    hypergradient ignore it."""
+    only the direct term; "rollout" estimates the same last-layer terms by counterfactual
+    rollouts from the clips' stored MuJoCo states (cbrlhf_core.upper.rollout_scores; on the
+    Ray rollout workers in `cbrlhf run`), unbiased up to its horizon and costly; "auto" = the
+    algorithm's default (lambda-only). Algorithms without a hypergradient ignore it."""
     successor_hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of the successor-gradient critic (score_estimator=successor)."""
     successor_lr: float = 3e-4
     """Its Adam step size; it takes one TD step per SAC update, with SAC's Polyak factor."""
+    rollout_points: int = 4
+    """score_estimator=rollout: steps of each fresh clip the score sum is estimated from
+    (drawn uniformly, reweighted to the clip's length: unbiased)."""
+    rollout_count: int = 16
+    """score_estimator=rollout: pairs of common-random-number rollouts per step."""
+    rollout_horizon: int = 200
+    """score_estimator=rollout: steps per rollout; gamma^horizon of M's tail is left out."""
     action_samples: int = 8
     """Actions sampled per visited state for A_c and Var_a Q_c."""
     curvature_floor: float = 1e-6
@@ -302,6 +311,9 @@ class ExperimentConfig:
             "eval.max_steps": self.eval.max_steps,
             "upper.batch_pairs": self.upper.batch_pairs,
             "upper.action_samples": self.upper.action_samples,
+            "upper.rollout_points": self.upper.rollout_points,
+            "upper.rollout_count": self.upper.rollout_count,
+            "upper.rollout_horizon": self.upper.rollout_horizon,
             "lagrange.every": self.lagrange.every,
         }
         for name, value in positive.items():
@@ -367,7 +379,7 @@ def run_name(env: str, algo: str, seed: int) -> str:
     return f"{env}-{algo}-s{seed}"
 
 
-SCORE_ESTIMATORS = ("lambda-only", "mc", "successor")
+SCORE_ESTIMATORS = ("lambda-only", "mc", "successor", "rollout")
 """Estimators of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 PRESETS = ("paper", "medium", "demo", "test")

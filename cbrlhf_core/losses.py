@@ -24,7 +24,9 @@ class PairBatch:
     step0/step1 (N, T) mark real steps (1) and padding after an early termination (0).
     adv_c*/var_qc*: per-step cost advantage A_c(s_t, a_t) and Var_{a~pi} Q_c(s_t, a) from the
     cost critic; score_r*/score_c*: per clip, sum_h (M - E_a' M) of the reward's and the cost's
-    last layer from the successor critics; only the hypergradient needs them.
+    last layer from the successor critic or from rollouts; only the hypergradient needs them.
+    state0/state1 (N, T, nq + nv): the MuJoCo state (qpos, then qvel) before each step, from
+    which the rollout score estimator restarts the simulator (width 0 where unknown).
     """
 
     obs0: Tensor
@@ -49,6 +51,8 @@ class PairBatch:
     score_r1: Tensor | None = None
     score_c0: Tensor | None = None
     score_c1: Tensor | None = None
+    state0: Tensor | None = None
+    state1: Tensor | None = None
 
     def __len__(self) -> int:
         return self.y_r.shape[0]

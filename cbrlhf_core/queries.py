@@ -36,16 +36,21 @@ def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], len
     obs_dim = kept[0][0].tau0.obs.shape[-1] if kept else 1
     act_dim = kept[0][0].tau0.actions.shape[-1] if kept else 1
 
+    state_dim = (kept[0][0].tau0.qpos.shape[-1] + kept[0][0].tau0.qvel.shape[-1]) if kept else 0
+
     def clips(side: int):
         obs = np.zeros((n, length, obs_dim), np.float32)
         act = np.zeros((n, length, act_dim), np.float32)
         step = np.zeros((n, length), np.float32)
+        state = np.zeros((n, length, state_dim), np.float64)
         for i, (pair, _) in enumerate(kept):
             tau = pair.tau1 if side else pair.tau0
             t = min(len(tau), length)
             obs[i, :t], act[i, :t], step[i, :t] = tau.obs[:t], tau.actions[:t], 1.0
+            if state_dim:
+                state[i, :t] = np.concatenate([tau.qpos[:t], tau.qvel[:t]], axis=-1)
         return (torch.as_tensor(obs, device=device), torch.as_tensor(act, device=device),
-                torch.as_tensor(step, device=device))
+                torch.as_tensor(step, device=device), torch.as_tensor(state, device=device))
 
     def answers(name: str):
         vals = [getattr(lab, name) for _, lab in kept]
@@ -53,10 +58,11 @@ def pairs_to_batch(pairs: Sequence[TrajectoryPair], labels: Sequence[Label], len
         m = torch.tensor([0.0 if v is None else 1.0 for v in vals], device=device)
         return y, m
 
-    obs0, act0, step0 = clips(0)
-    obs1, act1, step1 = clips(1)
+    obs0, act0, step0, state0 = clips(0)
+    obs1, act1, step1, state1 = clips(1)
     (y_r, m_r), (y_c, m_c), (z0, m_z0), (z1, m_z1) = (answers(k) for k in ("y_r", "y_c", "z0", "z1"))
-    return PairBatch(obs0, act0, obs1, act1, y_r, m_r, y_c, m_c, z0, m_z0, z1, m_z1, step0, step1)
+    return PairBatch(obs0, act0, obs1, act1, y_r, m_r, y_c, m_c, z0, m_z0, z1, m_z1, step0, step1,
+                     state0=state0, state1=state1)
 
 
 def _pair_up(clips: Sequence[Trajectory], k: int) -> list[TrajectoryPair]:

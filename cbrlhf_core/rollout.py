@@ -16,6 +16,7 @@ import torch
 from cbrlhf_core.config import ExperimentConfig
 from cbrlhf_core.data.trajectory import Trajectory
 from cbrlhf_core.envs import ConstrainedEnv, make_env
+from cbrlhf_core.upper.rollout_scores import ScorePoints, counterfactual_scores
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -74,6 +75,7 @@ class LocalRollout:
                                cfg.sac.hidden, space.low, space.high)
         else:
             self.actor = actor_factory()
+        self._branch_envs: list = []  # simulators for counterfactual rollouts, made on first use
 
     def __call__(self, actor_state: dict, policy_version: int,
                  seeds: Sequence[int]) -> list[Trajectory]:
@@ -95,5 +97,19 @@ class LocalRollout:
                                     policy_version=policy_version, env_name=self.cfg.env))
         return out
 
+    def score_differences(self, actor_state: dict, models: Sequence[torch.nn.Module],
+                          points: ScorePoints, *, gamma: float, horizon: int,
+                          rollouts: int) -> np.ndarray:
+        """M(s,a) - E M(s,a') of the models' last layers at each point, by `rollouts` pairs of
+        counterfactual rollouts of the actor (upper/rollout_scores.py): (points, dims)."""
+        self.actor.load_state_dict(actor_state)
+        while len(self._branch_envs) < rollouts:
+            self._branch_envs.append(make_experiment_env(self.cfg))
+            self._branch_envs[-1].reset(seed=len(self._branch_envs))
+        return counterfactual_scores(self._branch_envs[:rollouts], self.actor, models, points,
+                                     gamma=gamma, horizon=horizon)
+
     def close(self) -> None:
         self.env.close()
+        for env in self._branch_envs:
+            env.close()

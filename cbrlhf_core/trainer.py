@@ -16,6 +16,7 @@ HTTP feedback source with the same signatures as the in-process ones.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -41,8 +42,9 @@ from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
 from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
 from cbrlhf_core.rollout import LocalRollout, make_experiment_env
+from cbrlhf_core.upper.rollout_scores import clip_score_sums, select_points
 from cbrlhf_core.upper.steps import make_upper_step
-from cbrlhf_core.upper.successor import SuccessorCritic
+from cbrlhf_core.upper.successor import SuccessorCritic, last_layer_params, successor_score_sums
 
 
 def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -> torch.Tensor:
@@ -91,6 +93,7 @@ class Trainer:
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
         nq, nv = (len(x) for x in self.env.get_state())
+        self.nq = nq
         low, high = self.env.action_space.low, self.env.action_space.high
         self.sac = LagrangianSAC(obs_dim, act_dim, cfg.sac, cfg.lagrange, low, high, self.device)
         if not self.spec.lagrangian:
@@ -143,6 +146,7 @@ class Trainer:
         if self.spec.upper_step != "none":
             est = cfg.upper.score_estimator
             est = self.spec.score_estimator if est == "auto" else est
+            score_sums = None
             if est == "successor" and self.spec.upper_step == "hypergradient":
                 # M of each learned model's last layer, fitted beside SAC's critics
                 for name, m in (("reward", self.reward_model), ("cost", self.cost_model)):
@@ -150,12 +154,20 @@ class Trainer:
                         self.successors[name] = SuccessorCritic(
                             m, self.sac.actor, cfg.sac.gamma, cfg.upper.successor_hidden,
                             cfg.upper.successor_lr, cfg.sac.tau, self.device)
+                score_sums = lambda fresh, k: successor_score_sums(  # noqa: E731
+                    self.successors, fresh, cfg.upper.action_samples)
+            if est == "rollout" and self.spec.upper_step == "hypergradient":
+                if not hasattr(self.rollout, "score_differences"):
+                    raise ConfigError(
+                        f"upper.score_estimator 'rollout' needs a rollout backend that "
+                        f"simulates from stored states; {type(self.rollout).__name__} does not")
+                score_sums = self._rollout_score_sums
             self.upper_step = make_upper_step(
                 self.spec.upper_step, reward_model=self.reward_model,
                 cost_model=self.cost_model, sac=self.sac, cfg=cfg.upper, gamma=cfg.sac.gamma,
                 score_estimator=est, j_c_hat=self._j_c_hat,
                 reward_fit=cfg.reward_model.ensemble_fit, cost_fit=cfg.cost_model.ensemble_fit,
-                successors=self.successors)
+                score_sums=score_sums)
 
     # ------------------------------------------------------------------ helpers
     def _upper_optimizer(self, model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
@@ -175,6 +187,29 @@ class Trainer:
             r = float(self.reward_model(o, a)[0])
             c = float(self.cost_model(o, a)[0]) if self.cost_model is not None else 0.0
         return r, c
+
+    def _rollout_score_sums(self, fresh: PairBatch, k: int) -> dict[str, torch.Tensor]:
+        """The fresh clips' last-layer score sums by counterfactual rollouts from their stored
+        MuJoCo states (upper/rollout_scores.py), simulated by the rollout backend: in this
+        process, or on the Ray rollout workers."""
+        up = self.cfg.upper
+        models = [(p, m) for p, m in (("r", self.reward_model), ("c", self.cost_model))
+                  if m is not None]
+        seed = int(np.random.SeedSequence([self.cfg.seed, k, 1]).generate_state(1)[0])
+        chosen = select_points(fresh, self.nq, up.rollout_points, seed)
+        actor = {n: t.detach().cpu() for n, t in self.sac.actor.state_dict().items()}
+        values = self.rollout.score_differences(
+            actor, [copy.deepcopy(m).cpu() for _, m in models], chosen.points,
+            gamma=self.cfg.sac.gamma, horizon=up.rollout_horizon, rollouts=up.rollout_count)
+        sums = torch.as_tensor(clip_score_sums(chosen, values), dtype=torch.float32,
+                               device=self.device)
+        n, out, start = len(fresh), {}, 0
+        for part, m in models:
+            dim = sum(p.numel() for p in last_layer_params(m))
+            out[f"score_{part}0"] = sums[:n, start:start + dim]
+            out[f"score_{part}1"] = sums[n:, start:start + dim]
+            start += dim
+        return out
 
     def _relabel(self) -> None:
         if self.reward_model is not None:
@@ -326,7 +361,7 @@ class Trainer:
             keep = (self.label_iteration > k - cfg.label_window).nonzero().squeeze(-1)
             if len(keep):  # no label arrived in the window (e.g. timeouts): use them all
                 window = self.labels.index(keep)
-        self.upper_step.prepare(fresh, eps=1.0 / k**2)
+        self.upper_step.prepare(fresh, eps=1.0 / k**2, iteration=k)
         mean, std = self.buffer.obs_stats()
         for model, mc in ((self.reward_model, self.cfg.reward_model),
                           (self.cost_model, self.cfg.cost_model)):

@@ -15,7 +15,8 @@ centred f already sums to zero) -- cheap but biased, because the realised future
 states both correlate with f; "lambda-only" drops the M-dependent score terms and keeps the path
 through lambda (grad_lambda log pi needs only the cost critic, so that path is unbiased);
 "successor" adds the last layers' score terms from a learned M (cbrlhf_core.upper.successor),
-passed in as the batch's score_r*/score_c* sums, and drops the other layers' as lambda-only does. Their
+passed in as the batch's score_r*/score_c* sums, and drops the other layers' as lambda-only does;
+"rollout" does the same with sums from counterfactual rollouts (cbrlhf_core.upper.rollout_scores). Their
 measured error against the exact tabular answer is in docs/hypergradient-estimators.md and is
 printed by `cbrlhf gradcheck`.
 """
@@ -141,8 +142,8 @@ def estimate_upper_terms(
         score_lam = -(onpolicy.adv_c0.sum(-1) + onpolicy.adv_c1.sum(-1)) / alpha
         grad_F_lambda = -float((fd * score_lam).sum() / N)
     grad_F = flat_grad(surrogate, params)
-    if score_estimator == "successor" and onpolicy.score_r0 is not None:
-        # the last layers' score terms from the learned M (upper/successor.py): the last
+    if score_estimator in ("successor", "rollout") and onpolicy.score_r0 is not None:
+        # the last layers' score terms from M (learned, or by rollouts): the last
         # entries of each model's flat gradient are its last layer's weight and bias
         s_r = onpolicy.score_r0 + onpolicy.score_r1
         grad_F[n_r - s_r.shape[-1]:n_r] -= (fd @ s_r).to(grad_F.dtype) / (N * alpha)

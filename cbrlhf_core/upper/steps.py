@@ -17,8 +17,10 @@ also logs them on the iteration's fresh pairs (`F_fresh`, `L_r_fresh`, `L_c_fres
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
-from torch import nn
+import torch
+from torch import Tensor, nn
 
 from cbrlhf_core.config import UpperConfig
 from cbrlhf_core.losses import PairBatch, cost_loglik, log_likelihood, reward_loglik
@@ -49,7 +51,7 @@ class BradleyTerryStep:
         self.cost_members = _members_fitted_alone(cost_model, cost_fit)
         self.minibatches = max(self.reward_members, self.cost_members)
 
-    def prepare(self, fresh: PairBatch, eps: float) -> None:
+    def prepare(self, fresh: PairBatch, eps: float, iteration: int) -> None:
         """Once per outer iteration, before the steps (nothing to prepare here)."""
 
     def gradients(self, direct: PairBatch) -> dict[str, float]:
@@ -86,16 +88,22 @@ def _first_slice(model: nn.Module):
     return lambda obs, act: model(obs[:1], act[:1])
 
 
+ScoreSums = Callable[[PairBatch, int], dict[str, Tensor]]
+"""(fresh pairs, iteration) -> their last layers' score sums, as PairBatch's score_r*/score_c*
+fields: from the learned successor critic, or from counterfactual rollouts."""
+
+
 class HypergradientStep:
     """The hypergradient of F from the fresh pairs of the current policy; without fresh pairs
     (every label timed out) there is nothing to differentiate through the policy, and the step
-    is the direct Bradley-Terry gradient."""
+    is the direct Bradley-Terry gradient. `score_sums` supplies the score terms of the
+    estimators that compute them outside the batch ("successor", "rollout")."""
 
     def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None,
                  sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
-                 j_c_hat, successors: dict | None = None):
+                 j_c_hat, score_sums: ScoreSums | None = None):
         self.reward_model, self.cost_model, self.sac = reward_model, cost_model, sac
-        self.successors = successors or {}  # "reward"/"cost" -> SuccessorCritic
+        self.score_sums = score_sums
         self.cfg, self.gamma, self.score_estimator = cfg, gamma, score_estimator
         self.j_c_hat = j_c_hat  # () -> float: the dual step's measure of J_c(pi)
         # the hypergradient is of the ensemble mean (the model the policy optimises), so an
@@ -105,7 +113,7 @@ class HypergradientStep:
         self.params_r = list(reward_model.parameters())
         self.params_c = list(cost_model.parameters()) if cost_model is not None else []
 
-    def prepare(self, fresh: PairBatch, eps: float) -> None:
+    def prepare(self, fresh: PairBatch, eps: float, iteration: int) -> None:
         self.eps, self.last = eps, {}
         self.counts = {"phi": 0, "psi": 0, "clipped": 0}
         self.fresh = fresh if len(fresh) > 0 else None
@@ -118,13 +126,14 @@ class HypergradientStep:
                 fresh, adv_c0=adv0 * fresh.step0, adv_c1=adv1 * fresh.step1,
                 var_qc0=var0 * fresh.step0, var_qc1=var1 * fresh.step1)
             self.j_c = self.j_c_hat()  # nu = -J_c(pi) on the boundary
-        if self.fresh is not None and self.successors:
-            samples, sums = self.cfg.action_samples, {}
-            for name, critic in self.successors.items():
-                part = "r" if name == "reward" else "c"
-                sums[f"score_{part}0"] = critic.score_sums(fresh.obs0, fresh.act0, fresh.step0, samples)
-                sums[f"score_{part}1"] = critic.score_sums(fresh.obs1, fresh.act1, fresh.step1, samples)
+        self.score_norms = {}
+        if self.fresh is not None and self.score_sums is not None:
+            sums = self.score_sums(fresh, iteration)
             self.fresh = dataclasses.replace(self.fresh, **sums)
+            for part, name in (("r", "reward"), ("c", "cost")):
+                if f"score_{part}0" in sums:  # the clips' mean score-sum norm, per model
+                    both = torch.cat([sums[f"score_{part}0"], sums[f"score_{part}1"]])
+                    self.score_norms[f"upper/score_norm_{name}"] = float(both.norm(dim=-1).mean())
 
     def gradients(self, direct: PairBatch) -> dict[str, float]:
         if self.fresh is None:
@@ -160,7 +169,7 @@ class HypergradientStep:
 
     def summary(self, steps: int) -> dict[str, float]:
         """Norms and branch data of the last step; the Proposition 1 branch shares."""
-        out = dict(self.last)
+        out = {**self.last, **self.score_norms}
         if self.fresh is not None and self.cost_model is not None:
             out["upper/subdifferential_phi"] = self.counts["phi"] / steps
             out["upper/subdifferential_psi"] = self.counts["psi"] / steps
@@ -171,10 +180,10 @@ class HypergradientStep:
 def make_upper_step(kind: str, *, reward_model: nn.Module, cost_model: nn.Module | None,
                     sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
                     j_c_hat, reward_fit: str = "members", cost_fit: str = "members",
-                    successors: dict | None = None) -> BradleyTerryStep | HypergradientStep:
+                    score_sums: ScoreSums | None = None) -> BradleyTerryStep | HypergradientStep:
     if kind == "bradley-terry":
         return BradleyTerryStep(reward_model, cost_model, gamma, reward_fit, cost_fit)
     if kind == "hypergradient":
         return HypergradientStep(reward_model, cost_model, sac, cfg, gamma, score_estimator,
-                                 j_c_hat, successors)
+                                 j_c_hat, score_sums)
     raise ValueError(f"unknown upper-level step {kind!r}")

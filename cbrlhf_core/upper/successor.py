@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -113,47 +112,12 @@ class SuccessorCritic:
         self.opt.load_state_dict(state["opt"])
 
 
-@torch.no_grad()
-def rollout_score_differences(envs: list, actor: nn.Module, model: StateActionModel,
-                              qpos, qvel, action: Tensor, *, gamma: float, horizon: int,
-                              seed: int) -> Tensor:
-    """Counterfactual rollouts from a stored MuJoCo state: the yardstick for the learned M.
-
-    For each of len(envs) rollouts r, the simulator is restored to (qpos, qvel) twice: once the
-    taken `action` is applied, once an action a'_r ~ pi(s); then the current policy acts for
-    `horizon` steps with the same noise in both branches (common random numbers). Returns
-    d_r = sum_t gamma^t g(s_t, a_t) [taken] - the same [a'_r], (rollouts, dim), g the last
-    layer's gradient: mean_r d_r estimates M(s, a) - E_{a'~pi} M(s, a') (truncated at
-    `horizon`: gamma^horizon of the tail is left out; an episode that ends stops adding)."""
-    device = action.device
-    bases = [env.unwrapped for env in envs]
-    n = len(bases)
-    first = torch.Generator(device=device).manual_seed(seed)
-
-    def branch(first_action: Tensor) -> Tensor:
-        noise = torch.Generator(device=device).manual_seed(seed + 1)  # shared by both branches
-        obs = []
-        for base in bases:
-            base.set_state(qpos, qvel)
-            obs.append(base._get_obs())
-        obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=device)
-        act = first_action
-        alive = torch.ones(n, device=device)
-        total = None
-        for t in range(horizon):
-            g = last_layer_gradient(model, obs_t, act) * (alive * gamma**t).unsqueeze(-1)
-            total = g if total is None else total + g
-            out = [base.step(a) for base, a in zip(bases, act.cpu().numpy())]
-            obs_t = torch.as_tensor(np.asarray([o[0] for o in out]), dtype=torch.float32,
-                                    device=device)
-            alive = alive * torch.as_tensor([0.0 if o[2] else 1.0 for o in out], device=device)
-            if not bool(alive.any()):
-                break
-            act, _ = actor.sample(obs_t, generator=noise)
-        return total
-
-    taken = branch(action.expand(n, -1))
-    bases[0].set_state(qpos, qvel)
-    s = torch.as_tensor(np.asarray([bases[0]._get_obs()]), dtype=torch.float32, device=device)
-    other, _ = actor.sample(s.expand(n, -1), generator=first)
-    return taken - branch(other)
+def successor_score_sums(critics: dict[str, SuccessorCritic], fresh, samples: int
+                         ) -> dict[str, Tensor]:
+    """The fresh pairs' score sums from the critics ("reward" -> score_r*, "cost" -> score_c*)."""
+    out = {}
+    for name, critic in critics.items():
+        part = "r" if name == "reward" else "c"
+        out[f"score_{part}0"] = critic.score_sums(fresh.obs0, fresh.act0, fresh.step0, samples)
+        out[f"score_{part}1"] = critic.score_sums(fresh.obs1, fresh.act1, fresh.step1, samples)
+    return out

@@ -11,10 +11,12 @@ import os
 from collections.abc import Sequence
 from dataclasses import asdict
 
+import numpy as np
 import ray
 
 from cbrlhf_core.config import ExperimentConfig, from_dict, to_dict
 from cbrlhf_core.data.trajectory import Trajectory
+from cbrlhf_core.upper.rollout_scores import ScorePoints
 from services.rollout.gl import gl_environment
 from services.rollout.render import RenderError, RenderSettings
 
@@ -37,6 +39,9 @@ class RolloutWorker:
 
     def rollout(self, actor_state: dict, policy_version: int, seeds: Sequence[int]) -> list[Trajectory]:
         return self.local(actor_state, policy_version, seeds)
+
+    def score_differences(self, actor_state: dict, models: list, points, settings: dict):
+        return self.local.score_differences(actor_state, models, points, **settings)
 
     def render(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
         if self.renderer is None:
@@ -94,6 +99,17 @@ class RolloutPool:
         chunks = _split(list(seeds), len(self.workers))
         calls = [w.rollout.remote(ref, policy_version, c) for w, c in zip(self.workers, chunks) if c]
         return [t for part in ray.get(calls) for t in part]
+
+    def score_differences(self, actor_state: dict, models: Sequence, points: ScorePoints, *,
+                          gamma: float, horizon: int, rollouts: int) -> np.ndarray:
+        """The counterfactual rollouts of the rollout score estimator, the points split over
+        the workers; every point carries its seed, so the split does not change the result."""
+        actor_ref, models_ref = ray.put(actor_state), ray.put(list(models))
+        settings = {"gamma": gamma, "horizon": horizon, "rollouts": rollouts}
+        chunks = _split(list(range(len(points))), len(self.workers))
+        calls = [w.score_differences.remote(actor_ref, models_ref, points.part(c), settings)
+                 for w, c in zip(self.workers, chunks) if c]
+        return np.concatenate(ray.get(calls))
 
     def render_clips(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
         chunks = _split(list(trajectories), len(self.workers))

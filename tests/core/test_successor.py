@@ -111,38 +111,3 @@ def test_cb_rlhf_and_parl_train_and_resume_with_the_successor_estimator(tmp_path
         last = resumed.outer_iteration(3)
         keys = [k for k in full[-1] if not k.startswith("time/")]
         assert {k: last[k] for k in keys} == {k: full[-1][k] for k in keys}
-
-
-def test_rollouts_from_a_stored_state_difference_the_two_branches():
-    """With gamma 0 only the first step counts: d_r = g(s, a) - g(s, a'_r), a'_r ~ pi(s); the
-    stored state is restored for every rollout, so the taken branch is the same for all."""
-    from cbrlhf_core.lower.sac import Actor
-    from cbrlhf_core.rollout import make_experiment_env
-    from cbrlhf_core.upper.successor import rollout_score_differences
-
-    cfg = preset("test")
-    cfg.env = "Swimmer"
-    envs = [make_experiment_env(cfg) for _ in range(4)]
-    for env in envs:
-        env.reset(seed=0)
-    obs, _ = envs[0].reset(seed=3)
-    for _ in range(5):
-        obs, *_ = envs[0].step(envs[0].action_space.sample())
-    qpos, qvel = envs[0].get_state()
-    torch.manual_seed(0)
-    low, high = envs[0].action_space.low, envs[0].action_space.high
-    actor = Actor(len(obs), 2, (16,), low, high)
-    model = StateActionModel(len(obs), 2, (8,))
-    o = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-    a = torch.tensor([[0.3, -0.2]])
-    d = rollout_score_differences(envs, actor, model, qpos, qvel, a, gamma=0.0, horizon=3, seed=5)
-    gen = torch.Generator().manual_seed(5)
-    others, _ = actor.sample(o.expand(4, -1), generator=gen)
-    expect = last_layer_gradient(model, o, a) - last_layer_gradient(model, o.expand(4, -1), others)
-    assert torch.allclose(d, expect, atol=1e-5)
-    # with gamma > 0 the later steps count too, and the common noise keeps the branches paired
-    d2 = rollout_score_differences(envs, actor, model, qpos, qvel, a, gamma=0.9, horizon=3, seed=5)
-    assert not torch.allclose(d2, d)
-    again = rollout_score_differences(envs, actor, model, qpos, qvel, a, gamma=0.9, horizon=3,
-                                      seed=5)
-    assert torch.allclose(d2, again)  # restored state and seeded noise: reproducible

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from cbrlhf_core.config import preset
+from cbrlhf_core.data.trajectory import TrajectoryPair
 from services.rollout.gl import choose_backend
 
 if choose_backend() is None and os.environ.get("CBRLHF_REQUIRE_ALL") == "1":
@@ -63,6 +64,45 @@ def test_pool_rolls_out_like_the_core_and_renders_mp4(local_ray):
         assert all(c[4:8] == b"ftyp" for c in clips)
         assert [count_frames(c) for c in clips] == [len(t) + 1 for t in trajs[:3]]
         assert pool.render_clips(trajs[:3]) == clips  # the same clip, byte for byte
+    finally:
+        pool.shutdown()
+
+
+def test_the_pool_computes_the_rollout_score_terms_of_the_core(local_ray):
+    """The counterfactual rollouts of upper.score_estimator=rollout run on the workers, the
+    points split over them, with the in-process backend's result; a trainer uses them."""
+    import torch
+
+    from cbrlhf_core.feedback import SyntheticOracle
+    from cbrlhf_core.models.networks import StateActionModel
+    from cbrlhf_core.queries import pairs_to_batch
+    from cbrlhf_core.rollout import LocalRollout
+    from cbrlhf_core.trainer import Trainer
+    from cbrlhf_core.upper.rollout_scores import select_points
+    from services.rollout.workers import RolloutPool
+
+    cfg = tiny()
+    cfg.upper.score_estimator = "rollout"
+    cfg.upper.rollout_points, cfg.upper.rollout_count, cfg.upper.rollout_horizon = 2, 2, 5
+    pool = RolloutPool(cfg, workers=2, cpus_per_worker=0.5, render=None)
+    try:
+        local = LocalRollout(cfg)
+        weights = local.actor.state_dict()
+        clips = local(weights, 1, list(range(4)))
+        pairs = [TrajectoryPair(clips[0], clips[1], 1, "a"), TrajectoryPair(clips[2], clips[3], 1, "b")]
+        batch = pairs_to_batch(pairs, SyntheticOracle(seed=0).label(pairs, 1),
+                               cfg.feedback.clip_length, torch.device("cpu"))
+        points = select_points(batch, len(clips[0].qpos[0]), 3, seed=0).points
+        models = [StateActionModel(batch.obs0.shape[-1], batch.act0.shape[-1], (8,))]
+        settings = {"gamma": 0.99, "horizon": 5, "rollouts": 2}
+        on_ray = pool.score_differences(weights, models, points, **settings)
+        reference = local.score_differences(weights, models, points, **settings)
+        local.close()
+        assert on_ray.shape == (len(points), 9) and np.abs(on_ray).sum() > 0
+        np.testing.assert_allclose(on_ray, reference, rtol=1e-6, atol=1e-9)
+        history = Trainer(cfg, SyntheticOracle(seed=0), rollout=pool).run()
+        assert history[-1]["upper/score_norm_reward"] > 0
+        assert history[-1]["upper/score_norm_cost"] > 0
     finally:
         pool.shutdown()
 
