@@ -147,6 +147,9 @@ class UpperConfig:
     """Hidden layers of the successor-gradient critic (score_estimator=successor)."""
     successor_lr: float = 3e-4
     """Its Adam step size; it takes one TD step per SAC update, with SAC's Polyak factor."""
+    successor_head: str = "full"
+    """What the successor critic's network learns: "full" = M(s,a); "next" = E[M(s',a')], with
+    M = grad r + gamma x that, so the first step of M - E M is exact (upper/successor.py)."""
     rollout_points: int = 4
     """score_estimator=rollout: steps of each fresh clip the score sum is estimated from
     (drawn uniformly, reweighted to the clip's length: unbiased)."""
@@ -334,6 +337,9 @@ class ExperimentConfig:
                 f"upper.score_estimator must be one of auto, {', '.join(SCORE_ESTIMATORS)}, "
                 f"got {self.upper.score_estimator!r}"
             )
+        if self.upper.successor_head not in ("full", "next"):
+            raise ConfigError(f"upper.successor_head must be 'full' or 'next', "
+                              f"got {self.upper.successor_head!r}")
         if self.upper.optimizer not in ("adam", "sgd"):
             raise ConfigError(f"upper.optimizer must be 'adam' or 'sgd', got {self.upper.optimizer!r}")
         for name, model in (("reward_model", self.reward_model), ("cost_model", self.cost_model)):

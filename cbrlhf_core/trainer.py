@@ -153,7 +153,8 @@ class Trainer:
                     if m is not None:
                         self.successors[name] = SuccessorCritic(
                             m, self.sac.actor, cfg.sac.gamma, cfg.upper.successor_hidden,
-                            cfg.upper.successor_lr, cfg.sac.tau, self.device)
+                            cfg.upper.successor_lr, cfg.sac.tau, self.device,
+                            cfg.upper.successor_head)
                 score_sums = lambda fresh, k: successor_score_sums(  # noqa: E731
                     self.successors, fresh, cfg.upper.action_samples)
             if est == "rollout" and self.spec.upper_step == "hypergradient":

@@ -51,20 +51,35 @@ def last_layer_params(model: StateActionModel) -> list[nn.Parameter]:
 
 
 class SuccessorCritic:
-    """M(s, a) for the last layer of `model`, TD-learned from replay minibatches."""
+    """M(s, a) for the last layer of `model`, TD-learned from replay minibatches.
+
+    `head="next"` learns only what the model cannot give in closed form: U(s, a) =
+    (1 - done) E[M(s', a')], with M = g + gamma U. The fixed point is the same; the centred
+    part M(s,a) - E M(s,a') then has its first step, g(s,a) - E g(s,a'), exact. `head="full"`
+    learns M itself."""
 
     def __init__(self, model: StateActionModel, actor: nn.Module, gamma: float,
-                 hidden: tuple[int, ...], lr: float, tau: float, device: torch.device):
-        self.model, self.actor, self.gamma, self.tau = model, actor, gamma, tau
+                 hidden: tuple[int, ...], lr: float, tau: float, device: torch.device,
+                 head: str = "full"):
+        if head not in ("full", "next"):
+            raise ValueError(f"the successor critic's head is 'full' or 'next', got {head!r}")
+        self.model, self.actor, self.gamma, self.tau, self.head = model, actor, gamma, tau, head
         self.dim = sum(p.numel() for p in last_layer_params(model))
         self.net = mlp(model.obs_dim + model.act_dim, hidden, self.dim).to(device)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.last_loss = float("nan")
 
-    def _m(self, net: nn.Module, obs: Tensor, act: Tensor) -> Tensor:
-        # the model's own standardisation, so M sees the inputs r_theta sees
+    def _net(self, net: nn.Module, obs: Tensor, act: Tensor) -> Tensor:
+        # the model's own standardisation, so the critic sees the inputs r_theta sees
         return net(self.model.inputs(obs, act))
+
+    def _m(self, net: nn.Module, obs: Tensor, act: Tensor) -> Tensor:
+        """M(s, a) from a network of this critic's head."""
+        out = self._net(net, obs, act)
+        if self.head == "next":
+            out = last_layer_gradient(self.model, obs, act) + self.gamma * out
+        return out
 
     @torch.no_grad()
     def value(self, obs: Tensor, act: Tensor) -> Tensor:
@@ -74,11 +89,11 @@ class SuccessorCritic:
     def update(self, batch: SACBatch) -> None:
         """One TD step on a replay minibatch."""
         with torch.no_grad():
-            g = last_layer_gradient(self.model, batch.obs, batch.act)
             next_act, _ = self.actor.sample(batch.next_obs)
-            bootstrap = self._m(self.target, batch.next_obs, next_act)
-            target = g + self.gamma * (1 - batch.done).unsqueeze(-1) * bootstrap
-        loss = (self._m(self.net, batch.obs, batch.act) - target).pow(2).sum(-1).mean()
+            next_m = (1 - batch.done).unsqueeze(-1) * self._m(self.target, batch.next_obs, next_act)
+            target = (next_m if self.head == "next" else
+                      last_layer_gradient(self.model, batch.obs, batch.act) + self.gamma * next_m)
+        loss = (self._net(self.net, batch.obs, batch.act) - target).pow(2).sum(-1).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()

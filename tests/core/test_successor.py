@@ -3,6 +3,7 @@ layer's gradient, its TD fixed point is M, and its score sums enter grad F for t
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from cbrlhf_core.config import preset
@@ -38,13 +39,14 @@ class FixedActor(torch.nn.Module):
         return self.action.expand(obs.shape[0], -1), torch.zeros(obs.shape[0])
 
 
-def test_td_learns_the_successor_features_of_a_self_loop():
+@pytest.mark.parametrize("head", ["full", "next"])
+def test_td_learns_the_successor_features_of_a_self_loop(head):
     torch.manual_seed(0)
     model = StateActionModel(2, 1, (16,), output="linear")
     a_star = torch.tensor([[0.5]])
     gamma = 0.8
     critic = SuccessorCritic(model, FixedActor(a_star), gamma, (64, 64), 3e-3, 0.05,
-                             torch.device("cpu"))
+                             torch.device("cpu"), head=head)
     states = torch.randn(64, 2)
     for _ in range(3000):
         i = torch.randint(0, 64, (64,))
@@ -61,7 +63,8 @@ def test_td_learns_the_successor_features_of_a_self_loop():
     sums = critic.score_sums(obs.view(4, 4, 2), act.view(4, 4, 1), torch.ones(4, 4), samples=2)
     centred = (last_layer_gradient(model, obs, act)
                - last_layer_gradient(model, obs, a_star.expand(16, -1))).view(4, 4, -1).sum(1)
-    assert (sums - centred).norm() / centred.norm() < 0.2
+    # the "next" head's first step is exact: only E M(s', a') is learned, the same for every a
+    assert (sums - centred).norm() / centred.norm() < (0.2 if head == "full" else 0.02)
 
 
 def test_score_sums_enter_grad_F_for_the_last_layer_only():
