@@ -62,6 +62,9 @@ def main() -> None:
     parser.add_argument("--estimators", default=",".join(ESTIMATORS))
     parser.add_argument("--refit", type=int, default=10_000,
                         help="TD steps for the fresh critics (`full`, `next`)")
+    parser.add_argument("--rollout-cache", type=Path, default=None,
+                        help="keep the rollouts here and reuse them on the next call with the "
+                             "same checkpoint, seed, points, rollouts and horizon")
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/successor-check.json")
     args = parser.parse_args()
     if args.rollouts < 4 or args.rollouts % 2:
@@ -70,6 +73,7 @@ def main() -> None:
     if unknown := set(estimators) - set(ESTIMATORS):
         parser.error(f"unknown estimators {sorted(unknown)}; choose from {', '.join(ESTIMATORS)}")
 
+    torch.set_num_threads(1)  # one core, as the trainer runs
     trainer = Trainer.resume(args.checkpoint, SyntheticOracle())
     if not trainer.successors:
         parser.error(f"{args.checkpoint} was not trained with upper.score_estimator=successor")
@@ -102,6 +106,16 @@ def main() -> None:
     for i, env in enumerate(envs):
         env.reset(seed=args.seed * 1000 + i)
     names = list(models)
+    # the rollouts depend only on the checkpoint, the points and the rollout settings: a cache
+    # lets other estimators be compared against the same ones without simulating again
+    cache = args.rollout_cache
+    cache_key = [str(args.checkpoint.resolve()), args.seed, args.points, args.rollouts,
+                 args.horizon]
+    cached: list = []
+    if cache is not None and cache.is_file():
+        saved = torch.load(cache)
+        if saved["key"] == cache_key:
+            cached = saved["diffs"]
     learned = {est: {n: [] for n in names} for est in estimators}
     rolled, first, second, se = ({n: [] for n in names} for _ in range(4))
     half = args.rollouts // 2
@@ -109,12 +123,20 @@ def main() -> None:
     for k, idx in enumerate(points):
         obs, act = buf.data["obs"][idx:idx + 1], buf.data["act"][idx:idx + 1]
         qpos, qvel = buf.data["qpos"][idx].cpu().numpy(), buf.data["qvel"][idx].cpu().numpy()
-        diffs = rollout_score_differences(envs, actor, [models[n] for n in names], qpos, qvel,
-                                          act, gamma=gamma, horizon=args.horizon,
-                                          seed=args.seed * 7919 + k)
+        if k < len(cached):
+            diffs = cached[k]
+        else:
+            diffs = rollout_score_differences(envs, actor, [models[n] for n in names], qpos,
+                                              qvel, act, gamma=gamma, horizon=args.horizon,
+                                              seed=args.seed * 7919 + k)
+            cached.append([d.cpu() for d in diffs])
+            if cache is not None:
+                torch.save({"key": cache_key, "diffs": cached}, cache)
         with torch.no_grad():
             many = obs.expand(args.action_samples, -1)
-            a_pi, _ = actor.sample(many)
+            # seeded per point: the same E_{a'} samples whichever estimators were fitted first
+            a_pi, _ = actor.sample(many, generator=torch.Generator().manual_seed(
+                args.seed * 104729 + k))
         for n, d in zip(names, diffs):
             d = d.cpu()
             rolled[n].append(d.mean(0))
