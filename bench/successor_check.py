@@ -14,7 +14,9 @@ buffer, the rollout estimate of M(s,a) - E_{a'} M(s,a') for each learned model's
   `--refit` TD steps on the replay buffer to the current model;
 - `first-step`: g(s,a) - E g(s,a') alone, the part of M - E M the model gives in closed form.
 Reported per model and estimator: the cosine per point (mean ± standard error over the
-points), the cosine of all points' vectors stacked, and the noise ceiling -- the cosine of two
+points), the cosine of all points' vectors stacked, the relative error ||D_hat - D|| / ||D||
+over all points with the rollouts' noise (from the two halves) taken out -- 1 is what
+`lambda-only`, which drops these terms, scores -- and the noise ceiling: the cosine of two
 independent halves of the rollouts. A perfect estimator's expected cosine with the full
 rollout mean is sqrt(2c/(1+c)) for a half-split cosine c (Spearman-Brown), reported as
 `perfect_*`. Writes docs/results/successor-check.json and .png; the last line is
@@ -170,9 +172,17 @@ def main() -> None:
                  "perfect_stacked": perfect(stacked_ceiling),
                  "rollout_relative_se_mean": float(np.mean(se[n])),
                  "dim": int(rolled[n][0].numel()), "estimators": {}}
+        X, X1, X2 = (torch.stack(v[n]) for v in (rolled, first, second))
+        noise = float(((X1 - X2) ** 2).sum() / 4)  # E||X - D||^2 of the whole mean
+        signal = float((X ** 2).sum()) - noise  # ||D||^2
+        entry["signal_share"] = signal / float((X ** 2).sum())
         for est in estimators:
             per_point = [cosine(a, b) for a, b in zip(learned[est][n], rolled[n])]
+            D_hat = torch.stack(learned[est][n])
             entry["estimators"][est] = {
+                # ||D_hat - D|| / ||D|| with the rollouts' noise taken out; 1 = dropping them
+                "relative_error": float(np.sqrt(max(
+                    float(((D_hat - X) ** 2).sum()) - noise, 0.0) / signal)),
                 "cosine_per_point_mean": float(np.mean(per_point)),
                 "cosine_per_point_se": float(np.std(per_point, ddof=1) / np.sqrt(len(per_point))),
                 "cosine_stacked": cosine(torch.stack(learned[est][n]), torch.stack(rolled[n])),
@@ -214,7 +224,8 @@ def main() -> None:
         for est, e in m["estimators"].items():
             print(f"  {est}: per point {e['cosine_per_point_mean']:.3f} ± "
                   f"{e['cosine_per_point_se']:.3f}, stacked {e['cosine_stacked']:.3f}, "
-                  f"norm ratio {e['norm_ratio_to_rollout']:.2f}")
+                  f"norm ratio {e['norm_ratio_to_rollout']:.2f}, "
+                  f"relative error {e['relative_error']:.3f} (dropping the terms: 1)")
             if n == "reward":
                 best = max(best, e["cosine_stacked"])
     print(f"successor_rollout_cosine={best:.3f}")
