@@ -64,6 +64,11 @@ def main() -> None:
     parser.add_argument("--estimators", default=",".join(ESTIMATORS))
     parser.add_argument("--refit", type=int, default=10_000,
                         help="TD steps for the fresh critics (`full`, `next`)")
+    parser.add_argument("--fit-seed", type=int, default=None,
+                        help="seed of the fresh critics' initialisation and minibatches (default: "
+                             "the checkpoint's stream); another seed measures the fit-to-fit spread")
+    parser.add_argument("--next-actions", type=int, default=1,
+                        help="the fresh critics' TD targets average over this many next actions")
     parser.add_argument("--rollout-cache", type=Path, default=None,
                         help="keep the rollouts here and reuse them on the next call with the "
                              "same checkpoint, seed, points, rollouts and horizon")
@@ -81,6 +86,9 @@ def main() -> None:
         parser.error(f"{args.checkpoint} was not trained with upper.score_estimator=successor")
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    if args.fit_seed is not None:
+        torch.manual_seed(args.fit_seed)
+        trainer.buffer.generator.manual_seed(args.fit_seed)
     buf, up, gamma = trainer.buffer, trainer.cfg.upper, trainer.cfg.sac.gamma
     actor = trainer.sac.actor
     models = {name: c.model for name, c in trainer.successors.items()}
@@ -92,7 +100,8 @@ def main() -> None:
         elif est in ("full", "next"):
             critics[est] = {name: SuccessorCritic(m, actor, gamma, up.successor_hidden,
                                                   up.successor_lr, trainer.cfg.sac.tau,
-                                                  trainer.device, head=est)
+                                                  trainer.device, head=est,
+                                                  next_actions=args.next_actions)
                             for name, m in models.items()}
             for step in range(args.refit):
                 batch = buf.sample(trainer.cfg.sac.batch_size)
@@ -161,6 +170,7 @@ def main() -> None:
     result: dict = {"checkpoint": str(args.checkpoint), "env": trainer.cfg.env,
                     "iteration": trainer.iteration, "points": args.points,
                     "rollouts": args.rollouts, "horizon": args.horizon, "refit": args.refit,
+                    "fit_seed": args.fit_seed, "next_actions": args.next_actions,
                     "tail_weight": gamma**args.horizon, "fit_seconds": fit_seconds,
                     "rollout_seconds": time.perf_counter() - started, "models": {}}
     for n in names:

@@ -60,10 +60,11 @@ class SuccessorCritic:
 
     def __init__(self, model: StateActionModel, actor: nn.Module, gamma: float,
                  hidden: tuple[int, ...], lr: float, tau: float, device: torch.device,
-                 head: str = "full"):
+                 head: str = "full", next_actions: int = 1):
         if head not in ("full", "next"):
             raise ValueError(f"the successor critic's head is 'full' or 'next', got {head!r}")
         self.model, self.actor, self.gamma, self.tau, self.head = model, actor, gamma, tau, head
+        self.next_actions = next_actions  # E_{a'~pi} of the TD target over this many samples
         self.dim = sum(p.numel() for p in last_layer_params(model))
         self.net = mlp(model.obs_dim + model.act_dim, hidden, self.dim).to(device)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
@@ -89,8 +90,11 @@ class SuccessorCritic:
     def update(self, batch: SACBatch) -> None:
         """One TD step on a replay minibatch."""
         with torch.no_grad():
-            next_act, _ = self.actor.sample(batch.next_obs)
-            next_m = (1 - batch.done).unsqueeze(-1) * self._m(self.target, batch.next_obs, next_act)
+            n, k = batch.next_obs.shape[0], self.next_actions
+            next_obs = batch.next_obs if k == 1 else batch.next_obs.repeat(k, 1)
+            next_act, _ = self.actor.sample(next_obs)
+            next_m = self._m(self.target, next_obs, next_act).view(k, n, -1).mean(0)
+            next_m = (1 - batch.done).unsqueeze(-1) * next_m
             target = (next_m if self.head == "next" else
                       last_layer_gradient(self.model, batch.obs, batch.act) + self.gamma * next_m)
         loss = (self._net(self.net, batch.obs, batch.act) - target).pow(2).sum(-1).mean()

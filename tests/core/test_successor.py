@@ -39,14 +39,14 @@ class FixedActor(torch.nn.Module):
         return self.action.expand(obs.shape[0], -1), torch.zeros(obs.shape[0])
 
 
-@pytest.mark.parametrize("head", ["full", "next"])
-def test_td_learns_the_successor_features_of_a_self_loop(head):
+@pytest.mark.parametrize("head,next_actions", [("full", 1), ("next", 1), ("next", 4)])
+def test_td_learns_the_successor_features_of_a_self_loop(head, next_actions):
     torch.manual_seed(0)
     model = StateActionModel(2, 1, (16,), output="linear")
     a_star = torch.tensor([[0.5]])
     gamma = 0.8
     critic = SuccessorCritic(model, FixedActor(a_star), gamma, (64, 64), 3e-3, 0.05,
-                             torch.device("cpu"), head=head)
+                             torch.device("cpu"), head=head, next_actions=next_actions)
     states = torch.randn(64, 2)
     for _ in range(3000):
         i = torch.randint(0, 64, (64,))
