@@ -142,7 +142,8 @@ class UpperConfig:
     only the direct term; "rollout" estimates the same last-layer terms by counterfactual
     rollouts from the clips' stored MuJoCo states (cbrlhf_core.upper.rollout_scores; on the
     Ray rollout workers in `cbrlhf run`), unbiased up to its horizon and costly; "auto" = the
-    algorithm's default (lambda-only). Algorithms without a hypergradient ignore it."""
+    algorithm's default (lambda-only: on MuJoCo the others' measured error is no lower, see
+    docs/hypergradient-estimators.md). Algorithms without a hypergradient ignore it."""
     successor_hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of the successor-gradient critic (score_estimator=successor)."""
     successor_lr: float = 3e-4

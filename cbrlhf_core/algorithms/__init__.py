@@ -50,12 +50,14 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
                              queries="current-policy", upper_step="hypergradient"),
     "safe-rlhf": AlgorithmSpec("safe-rlhf", learns_cost=True, lagrangian=True,
                                queries="replay", upper_step="bradley-terry"),
-    # PARL's hypergradient is the policy-dependence of F through phi. With a neural reward only
-    # the Monte-Carlo successor estimator ("mc") provides it, and on the tabular check that
-    # estimate is further from the exact hypergradient than leaving it out (relative error 1-3
-    # vs 0.2-0.6, docs/hypergradient-estimators.md); on HalfCheetah it also stops the reward
-    # from learning. So PARL drops it by default and keeps its other trait, labels on the
-    # current policy; --set upper.score_estimator=mc restores it.
+    # PARL's hypergradient is the policy-dependence of F through phi. For a neural reward
+    # "successor" (a learned critic) and "rollout" (counterfactual rollouts) give it for the
+    # last layer, "mc" for all layers but biased. At the medium budget PARL learned the same
+    # with "successor" as without, and on HalfCheetah that critic's error on its terms is
+    # 0.90-1.08 of their norm, no better than leaving them out
+    # (docs/hypergradient-estimators.md). So PARL drops them by default and keeps its other
+    # trait, labels on the current policy; --set upper.score_estimator=successor (or rollout)
+    # makes it bi-level.
     "parl": AlgorithmSpec("parl", learns_cost=False, lagrangian=False,
                           queries="current-policy", upper_step="hypergradient"),
     "pebble": AlgorithmSpec("pebble", learns_cost=False, lagrangian=False,
