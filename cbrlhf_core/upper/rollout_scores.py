@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.models.networks import StateActionModel
-from cbrlhf_core.upper.successor import last_layer_gradient
+from cbrlhf_core.upper.successor import last_layer_gradient, last_layer_params
 
 
 @dataclass
@@ -83,8 +83,7 @@ def select_points(batch: PairBatch, nq: int, per_clip: int, seed: int) -> PointS
     clip_a, step_a = np.asarray(clip, np.int64), np.asarray(step, np.int64)
     rows = state[clip_a, step_a]
     seeds = rng.integers(0, 2**62, size=len(clip_a), dtype=np.int64)
-    points = ScorePoints(rows[:, :nq].astype(np.float64), rows[:, nq:].astype(np.float64),
-                         act[clip_a, step_a], seeds)
+    points = ScorePoints(rows[:, :nq], rows[:, nq:], act[clip_a, step_a], seeds)
     return PointSelection(points, clip_a, np.asarray(weight, np.float64), 2 * n)
 
 
@@ -149,5 +148,5 @@ def counterfactual_scores(envs: list, actor: nn.Module, models: Sequence[StateAc
                                           action, gamma=gamma, horizon=horizon,
                                           seed=int(points.seed[i]))
         out.append(torch.cat([d.mean(0) for d in diffs]).double().numpy())
-    dim = sum(m.net.layers[-1].weight.numel() + m.net.layers[-1].bias.numel() for m in models)
+    dim = sum(p.numel() for m in models for p in last_layer_params(m))
     return np.stack(out) if out else np.zeros((0, dim))

@@ -56,13 +56,11 @@ class SuccessorCritic:
     `head="next"` learns only what the model cannot give in closed form: U(s, a) =
     (1 - done) E[M(s', a')], with M = g + gamma U. The fixed point is the same; the centred
     part M(s,a) - E M(s,a') then has its first step, g(s,a) - E g(s,a'), exact. `head="full"`
-    learns M itself."""
+    learns M itself (ExperimentConfig.validate checks the name)."""
 
     def __init__(self, model: StateActionModel, actor: nn.Module, gamma: float,
                  hidden: tuple[int, ...], lr: float, tau: float, device: torch.device,
                  head: str = "full", next_actions: int = 1):
-        if head not in ("full", "next"):
-            raise ValueError(f"the successor critic's head is 'full' or 'next', got {head!r}")
         self.model, self.actor, self.gamma, self.tau, self.head = model, actor, gamma, tau, head
         self.next_actions = next_actions  # E_{a'~pi} of the TD target over this many samples
         self.dim = sum(p.numel() for p in last_layer_params(model))
@@ -93,7 +91,9 @@ class SuccessorCritic:
             n, k = batch.next_obs.shape[0], self.next_actions
             next_obs = batch.next_obs if k == 1 else batch.next_obs.repeat(k, 1)
             next_act, _ = self.actor.sample(next_obs)
-            next_m = self._m(self.target, next_obs, next_act).view(k, n, -1).mean(0)
+            next_m = self._m(self.target, next_obs, next_act)
+            if k > 1:  # the mean over the sampled next actions
+                next_m = next_m.view(k, n, -1).mean(0)
             next_m = (1 - batch.done).unsqueeze(-1) * next_m
             target = (next_m if self.head == "next" else
                       last_layer_gradient(self.model, batch.obs, batch.act) + self.gamma * next_m)

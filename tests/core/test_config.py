@@ -35,6 +35,11 @@ def test_validation_messages():
     cfg.upper.score_estimator = "magic"
     with pytest.raises(ConfigError, match="score_estimator"):
         cfg.validate()
+    for name, value in (("successor_head", "nxt"), ("rollout_count", 0)):
+        cfg = preset("test")
+        setattr(cfg.upper, name, value)
+        with pytest.raises(ConfigError, match=f"upper.{name}"):
+            cfg.validate()
 
 
 def test_every_preset_validates_and_medium_learns_past_the_demo():
