@@ -252,6 +252,9 @@ class EvalConfig:
     max_steps: int = 1000
     every: int = 1
     """Evaluate every this many outer iterations (the last iteration is always evaluated)."""
+    final_episodes: int = 0
+    """Episodes of the last iteration's evaluation, the one tables report (0 = `episodes`):
+    many there, few for the curve along the way."""
     sampled: bool = True
     """Also evaluate the policy by sampling its actions, as the paper does (`eval_sampled/*`);
     `eval/*` is the deterministic policy (the mean action), which the tables show."""
@@ -323,6 +326,9 @@ class ExperimentConfig:
         for name, value in positive.items():
             if value <= 0:
                 raise ConfigError(f"{name} must be positive, got {value}")
+        if self.eval.final_episodes < 0:
+            raise ConfigError(f"eval.final_episodes must be 0 (= eval.episodes) or positive, "
+                              f"got {self.eval.final_episodes}")
         if self.steps_per_iter > self.total_steps:
             raise ConfigError(
                 f"steps_per_iter ({self.steps_per_iter}) exceeds total_steps "

@@ -18,46 +18,145 @@ from cbrlhf_core.data.trajectory import Trajectory
 from cbrlhf_core.envs import ConstrainedEnv, make_env
 from cbrlhf_core.upper.rollout_scores import ScorePoints, counterfactual_scores
 
-Policy = Callable[[np.ndarray], np.ndarray]
+BatchPolicy = Callable[[np.ndarray, "np.ndarray | None"], np.ndarray]
+"""(observations (N, obs_dim), each row's noise for this step (N, act_dim) or None) ->
+actions (N, act_dim)."""
+
+LANES = 64
+"""Simulators stepped in lockstep: the policy runs once per step for all of them."""
 
 
 def make_experiment_env(cfg: ExperimentConfig, **kwargs) -> ConstrainedEnv:
     return make_env(cfg.env, cfg.cost.spec(cfg.env), max_episode_steps=cfg.episode_steps, **kwargs)
 
 
-def rollout_clip(env: ConstrainedEnv, policy: Policy, *, seed: int, clip_length: int,
-                 skip_steps: int, policy_version: int, env_name: str) -> Trajectory:
-    obs, _ = env.reset(seed=seed)
-    env.action_space.seed(seed)
-    for _ in range(skip_steps):
-        obs, _, terminated, truncated, _ = env.step(policy(obs))
-        if terminated or truncated:  # too short an episode for this start: start over, recorded
-            obs, _ = env.reset(seed=seed + 1)
-            skip_steps = 0
-            break
-    observations, actions, rewards, costs, qpos, qvel = [], [], [], [], [], []
-    terminated = False
-    for _ in range(clip_length):
+def actor_policy(actor: torch.nn.Module) -> BatchPolicy:
+    """The actor as a batched policy: sampled with the rows' noise, its mean without."""
+    device = next(actor.parameters()).device
+
+    def policy(obs: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+        o = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        z = None if noise is None else torch.as_tensor(noise, dtype=torch.float32, device=device)
+        return actor.act_rows(o, z).cpu().numpy()
+
+    return policy
+
+
+class Lockstep:
+    """One task on one simulator, stepped by `run_lockstep`: `start` resets the simulator and
+    returns the first observation, `step` takes one action and returns the next observation,
+    or None when the task is done; `noise` holds each step's policy noise (None: the mean)."""
+
+    noise: np.ndarray | None = None
+    steps = 0
+
+    def start(self, env: ConstrainedEnv) -> np.ndarray:
+        raise NotImplementedError
+
+    def step(self, env: ConstrainedEnv, action: np.ndarray) -> np.ndarray | None:
+        raise NotImplementedError
+
+
+def run_lockstep(envs: Sequence[ConstrainedEnv], tasks: Sequence[Lockstep],
+                 policy: BatchPolicy) -> None:
+    """Run every task, up to len(envs) at a time, with one policy call per step for all the
+    running ones; a simulator that finishes its task takes the next. A task's result does not
+    depend on its neighbours (the policy computes each row alone)."""
+    queue = iter(tasks)
+    running: dict[int, tuple[Lockstep, np.ndarray]] = {}
+
+    def take(lane: int) -> None:
+        for task in queue:
+            running[lane] = (task, task.start(envs[lane]))
+            return
+
+    for lane in range(min(len(envs), len(tasks))):
+        take(lane)
+    while running:
+        lanes = list(running)
+        obs = np.stack([running[lane][1] for lane in lanes])
+        with_noise = [running[lane][0] for lane in lanes if running[lane][0].noise is not None]
+        noise = (np.stack([t.noise[t.steps] for t in with_noise])
+                 if len(with_noise) == len(lanes) else None)
+        actions = policy(obs, noise)
+        for lane, action in zip(lanes, actions):
+            task = running[lane][0]
+            next_obs = task.step(envs[lane], action)
+            task.steps += 1
+            if next_obs is None:
+                del running[lane]
+                take(lane)
+            else:
+                running[lane] = (task, next_obs)
+
+
+class ClipTask(Lockstep):
+    """A clip: `skip` unrecorded steps, then up to `clip_length` recorded ones with the MuJoCo
+    state before every step (and after the last)."""
+
+    def __init__(self, seed: int, skip: int, clip_length: int, noise: np.ndarray | None,
+                 policy_version: int, env_name: str):
+        self.seed, self.skip, self.clip_length, self.noise = seed, skip, clip_length, noise
+        self.policy_version, self.env_name = policy_version, env_name
+        self.trajectory: Trajectory | None = None
+        self.parts: dict[str, list] = {k: [] for k in
+                                       ("obs", "actions", "rewards", "costs", "qpos", "qvel")}
+
+    def start(self, env: ConstrainedEnv) -> np.ndarray:
+        self.obs, _ = env.reset(seed=self.seed)
+        env.action_space.seed(self.seed)
+        self.to_skip = self.skip
+        return self.obs
+
+    def step(self, env: ConstrainedEnv, action: np.ndarray) -> np.ndarray | None:
+        if self.to_skip > 0:
+            self.to_skip -= 1
+            self.obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:  # too short an episode for this start: start over, recorded
+                self.obs, _ = env.reset(seed=self.seed + 1)
+                self.skip = self.to_skip = 0
+            return self.obs
+        parts = self.parts
         q, v = env.get_state()
-        qpos.append(q)
-        qvel.append(v)
-        action = policy(obs)
-        observations.append(obs)
-        actions.append(action)
-        obs, reward, terminated, truncated, info = env.step(action)
-        rewards.append(reward)
-        costs.append(info["cost"])
-        if terminated or truncated:
-            break
-    q, v = env.get_state()
-    qpos.append(q)
-    qvel.append(v)
-    return Trajectory(
-        env=env_name, obs=np.asarray(observations, dtype=np.float32),
-        actions=np.asarray(actions, dtype=np.float32),
-        rewards=np.asarray(rewards, dtype=np.float64), costs=np.asarray(costs, dtype=np.float64),
-        qpos=np.asarray(qpos), qvel=np.asarray(qvel), seed=seed, policy_version=policy_version,
-        start_step=skip_steps, terminated=bool(terminated))
+        parts["qpos"].append(q)
+        parts["qvel"].append(v)
+        parts["obs"].append(self.obs)
+        parts["actions"].append(action)
+        self.obs, reward, terminated, truncated, info = env.step(action)
+        parts["rewards"].append(reward)
+        parts["costs"].append(info["cost"])
+        if not (terminated or truncated or len(parts["actions"]) == self.clip_length):
+            return self.obs
+        q, v = env.get_state()
+        parts["qpos"].append(q)
+        parts["qvel"].append(v)
+        self.trajectory = Trajectory(
+            env=self.env_name, obs=np.asarray(parts["obs"], dtype=np.float32),
+            actions=np.asarray(parts["actions"], dtype=np.float32),
+            rewards=np.asarray(parts["rewards"], dtype=np.float64),
+            costs=np.asarray(parts["costs"], dtype=np.float64),
+            qpos=np.asarray(parts["qpos"]), qvel=np.asarray(parts["qvel"]), seed=self.seed,
+            policy_version=self.policy_version, start_step=self.skip,
+            terminated=bool(terminated))
+        return None
+
+
+def rollout_clips(envs: Sequence[ConstrainedEnv], policy: BatchPolicy, seeds: Sequence[int], *,
+                  clip_length: int, start_max: int, policy_version: int, env_name: str,
+                  act_dim: int | None = None) -> list[Trajectory]:
+    """One clip per seed: it starts after a seeded 0..start_max unrecorded steps; with
+    `act_dim`, the policy samples with noise drawn from the seed (a clip is a function of the
+    policy and its seed alone)."""
+    tasks = []
+    for seed in map(int, seeds):
+        skip = int(np.random.default_rng(seed).integers(0, start_max + 1))
+        noise = None
+        if act_dim is not None:
+            gen = torch.Generator().manual_seed(seed)
+            noise = torch.randn((skip + clip_length, act_dim), generator=gen).numpy()
+        tasks.append(ClipTask(seed, skip, clip_length, noise, policy_version, env_name))
+    run_lockstep(envs, tasks, policy)
+    return [t.trajectory for t in tasks]
 
 
 class LocalRollout:
@@ -75,27 +174,20 @@ class LocalRollout:
                                cfg.sac.hidden, space.low, space.high)
         else:
             self.actor = actor_factory()
+        self._lanes: list = []  # simulators for clips in lockstep, made on first use
         self._branch_envs: list = []  # simulators for counterfactual rollouts, made on first use
 
     def __call__(self, actor_state: dict, policy_version: int,
                  seeds: Sequence[int]) -> list[Trajectory]:
         self.actor.load_state_dict(actor_state)
         fb = self.cfg.feedback
-        out = []
-        for seed in seeds:
-            gen = torch.Generator().manual_seed(int(seed))
-            start_max = fb.start_max(self.cfg.episode_steps)
-            skip = int(np.random.default_rng(int(seed)).integers(0, start_max + 1))
-
-            @torch.no_grad()
-            def policy(obs, gen=gen):
-                o = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-                return self.actor.sample(o, generator=gen)[0][0].numpy()
-
-            out.append(rollout_clip(self.env, policy, seed=int(seed),
-                                    clip_length=fb.clip_length, skip_steps=skip,
-                                    policy_version=policy_version, env_name=self.cfg.env))
-        return out
+        while len(self._lanes) < min(len(seeds), LANES):
+            self._lanes.append(make_experiment_env(self.cfg))
+        return rollout_clips(self._lanes, actor_policy(self.actor), seeds,
+                             clip_length=fb.clip_length,
+                             start_max=fb.start_max(self.cfg.episode_steps),
+                             policy_version=policy_version, env_name=self.cfg.env,
+                             act_dim=self.env.action_space.shape[0])
 
     def score_differences(self, actor_state: dict, models: Sequence[torch.nn.Module],
                           points: ScorePoints, *, gamma: float, horizon: int,
@@ -111,5 +203,5 @@ class LocalRollout:
 
     def close(self) -> None:
         self.env.close()
-        for env in self._branch_envs:
+        for env in self._lanes + self._branch_envs:
             env.close()

@@ -41,7 +41,7 @@ from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
 from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
-from cbrlhf_core.rollout import LocalRollout, make_experiment_env
+from cbrlhf_core.rollout import LANES, LocalRollout, actor_policy, make_experiment_env
 from cbrlhf_core.upper.rollout_scores import clip_score_sums, select_points
 from cbrlhf_core.upper.steps import make_upper_step
 from cbrlhf_core.upper.successor import SuccessorCritic, last_layer_params, successor_score_sums
@@ -89,13 +89,15 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)
 
         self.env = make_experiment_env(cfg)
-        self.eval_env = make_experiment_env(cfg)  # evaluation never touches the training episode
+        self.eval_envs: list = []  # evaluation never touches the training episode; lockstep
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
         nq, nv = (len(x) for x in self.env.get_state())
         self.nq = nq
         low, high = self.env.action_space.low, self.env.action_space.high
-        self.sac = LagrangianSAC(obs_dim, act_dim, cfg.sac, cfg.lagrange, low, high, self.device)
+        # without a constraint lambda stays 0 and nothing reads Q_c: no cost critic to learn
+        self.sac = LagrangianSAC(obs_dim, act_dim, cfg.sac, cfg.lagrange, low, high, self.device,
+                                 cost_critic=self.spec.lagrangian)
         if not self.spec.lagrangian:
             self.sac.lam = 0.0
 
@@ -444,9 +446,12 @@ class Trainer:
         (`eval_sampled/*`), on the same evaluation seeds; the sampled actions come from a
         generator of their own, so evaluating never shifts the training's random numbers."""
         ev, seed = self.cfg.eval, 10_000_019 + self.cfg.seed
-        actor = self.sac.actor
-        episodes = run_episodes(self.eval_env, lambda o: self.sac.act(o, deterministic=True),
-                                ev.episodes, ev.max_steps, seed=seed)
+        count = (ev.final_episodes if k == self.cfg.iterations and ev.final_episodes > 0
+                 else ev.episodes)
+        while len(self.eval_envs) < min(count, LANES):
+            self.eval_envs.append(make_experiment_env(self.cfg))
+        policy = actor_policy(self.sac.actor)
+        episodes = run_episodes(self.eval_envs, policy, count, ev.max_steps, seed=seed)
         out = summarize(episodes)
         if self.cost_model is not None:
             learned = [worst_clip_cost(self.cost_model, e.obs, e.actions,
@@ -454,14 +459,11 @@ class Trainer:
                                        self.device) for e in episodes]
             out.update(cost_agreement(np.asarray(learned), np.asarray([e.cost for e in episodes])))
         if ev.sampled:
-            gen = torch.Generator(device=self.device).manual_seed(seed + k)
-
-            @torch.no_grad()
-            def sampled(obs):
-                o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-                return actor.sample(o, generator=gen)[0][0].cpu().numpy()
-
-            runs = run_episodes(self.eval_env, sampled, ev.episodes, ev.max_steps, seed=seed)
+            gen = torch.Generator().manual_seed(seed + k)
+            act_dim = self.env.action_space.shape[0]
+            noise = torch.randn((count, ev.max_steps, act_dim), generator=gen).numpy()
+            runs = run_episodes(self.eval_envs, policy, count, ev.max_steps, seed=seed,
+                                noise=noise)
             out.update({k.replace("eval/", "eval_sampled/"): v for k, v in summarize(runs).items()})
         return out
 
@@ -472,7 +474,8 @@ class Trainer:
 
     def close(self) -> None:
         self.env.close()
-        self.eval_env.close()
+        for env in self.eval_envs:
+            env.close()
         closer = getattr(self.rollout, "close", None)
         if closer is not None:
             closer()

@@ -120,6 +120,26 @@ class Actor(nn.Module):
         mean, _ = self(obs)
         return torch.tanh(mean) * self.scale + self.offset
 
+    @torch.no_grad()
+    def act_rows(self, obs: Tensor, noise: Tensor | None = None) -> Tensor:
+        """Actions for many states at once, each row computed exactly as it would be alone:
+        one matrix-vector product per row, because a batched product may sum in another order
+        and a simulator amplifies the last bit, so a clip would depend on its neighbours.
+        `noise` (N, act_dim) gives the sampled action mean + noise * std; None the mean."""
+        n = obs.shape[0]
+        x = obs.unsqueeze(1)
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        for i, lin in enumerate(linears):
+            x = torch.baddbmm(lin.bias.view(1, 1, -1).expand(n, 1, -1), x,
+                              lin.weight.t().unsqueeze(0).expand(n, -1, -1))
+            if i < len(linears) - 1:
+                x = x.relu_()
+        mean, log_std = x.squeeze(1).chunk(2, dim=-1)
+        if noise is not None:
+            log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+            mean = mean + noise * log_std.exp()
+        return torch.tanh(mean) * self.scale + self.offset
+
 
 class LagrangianSAC:
     """SAC on r - lambda * c with twin soft reward critics and a cost critic (one fused
@@ -131,6 +151,8 @@ class LagrangianSAC:
         lagrange: the dual step's settings (`LagrangeConfig`); lambda starts at `init`.
         action_low, action_high: the action box the tanh-squashed policy is scaled to.
         device: where the networks live.
+        cost_critic: learn Q_c; without it (algorithms with no constraint, where lambda stays
+            0) the ensemble holds the two reward critics only, a third less critic work.
 
     `update(batch)` is one gradient step of critics, actor and temperature; its gradients are
     written by hand for speed, and `tests/core/sac_reference.py` is the same update in plain
@@ -140,13 +162,15 @@ class LagrangianSAC:
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig, lagrange: LagrangeConfig,
                  action_low: np.ndarray, action_high: np.ndarray,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", cost_critic: bool = True):
         self.cfg, self.lagrange, self.device = cfg, lagrange, torch.device(device)
+        self.has_cost_critic = cost_critic
         if cfg.flush_denormal:
             torch.set_flush_denormal(True)  # process-wide; a no-op where unsupported
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, action_low, action_high).to(self.device)
         # members: Q_r1, Q_r2 (soft reward critics) and Q_c (cost critic), fused
-        self.critic = EnsembleMLP(3, obs_dim + act_dim, cfg.hidden, 1).to(self.device)
+        members = 3 if cost_critic else 2
+        self.critic = EnsembleMLP(members, obs_dim + act_dim, cfg.hidden, 1).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=self.device,
                                       requires_grad=cfg.learn_temperature)
@@ -180,13 +204,13 @@ class LagrangianSAC:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """The policy's action for one state (obs_dim,) or a few (N, obs_dim)."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        squeeze = o.dim() == 1
-        if squeeze:
-            o = o.unsqueeze(0)
-        a = self.actor.deterministic(o) if deterministic else self.actor.sample(o)[0]
-        a = a.cpu().numpy()
-        return a[0] if squeeze else a
+        rows = o.reshape(-1, o.shape[-1])
+        noise = None if deterministic else torch.randn(
+            rows.shape[0], self.actor.scale.shape[0], device=self.device)
+        a = self.actor.act_rows(rows, noise).cpu().numpy()
+        return a[0] if o.dim() == 1 else a
 
     @torch.no_grad()
     def update(self, batch: SACBatch) -> None:
@@ -210,8 +234,11 @@ class LagrangianSAC:
         not_done = 1.0 - batch.done
         soft_v = torch.minimum(tq[REWARD_1], tq[REWARD_2]) - alpha * next_logp
         y_r = batch.rew + cfg.gamma * not_done * soft_v
-        y_c = batch.cost + cfg.gamma * not_done * tq[COST]  # cost critic: no entropy term
-        target = torch.stack([y_r, y_r, y_c])
+        if self.has_cost_critic:
+            y_c = batch.cost + cfg.gamma * not_done * tq[COST]  # cost critic: no entropy term
+            target = torch.stack([y_r, y_r, y_c])
+        else:
+            target = torch.stack([y_r, y_r])
 
         # critic: 0.5 * sum_e mean_b (Q_e - y_e)^2
         acts = _ensemble_forward(self.critic, torch.cat([batch.obs, batch.act], -1))
@@ -224,14 +251,17 @@ class LagrangianSAC:
         act, logp = pi.action[n:], pi.log_prob[n:]
         acts = _ensemble_forward(self.critic, torch.cat([batch.obs, act], -1))
         qa = acts[-1].squeeze(-1)
-        q_lagrangian = torch.minimum(qa[REWARD_1], qa[REWARD_2]) - self.lam * qa[COST]
+        q_lagrangian = torch.minimum(qa[REWARD_1], qa[REWARD_2])
+        if self.has_cost_critic:
+            q_lagrangian = q_lagrangian - self.lam * qa[COST]
         actor_loss = (alpha * logp - q_lagrangian).mean()
         g_q = torch.empty_like(qa)
         # d min(a, b): to the smaller one, half to each on a tie (as torch.minimum's backward)
         tie = 0.5 * (qa[REWARD_1] == qa[REWARD_2])
         g_q[REWARD_1] = -((qa[REWARD_1] < qa[REWARD_2]) + tie) / n
         g_q[REWARD_2] = -((qa[REWARD_2] < qa[REWARD_1]) + tie) / n
-        g_q[COST] = self.lam / n
+        if self.has_cost_critic:
+            g_q[COST] = self.lam / n
         g_in = _ensemble_backward(self.critic, acts, g_q.unsqueeze(-1), weights=False)
         g_act = g_in[:, batch.obs.shape[1]:]
         pi.backward(g_act, alpha / n, rows=slice(n, None))
@@ -250,9 +280,15 @@ class LagrangianSAC:
     @torch.no_grad()
     def cost_value(self, obs: Tensor, samples: int = 4) -> Tensor:
         """V_c(s) = E_{a~pi} Q_c(s, a), by sampling actions."""
+        self._need_cost_critic()
         o = obs.repeat(samples, 1)
         a, _ = self.actor.sample(o)
         return self.q_values(self.critic, o, a)[COST].view(samples, -1).mean(0)
+
+    def _need_cost_critic(self) -> None:
+        if not self.has_cost_critic:
+            raise ValueError("this SAC has no cost critic (cost_critic=False): nothing to read "
+                             "Q_c from")
 
     def dual_update(self, j_c: float) -> None:
         """lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max): a projected step on the dual,
@@ -264,6 +300,7 @@ class LagrangianSAC:
     @torch.no_grad()
     def cost_advantage(self, obs: Tensor, act: Tensor, samples: int) -> tuple[Tensor, Tensor]:
         """A_c(s, a) = Q_c(s, a) - E_{a'~pi} Q_c(s, a') and Var_{a'~pi} Q_c(s, a') (per row)."""
+        self._need_cost_critic()
         flat_o = obs.reshape(-1, obs.shape[-1])
         flat_a = act.reshape(-1, act.shape[-1])
         q_sa = self.q_values(self.critic, flat_o, flat_a)[COST]

@@ -44,3 +44,25 @@ def test_clips_start_anywhere_in_the_episode_by_default():
     assert 0 <= min(starts) and max(starts) <= cfg.episode_steps - 10
     # spread over the episode, not bunched at its start (uniform: mean ~45, P(max < 60) tiny)
     assert max(starts) > 60 and 20 < np.mean(starts) < 70
+
+
+def test_a_clip_does_not_depend_on_the_clips_rolled_out_beside_it():
+    """Clips run in lockstep, one policy call for all simulators: a clip must be the same
+    alone, beside others, or on a pool of another size (Ray workers split the seeds)."""
+    cfg = preset("test")
+    cfg.env = "HalfCheetah"
+    cfg.feedback.clip_length = 20
+    many = LocalRollout(cfg)
+    weights = many.actor.state_dict()
+    seeds = list(range(100, 109))
+    together = many(weights, 3, seeds)
+    one = LocalRollout(cfg)
+    one._lanes = [one.env]  # a single simulator: the clips one after another
+    alone = [one(weights, 3, [s])[0] for s in reversed(seeds)][::-1]
+    many.close()
+    one.close()
+    assert len({c.start_step for c in together}) > 1  # different lead-ins finish at other times
+    for a, b in zip(together, alone):
+        assert a.seed == b.seed and a.start_step == b.start_step
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.qpos, b.qpos)

@@ -47,12 +47,16 @@ def _textbook_optimizers(sac: LagrangianSAC) -> None:
     sac.alpha_opt = torch.optim.Adam([sac.log_alpha], lr=cfg.lr, betas=cfg.betas)
 
 
-@pytest.mark.parametrize("lam,learn_temperature", [(0.0, True), (0.7, True), (2.5, False)])
-def test_update_matches_autograd_reference(lam, learn_temperature):
+@pytest.mark.parametrize("lam,learn_temperature,cost_critic",
+                         [(0.0, True, True), (0.7, True, True), (2.5, False, True),
+                          (0.0, True, False)])
+def test_update_matches_autograd_reference(lam, learn_temperature, cost_critic):
     torch.manual_seed(0)
     cfg = SACConfig(hidden=(32, 32), batch_size=N, target_update_every=2,
                     learn_temperature=learn_temperature)
-    ours = LagrangianSAC(OBS, ACT, cfg, LagrangeConfig(init=lam), -np.ones(ACT), 2 * np.ones(ACT))
+    ours = LagrangianSAC(OBS, ACT, cfg, LagrangeConfig(init=lam), -np.ones(ACT), 2 * np.ones(ACT),
+                         cost_critic=cost_critic)
+    assert ours.critic.members == (3 if cost_critic else 2)
     ref, initial = copy.deepcopy(ours), copy.deepcopy(ours)
     _textbook_optimizers(ref)
     gen = torch.Generator().manual_seed(1)
@@ -91,3 +95,10 @@ def test_optimizer_state_round_trips():
     fresh.update(batch)
     for p, q in zip(sac.actor.parameters(), fresh.actor.parameters()):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+
+def test_without_a_cost_critic_reading_q_c_is_refused():
+    sac = LagrangianSAC(OBS, ACT, SACConfig(hidden=(16,), batch_size=N), LagrangeConfig(),
+                        -np.ones(ACT), np.ones(ACT), cost_critic=False)
+    with pytest.raises(ValueError, match="no cost critic"):
+        sac.cost_value(torch.zeros(3, OBS))

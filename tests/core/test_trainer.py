@@ -5,11 +5,11 @@ import pytest
 import torch
 
 from cbrlhf_core.algorithms import ALGORITHMS
-from cbrlhf_core.config import preset
+from cbrlhf_core.config import ConfigError, preset
 from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.lower.sac import COST
-from cbrlhf_core.rollout import rollout_clip
+from cbrlhf_core.rollout import rollout_clips
 from cbrlhf_core.trainer import Trainer
 
 
@@ -72,12 +72,12 @@ def held_out_ranking_accuracy(trainer: Trainer, n_pairs: int = 200) -> float:
     env = trainer.env
     rng = np.random.default_rng(123)
 
-    def policy(_obs):
-        return rng.uniform(-1, 1, size=env.action_space.shape)
+    def policy(obs, _noise):
+        return rng.uniform(-1, 1, size=(len(obs), *env.action_space.shape))
 
-    clips = [rollout_clip(env, policy, seed=50_000 + i, clip_length=trainer.cfg.feedback.clip_length,
-                          skip_steps=0, policy_version=0, env_name=trainer.cfg.env)
-             for i in range(2 * n_pairs)]
+    clips = rollout_clips([env], policy, [50_000 + i for i in range(2 * n_pairs)],
+                          clip_length=trainer.cfg.feedback.clip_length, start_max=0,
+                          policy_version=0, env_name=trainer.cfg.env)
     labels = SyntheticOracle().label(
         [TrajectoryPair(clips[2 * i], clips[2 * i + 1], 0, str(i)) for i in range(n_pairs)], 0)
     hits, total = 0, 0
@@ -224,7 +224,7 @@ def test_evaluation_reports_both_policies_and_never_shifts_training():
         cfg.eval.sampled = sampled
         trainer = Trainer(cfg, SyntheticOracle(seed=0))
         runs[sampled] = drop_times(trainer.run())
-        assert trainer.eval_env is not trainer.env
+        assert trainer.eval_envs and trainer.env not in trainer.eval_envs
         trainer.close()
     last = runs[True][-1]
     for key in ("return", "violation_rate", "reward_return", "cost_return"):
@@ -233,3 +233,16 @@ def test_evaluation_reports_both_policies_and_never_shifts_training():
     # the sampled evaluation draws from a generator of its own: training is unchanged
     same = [{k: v for k, v in m.items() if not k.startswith("eval_sampled/")} for m in runs[True]]
     assert same == runs[False]
+
+
+def test_the_last_evaluation_can_take_more_episodes():
+    cfg = tiny("pebble")
+    cfg.eval.episodes, cfg.eval.final_episodes, cfg.eval.every = 2, 5, 1
+    trainer = Trainer(cfg, SyntheticOracle(seed=0))
+    history = trainer.run()
+    trainer.close()
+    counts = [m["eval/episodes"] for m in history]
+    assert counts[:-1] == [2.0] * (len(history) - 1) and counts[-1] == 5.0
+    cfg.eval.final_episodes = -1
+    with pytest.raises(ConfigError, match="final_episodes"):
+        cfg.validate()
