@@ -76,6 +76,10 @@ def inner_pieces(env_name: str) -> dict[str, float]:
         "sac_update": per_call(lambda: trainer.sac.update(batch), 500),
     })
     trainer.close()
+    # PEBBLE's and PARL's SAC: no constraint (before: a cost critic nobody read)
+    unconstrained = trainer_for(env_name, "parl")
+    out["sac_update_unconstrained"] = per_call(lambda: unconstrained.sac.update(batch), 500)
+    unconstrained.close()
     return {k: v * 1e6 for k, v in out.items()}
 
 

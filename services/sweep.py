@@ -42,8 +42,9 @@ class Sweep:
     """How each run uses the cluster: the file's `pipeline:` mapping, over SWEEP_PIPELINE."""
 
     def configs(self) -> list[ExperimentConfig]:
+        """Every cell, seed by seed: a sweep cut short holds whole seeds of the grid."""
         return [self.options.config(env, algo, seed)
-                for algo, env, seed in itertools.product(self.algorithms, self.envs, self.seeds)]
+                for seed, env, algo in itertools.product(self.seeds, self.envs, self.algorithms)]
 
 
 # A sweep's runs differ from one `cbrlhf run` where many runs share a cluster and the

@@ -1,0 +1,20 @@
+# Table 1 at a budget where policies learn: the paper's four algorithms and the ground-truth
+# upper bound (sac-lag: SAC-Lagrangian on the simulator's reward and cost) on the four
+# constrained tasks, 5 seeds, the `medium` preset: 60,000 env steps per run in 12 outer
+# iterations of 5,000, 50 labelled pairs per iteration (600 labels from the synthetic oracle),
+# SAC and the reward and cost models 256x256. Every hyperparameter is the preset's, the same for
+# every algorithm but each algorithm's own switches (cbrlhf_core/algorithms), fixed on seed 100
+# before any of these seeds ran. Curves from 10 evaluation episodes every 2 iterations; the
+# final, reported evaluation takes 100 episodes, as the paper's.
+# `make bench-table1-medium` runs it (resumable) and writes docs/results/table1-medium.md.
+name: table1-medium
+preset: medium
+algorithms: [pebble, safe-rlhf, parl, cb-rlhf, sac-lag]
+envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
+seeds: [0, 1, 2, 3, 4]
+overrides: ["torch_threads=1", "eval.final_episodes=100"]
+concurrency: 2
+pipeline:
+  workers: 1
+  cpus_per_worker: 0.5
+  clips: false
