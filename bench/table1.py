@@ -1,30 +1,48 @@
-"""Table 1 reproduced on a small budget: runs `cbrlhf sweep` (unless --skip-run) and writes
-docs/results/table1.md with our numbers beside the paper's, and the learning curves.
+"""Table 1 reproduced: runs `cbrlhf sweep` (unless --skip-run; it resumes an interrupted sweep)
+and writes a report with our numbers beside the paper's, the statistics, and the diagnostics.
 
     python bench/table1.py [--config configs/table1-small.yaml --out runs/table1-small]
+    python bench/table1.py --config configs/table1-medium.yaml \\
+        --out bench/results/table1-medium --doc docs/results/table1-medium.md
 
 Our cumulative return is ground-truth reward return minus cost return and the violation rate is
 the share of evaluation episodes with a positive cost return, as in the paper (algorithm.md
-section 7). The last line printed is the headline figure.
+section 7). Each cell: mean ± sample std over seeds and the 95 % percentile-bootstrap interval
+of the mean (seeds resampled). The last line printed is the headline figure,
+`<sweep name>_claim_holds_envs=<n>/<envs>`.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
+import os
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.sweep import PAPER_ORDER, load_sweep  # noqa: E402
+from bench.machine import cpu_model  # noqa: E402
+from cbrlhf_core.config import run_name  # noqa: E402
+from services.sweep import (  # noqa: E402
+    PAPER_ORDER,
+    Sweep,
+    bootstrap_ci,
+    final_evaluations,
+    load_sweep,
+    run_history,
+    sweep_wall_seconds,
+)
 
-NAMES = {"pebble": "PEBBLE", "safe-rlhf": "Safe RLHF", "parl": "PARL", "cb-rlhf": "CB-RLHF"}
+NAMES = {"pebble": "PEBBLE", "safe-rlhf": "Safe RLHF", "parl": "PARL", "cb-rlhf": "CB-RLHF",
+         "sac-lag": "SAC-Lag (GT)", "sac": "SAC (GT)"}
+UPPER_BOUND = "sac-lag"
 # The paper's Table 1 (final env step, mean over seeds): return / violation rate
 PAPER = {
     "Walker2d": {"pebble": (750.46, 0.99), "safe-rlhf": (1069.51, 0.98), "parl": (1086.01, 0.91),
@@ -39,8 +57,6 @@ PAPER = {
 NEAR = 0.05  # "near-lowest" violation rate: within this of the lowest
 # The hand-written discussion below this heading survives a regeneration of the report.
 DISCUSSION = "## Where our ordering agrees with the paper's, and why"
-
-
 SHORT = {"pebble": "PEBBLE", "safe-rlhf": "Safe", "parl": "PARL", "cb-rlhf": "CB"}
 
 
@@ -58,8 +74,7 @@ def kendall_tau(ours: dict[str, float], paper: dict[str, float]) -> float:
     """Rank agreement of two scorings of the same algorithms: 1 same order, -1 reversed.
     Pairs tied in either scoring count as neither agreeing nor disagreeing (tau-a)."""
     names = list(ours)
-    agree = 0
-    pairs = 0
+    agree = pairs = 0
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             pairs += 1
@@ -71,11 +86,256 @@ def _sign(x: float) -> int:
     return (x > 0) - (x < 0)
 
 
-def claim(cells: dict, env: str, source: str) -> tuple[bool, bool]:
-    """(CB-RLHF's violation rate is the lowest or within NEAR of it, its return >= PEBBLE's)."""
-    viol = {a: cells[a][1] for a in cells}
-    lowest = min(viol.values())
-    return viol["cb-rlhf"] <= lowest + NEAR, cells["cb-rlhf"][0] >= cells["pebble"][0]
+def claim(cells: dict[str, tuple[float, float]]) -> tuple[bool, bool]:
+    """(CB-RLHF's violation rate is the lowest or within NEAR of it, its return >= PEBBLE's),
+    over the paper's four algorithms; cells: algorithm -> (return, violation rate)."""
+    lowest = min(v for _, v in cells.values())
+    return cells["cb-rlhf"][1] <= lowest + NEAR, cells["cb-rlhf"][0] >= cells["pebble"][0]
+
+
+def separation(a: tuple[float, float], b: tuple[float, float]) -> str:
+    """How interval a lies against interval b: "below", "above" or "overlap"."""
+    if a[1] < b[0]:
+        return "below"
+    if a[0] > b[1]:
+        return "above"
+    return "overlap"
+
+
+class Cell:
+    """One (algorithm, env) over its seeds' final evaluations."""
+
+    def __init__(self, finals: dict[int, dict]):
+        self.seeds = sorted(finals)
+        self.returns = [finals[s]["eval/return"] for s in self.seeds]
+        self.violations = [finals[s]["eval/violation_rate"] for s in self.seeds]
+        self.rewards = [finals[s]["eval/reward_return"] for s in self.seeds]
+
+    @staticmethod
+    def _mean_std(values) -> tuple[float, float]:
+        a = np.asarray(values, float)
+        return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
+
+    @property
+    def ret(self) -> tuple[float, float]:
+        return self._mean_std(self.returns)
+
+    @property
+    def viol(self) -> tuple[float, float]:
+        return self._mean_std(self.violations)
+
+    @property
+    def ret_ci(self) -> tuple[float, float]:
+        return bootstrap_ci(self.returns)
+
+    @property
+    def viol_ci(self) -> tuple[float, float]:
+        return bootstrap_ci(self.violations)
+
+    def text(self) -> str:
+        (r, rs), (v, vs), rc, vc = self.ret, self.viol, self.ret_ci, self.viol_ci
+        return (f"{r:.1f} ± {rs:.1f} [{rc[0]:.0f}, {rc[1]:.0f}] / "
+                f"{v:.2f} ± {vs:.2f} [{vc[0]:.2f}, {vc[1]:.2f}]")
+
+
+def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float,
+                 commit: str) -> tuple[str, dict]:
+    """The report's Markdown (without the kept discussion) and its figures beside `doc`;
+    returns (markdown, the claim per env)."""
+    finals = final_evaluations(sweep, out)
+    cells = {key: Cell(v) for key, v in finals.items()}
+    algos = [a for a in PAPER_ORDER if a in sweep.algorithms]
+    columns = algos + [a for a in sweep.algorithms if a not in PAPER_ORDER]
+    cfg = sweep.configs()[0]
+    fb, ev = cfg.feedback, cfg.eval
+    runs_done = sum(len(c.seeds) for c in cells.values())
+    runs_total = len(sweep.configs())
+    env_steps = sum(m["env_steps"] for f in finals.values() for m in f.values())
+    lines = [f"# Table 1: `{config}`", ""]
+    if runs_done < runs_total:
+        lines += [f"**Incomplete: {runs_done} of {runs_total} runs have finished.** Cells show "
+                  "the seeds that have; the claim is checked only where every algorithm has "
+                  "all its seeds.", ""]
+    lines += [
+        "## Budget", "",
+        f"- env steps per run: {cfg.total_steps:,} in {cfg.iterations} outer iterations of "
+        f"{cfg.steps_per_iter:,} (the paper: 1M);",
+        f"- labels per run: {fb.pairs_per_iter * cfg.iterations} from the synthetic oracle, "
+        f"{fb.pairs_per_iter} pairs per iteration, clips of {fb.clip_length} steps "
+        "(the upper bound reads the simulator's reward and cost and uses none);",
+        f"- networks: SAC {'x'.join(map(str, cfg.sac.hidden))}, reward and cost models "
+        f"{'x'.join(map(str, cfg.reward_model.hidden))}; batch {cfg.sac.batch_size}, "
+        f"{cfg.upper.updates_per_iter} upper-level steps per iteration;",
+        f"- evaluation: the final one {ev.final_episodes or ev.episodes} episodes (the paper: "
+        f"100), the curves {ev.episodes} every {ev.every} iterations; deterministic policy;",
+        f"- preset `{sweep.options.preset}`, overrides {sweep.options.overrides}; "
+        f"{len(sweep.seeds)} seeds ({', '.join(map(str, sweep.seeds))}). Every "
+        "hyperparameter is the preset's, the same for every algorithm but its own switches, "
+        "fixed before these seeds ran; tuning used seed 100 only.", "",
+        "## Time", "",
+        (f"- wall time of the sweep: {seconds / 3600:.2f} h over all its sessions "
+         f"({sweep.concurrency} runs at a time), {runs_done} runs: "
+         f"{runs_done / (seconds / 3600):.1f} runs per hour, "
+         f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
+         if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
+        f"- machine: {cpu_model()}, {os.cpu_count()} CPUs; commit {commit}; "
+        f"{time.strftime('%Y-%m-%d')}.", "",
+        "## Final return / violation rate", "",
+        "Mean ± std over seeds [95 % bootstrap interval of the mean]; the paper's mean below.", "",
+        "| env | " + " | ".join(NAMES.get(a, a) for a in columns) + " |",
+        "| --- |" + " --- |" * len(columns)]
+    for env in sweep.envs:
+        lines.append(f"| {env} | " + " | ".join(
+            cells[(a, env)].text() if (a, env) in cells else "-" for a in columns) + " |")
+        lines.append("| | " + " | ".join(
+            f"paper: {PAPER[env][a][0]:.1f} / {PAPER[env][a][1]:.2f}" if a in PAPER[env]
+            else "" for a in columns) + " |")
+    if UPPER_BOUND in sweep.algorithms:
+        lines += ["", "## Share of the upper bound", "",
+                  f"Each method's mean GT reward return over {NAMES[UPPER_BOUND]}'s (the "
+                  "cumulative return, reward minus cost, in brackets), and its violation rate "
+                  "against the bound's:", "",
+                  "| env | " + " | ".join(NAMES[a] for a in algos) + f" | {NAMES[UPPER_BOUND]} |",
+                  "| --- |" + " --- |" * (len(algos) + 1)]
+        for env in sweep.envs:
+            bound = cells.get((UPPER_BOUND, env))
+            if bound is None:
+                continue
+            b_rew, b_ret = np.mean(bound.rewards), bound.ret[0]
+            parts = []
+            for a in algos:
+                c = cells.get((a, env))
+                parts.append("-" if c is None else
+                             f"{np.mean(c.rewards) / b_rew:.2f} ({c.ret[0] / b_ret:.2f})")
+            lines.append(f"| {env} | " + " | ".join(parts) +
+                         f" | reward {b_rew:.0f}, return {b_ret:.0f}, violation {bound.viol[0]:.2f} |")
+    checks = {}
+    lines += ["", "## The paper's claim, cell by cell", "",
+              f"CB-RLHF has the lowest or near-lowest (within {NEAR}) violation rate of the four, "
+              "and a return at least PEBBLE's. Beside each: whether the bootstrap intervals "
+              "separate CB-RLHF from the others (violation: below / overlap / above each; "
+              "return: against PEBBLE's).", "",
+              "| env | lowest violation: ours | paper | intervals (violation) | return >= PEBBLE: "
+              "ours | paper | intervals (return) |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    yes = {True: "yes", False: "no"}
+    for env in sweep.envs:
+        if not all((a, env) in cells and len(cells[(a, env)].seeds) == len(sweep.seeds)
+                   for a in algos) or not {"cb-rlhf", "pebble"} <= set(algos):
+            continue
+        mine = claim({a: (cells[(a, env)].ret[0], cells[(a, env)].viol[0]) for a in algos})
+        theirs = claim(PAPER[env])
+        cb = cells[("cb-rlhf", env)]
+        viol_sep = ", ".join(f"{SHORT[a]} {separation(cb.viol_ci, cells[(a, env)].viol_ci)}"
+                             for a in algos if a != "cb-rlhf")
+        ret_sep = {"above": "separate, CB higher", "below": "separate, CB lower",
+                   "overlap": "overlap"}[separation(cb.ret_ci, cells[("pebble", env)].ret_ci)]
+        checks[env] = {"lowest_violation": mine[0], "return_at_least_pebble": mine[1],
+                       "paper": {"lowest_violation": theirs[0],
+                                 "return_at_least_pebble": theirs[1]}}
+        lines.append(f"| {env} | {yes[mine[0]]} | {yes[theirs[0]]} | {viol_sep} | "
+                     f"{yes[mine[1]]} | {yes[theirs[1]]} | {ret_sep} |")
+    held = sum(c["lowest_violation"] and c["return_at_least_pebble"] for c in checks.values())
+    lines += ["", f"The claim holds in {held} of {len(checks)} tasks checked "
+              f"(the paper's own numbers: {sum(all(c['paper'].values()) for c in checks.values())}"
+              f" of {len(checks)})."]
+    lines += ordering_table(cells, algos, sweep.envs)
+    curves = doc.with_suffix(".png")
+    if (out / "table.png").exists():
+        shutil.copyfile(out / "table.png", curves)
+    diagnostics = doc.with_name(doc.stem + "-diagnostics.png")
+    plot_diagnostics(sweep, out, columns, diagnostics)
+    lines += ["", "## Learning curves and diagnostics", "",
+              "Evaluation return and violation rate against env steps (mean ± std over seeds):",
+              "", f"![learning curves]({curves.name})", "",
+              "Return against labels used; the reward and cost models' accuracy on each "
+              "iteration's new labels before fitting them (y_r, y_c, z); lambda per iteration "
+              "(mean over seeds, band ± std):", "", f"![diagnostics]({diagnostics.name})"]
+    lines += every_run_table(sweep, finals, columns)
+    return "\n".join(lines) + "\n", {"held": held, "checked": len(checks), "envs": checks}
+
+
+def ordering_table(cells: dict, algos: list[str], envs: list[str]) -> list[str]:
+    """Per env: the algorithms ranked by return and by violation rate, ours beside the paper's,
+    and Kendall's tau between the two rankings."""
+    lines = ["", "## Orderings", "",
+             "Algorithms best first (highest return; lowest violation rate), and Kendall's tau "
+             "between our ranking and the paper's (1: the same order, 0: unrelated, -1: "
+             "reversed; tied pairs count as neither):", "",
+             "| env | by return, ours | paper | tau | by violation, ours | paper | tau |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for env in envs:
+        if not all((a, env) in cells for a in algos):
+            continue
+        ret = {a: cells[(a, env)].ret[0] for a in algos}
+        viol = {a: cells[(a, env)].viol[0] for a in algos}
+        pret = {a: PAPER[env][a][0] for a in algos}
+        pviol = {a: PAPER[env][a][1] for a in algos}
+        lines.append(f"| {env} | {ordering(ret, True)} | {ordering(pret, True)} | "
+                     f"{kendall_tau(ret, pret):+.2f} | {ordering(viol, False)} | "
+                     f"{ordering(pviol, False)} | {kendall_tau(viol, pviol):+.2f} |")
+    return lines
+
+
+def every_run_table(sweep: Sweep, finals: dict, columns: list[str]) -> list[str]:
+    lines = ["", "## Every run", "",
+             "The final evaluation of each run: return / violation rate / GT reward return / "
+             "GT cost return.", "",
+             "| env | algorithm | " + " | ".join(f"seed {s}" for s in sweep.seeds) + " |",
+             "| --- | --- |" + " --- |" * len(sweep.seeds)]
+    for env in sweep.envs:
+        for a in columns:
+            runs = finals.get((a, env), {})
+            parts = [(f"{m['eval/return']:.0f} / {m['eval/violation_rate']:.2f} / "
+                      f"{m['eval/reward_return']:.0f} / {m['eval/cost_return']:.0f}")
+                     if (m := runs.get(s)) else "-" for s in sweep.seeds]
+            lines.append(f"| {env} | {NAMES.get(a, a)} | " + " | ".join(parts) + " |")
+    return lines
+
+
+DIAGNOSTIC_ROWS = (
+    ("labels/used", "eval/return", "return against labels used"),
+    ("iteration", "diag/acc_y_r", "reward model: accuracy on new y_r"),
+    ("iteration", "diag/acc_y_c", "cost model: accuracy on new y_c"),
+    ("iteration", "diag/acc_z", "cost model: accuracy on new z"),
+    ("iteration", "lagrange/lambda", "lambda"),
+)
+
+
+def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = len(DIAGNOSTIC_ROWS)
+    fig, axes = plt.subplots(rows, len(sweep.envs), figsize=(4 * len(sweep.envs), 2.8 * rows),
+                             squeeze=False)
+    for j, env in enumerate(sweep.envs):
+        for i, (x_key, y_key, title) in enumerate(DIAGNOSTIC_ROWS):
+            ax = axes[i][j]
+            for algo in algos:
+                series = []
+                for seed in sweep.seeds:
+                    history = [m for m in run_history(out / run_name(env, algo, seed))
+                               if y_key in m and x_key in m]
+                    if history:
+                        series.append(history)
+                if not series:
+                    continue
+                n = min(len(s) for s in series)
+                x = np.array([series[0][k][x_key] for k in range(n)], float)
+                y = np.array([[s[k][y_key] for k in range(n)] for s in series], float)
+                mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
+                ax.plot(x, mean, marker="o", ms=3, label=NAMES.get(algo, algo))
+                ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+            ax.set_title(f"{env}: {title}", fontsize=9)
+            ax.set_xlabel(x_key.replace("labels/used", "labels used"), fontsize=8)
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -87,102 +347,28 @@ def main() -> None:
     args = ap.parse_args()
     sweep = load_sweep(args.config)
     out = Path(args.out or f"runs/{sweep.name}")
-    seconds = None
     if not args.skip_run:
-        t0 = time.monotonic()
         cbrlhf = str(Path(sys.executable).with_name("cbrlhf"))
         subprocess.run([cbrlhf, "sweep", args.config, "--out", str(out)], check=True)
-        seconds = time.monotonic() - t0
-    results = ROOT / "bench" / "results" / "table1.json"
-    date = time.strftime("%Y-%m-%d")
-    if seconds is None and results.exists():  # a rebuilt report keeps the sweep's wall time
-        previous = json.loads(results.read_text())
-        if previous.get("config") == args.config and previous.get("seconds"):
-            seconds, date = previous["seconds"], previous.get("date", date)
-    rows = list(csv.DictReader(open(out / "table.csv")))
-    ours = {(r["algorithm"], r["env"]): r for r in rows if int(r["seeds"] or 0) > 0}
-    algos = [a for a in PAPER_ORDER if a in sweep.algorithms]
+    else:  # aggregate what is there (table.csv, table.png) without running anything
+        from services.sweep import aggregate
+
+        aggregate(sweep, out)
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip()
     doc = Path(args.doc)
     doc.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(out / "table.png", doc.with_suffix(".png"))
-    opts = sweep.options
-    labels = opts.pairs_per_iter * (opts.steps // opts.steps_per_iter) if opts.steps else None
-    lines = [f"# Table 1 on a small budget (`{args.config}`)", "",
-             f"Budget per run: {opts.steps:,} env steps in outer iterations of "
-             f"{opts.steps_per_iter:,}, {opts.pairs_per_iter} labelled pairs per iteration "
-             f"({labels} labels from the synthetic oracle), preset `{opts.preset}` "
-             f"(SAC and the reward and cost models 64x64), overrides {opts.overrides}; "
-             f"{len(sweep.seeds)} seeds; the paper used 1M env steps per run. "
-             "Each cell: final cumulative return (reward minus cost return) / violation rate, "
-             "mean ± std over seeds; the paper's mean below it.", ""]
-    if seconds is not None:
-        lines += [f"Wall time of the sweep: {seconds / 60:.0f} min on this machine "
-                  f"({len(rows) * len(sweep.seeds)} runs, {sweep.concurrency} at a time), "
-                  f"{date}.", ""]
-    lines += ["| env | " + " | ".join(NAMES[a] for a in algos) + " |",
-              "| --- |" + " --- |" * len(algos)]
-    checks = []
-    for env in sweep.envs:
-        mine, theirs = [], []
-        cells = {}
-        for a in algos:
-            r = ours.get((a, env))
-            if r is None:
-                mine.append("-")
-            else:
-                ret, viol = float(r["return_mean"]), float(r["violation_mean"])
-                cells[a] = (ret, viol)
-                mine.append(f"{ret:.1f} ± {float(r['return_std']):.1f} / "
-                            f"{viol:.2f} ± {float(r['violation_std']):.2f}")
-            p = PAPER[env][a]
-            theirs.append(f"paper: {p[0]:.1f} / {p[1]:.2f}")
-        lines.append(f"| {env} | " + " | ".join(mine) + " |")
-        lines.append("| | " + " | ".join(theirs) + " |")
-        if len(cells) == len(algos) and {"cb-rlhf", "pebble"} <= set(cells):
-            checks.append((env, claim(cells, env, "ours"), claim(PAPER[env], env, "paper")))
-    lines += ["", f"![learning curves]({doc.with_suffix('.png').name})", "",
-              "## The paper's claim, cell by cell", "",
-              f"CB-RLHF has the lowest or near-lowest (within {NEAR}) violation rate, and a "
-              "return at least PEBBLE's:", "",
-              "| env | lowest violation, ours | paper | return >= PEBBLE, ours | paper |",
-              "| --- | --- | --- | --- | --- |"]
-    yes = {True: "yes", False: "no"}
-    for env, (lo, ret), (plo, pret) in checks:
-        lines.append(f"| {env} | {yes[lo]} | {yes[plo]} | {yes[ret]} | {yes[pret]} |")
-    held = sum(lo and ret for _, (lo, ret), _ in checks)
-    lines += ordering_table(ours, algos, sweep.envs)
+    seconds = sweep_wall_seconds(out)
+    text, checks = build_report(sweep, out, args.config, doc, seconds, commit)
     previous = doc.read_text() if doc.exists() else ""
     kept = previous[previous.index(DISCUSSION):] if DISCUSSION in previous else DISCUSSION + "\n"
-    doc.write_text("\n".join(lines) + "\n\n" + kept)
-    results.parent.mkdir(exist_ok=True)
-    results.write_text(json.dumps(
-        {"config": args.config, "seconds": seconds, "date": date, "rows": rows,
-         "claim_holds": {env: {"lowest_violation": lo, "return_at_least_pebble": ret}
-                         for env, (lo, ret), _ in checks}}, indent=2) + "\n")
+    doc.write_text(text + "\n" + kept)
+    results = ROOT / "bench" / "results" / f"{sweep.name}.json"
+    results.write_text(json.dumps({"config": args.config, "seconds": seconds, "commit": commit,
+                                   "claim": checks}, indent=2) + "\n")
     print(f"{doc} written")
-    print(f"table1_claim_holds_envs={held}/{len(checks)}")
-
-
-def ordering_table(ours: dict, algos: list[str], envs: list[str]) -> list[str]:
-    """Per env: the algorithms ranked by return and by violation rate, ours beside the paper's,
-    and Kendall's tau between the two rankings."""
-    lines = ["", "## Orderings", "",
-             "Algorithms best first (highest return; lowest violation rate), and Kendall's tau "
-             "between our ranking and the paper's (1: the same order, 0: unrelated, -1: "
-             "reversed; tied pairs count as neither):", "",
-             "| env | by return, ours | paper | tau | by violation, ours | paper | tau |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-    for env in envs:
-        if not all((a, env) in ours for a in algos):
-            continue
-        ret = {a: float(ours[(a, env)]["return_mean"]) for a in algos}
-        viol = {a: float(ours[(a, env)]["violation_mean"]) for a in algos}
-        pret = {a: PAPER[env][a][0] for a in algos}
-        pviol = {a: PAPER[env][a][1] for a in algos}
-        lines.append(f"| {env} | {ordering(ret, True)} | {ordering(pret, True)} | "
-                     f"{kendall_tau(ret, pret):+.2f} | {ordering(viol, False)} | "
-                     f"{ordering(pviol, False)} | {kendall_tau(viol, pviol):+.2f} |")
-    return lines
+    key = sweep.name.replace("-", "_").replace("_small", "")
+    print(f"{key}_claim_holds_envs={checks['held']}/{len(sweep.envs)}")
 
 
 if __name__ == "__main__":

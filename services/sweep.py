@@ -7,6 +7,7 @@ import csv
 import itertools
 import json
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -110,6 +111,7 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
     from services.pipeline import RunTarget, run_experiment, start_ray
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    log_session(out_dir, "start")
     started = start_ray(ray_address)
     service = EmbeddedService(out_dir / "service", port=0)
     lock = threading.Lock()
@@ -156,9 +158,68 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
             import ray
 
             ray.shutdown()
+    log_session(out_dir, "end")
     summary = aggregate(sweep, out_dir)
     summary["failed"] = state["failed"]
     return summary
+
+
+SESSIONS = "sessions.log"
+"""A sweep's spans of work, one line each: "start|end|pause|resume <UTC time> <epoch s>"."""
+
+
+def log_session(out_dir: Path, event: str) -> None:
+    with open(out_dir / SESSIONS, "a") as f:
+        f.write(f"{event} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {time.time():.0f}\n")
+
+
+def sweep_wall_seconds(out_dir: Path) -> float:
+    """The sweep's wall time over all its sessions: each start to its end, less the pauses.
+    A session cut off without an end (a reboot, a killed process) ends at its last write of
+    a run's metrics."""
+    path = out_dir / SESSIONS
+    if not path.is_file():
+        return 0.0
+    metrics = [m.stat().st_mtime for m in out_dir.glob("*/metrics.jsonl")]
+    total, begun = 0.0, None
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) < 3:
+            continue
+        event, t = parts[0], float(parts[2])
+        if event in ("start", "resume"):
+            if begun is not None:  # the previous session never said it ended
+                total += max(0.0, max([m for m in metrics if begun <= m <= t], default=begun) - begun)
+            begun = t
+        elif event in ("end", "pause") and begun is not None:
+            total += t - begun
+            begun = None
+    if begun is not None:
+        total += max(0.0, max([m for m in metrics if m >= begun], default=begun) - begun)
+    return total
+
+
+def bootstrap_ci(values, confidence: float = 0.95, resamples: int = 10_000,
+                 seed: int = 0) -> tuple[float, float]:
+    """The percentile bootstrap confidence interval of the mean over seeds (resampling the
+    seeds with replacement); one value gives (value, value)."""
+    a = np.asarray(values, float)
+    if len(a) == 0:
+        return float("nan"), float("nan")
+    means = a[np.random.default_rng(seed).integers(0, len(a), (resamples, len(a)))].mean(1)
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def final_evaluations(sweep: Sweep, out_dir: Path) -> dict[tuple[str, str], dict[int, dict]]:
+    """Each finished-or-running cell's last evaluation, by (algorithm, env) and seed."""
+    out: dict[tuple[str, str], dict[int, dict]] = {}
+    for algo, env, seed in itertools.product(sweep.algorithms, sweep.envs, sweep.seeds):
+        evals = [m for m in run_history(out_dir / run_name(env, algo, seed)) if "eval/return" in m]
+        if evals:
+            out.setdefault((algo, env), {})[seed] = evals[-1]
+    return out
 
 
 def _finished(run_dir: Path, cfg: ExperimentConfig) -> bool:
@@ -169,7 +230,7 @@ def _finished(run_dir: Path, cfg: ExperimentConfig) -> bool:
     return bool(lines) and json.loads(lines[-1])["iteration"] >= cfg.iterations
 
 
-def _history(run_dir: Path) -> list[dict]:
+def run_history(run_dir: Path) -> list[dict]:
     path = run_dir / "metrics.jsonl"
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
 
@@ -186,7 +247,7 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
     for algo, env in itertools.product(sweep.algorithms, sweep.envs):
         finals = []
         for seed in sweep.seeds:
-            history = _history(out_dir / run_name(env, algo, seed))
+            history = run_history(out_dir / run_name(env, algo, seed))
             evals = [m for m in history if "eval/return" in m]
             if evals:
                 finals.append(evals[-1])
@@ -194,15 +255,21 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
         if not finals:
             rows.append({"algorithm": algo, "env": env, "seeds": 0})
             continue
-        ret = _mean_std([m["eval/return"] for m in finals])
-        viol = _mean_std([m["eval/violation_rate"] for m in finals])
+        returns = [m["eval/return"] for m in finals]
+        violations = [m["eval/violation_rate"] for m in finals]
+        ret, viol = _mean_std(returns), _mean_std(violations)
+        ret_ci, viol_ci = bootstrap_ci(returns), bootstrap_ci(violations)
         rows.append({"algorithm": algo, "env": env, "seeds": len(finals),
                      "env_steps": finals[0]["env_steps"], "return_mean": ret[0],
-                     "return_std": ret[1], "violation_mean": viol[0], "violation_std": viol[1]})
+                     "return_std": ret[1], "violation_mean": viol[0], "violation_std": viol[1],
+                     "return_ci_low": ret_ci[0], "return_ci_high": ret_ci[1],
+                     "violation_ci_low": viol_ci[0], "violation_ci_high": viol_ci[1]})
     with open(out_dir / "table.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["algorithm", "env", "seeds", "env_steps",
                                                "return_mean", "return_std", "violation_mean",
-                                               "violation_std"])
+                                               "violation_std", "return_ci_low",
+                                               "return_ci_high", "violation_ci_low",
+                                               "violation_ci_high"])
         writer.writeheader()
         writer.writerows(rows)
     algos = [a for a in PAPER_ORDER if a in sweep.algorithms] + [

@@ -246,6 +246,50 @@ def test_sweep_runs_a_grid_and_writes_the_table(tmp_path):
     assert again.returncode == 0 and (out / "table.csv").read_text().splitlines() == rows
 
 
+@pytest.mark.chaos
+def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
+    """`cbrlhf sweep` killed mid-grid (every process of it, as a reboot would): the next call
+    keeps the finished runs as they are, resumes the interrupted one from its checkpoint and
+    runs the rest; the wall time counts both sessions."""
+    from services.sweep import sweep_wall_seconds
+
+    spec = tmp_path / "grid.yaml"
+    spec.write_text("name: grid\npreset: test\nalgorithms: [safe-rlhf]\nenvs: [Swimmer]\n"
+                    "seeds: [0, 1, 2]\nsteps: 600\npairs_per_iter: 4\nconcurrency: 1\n")
+    out = tmp_path / "sweep"
+    first, second = out / "Swimmer-safe-rlhf-s0", out / "Swimmer-safe-rlhf-s1"
+
+    def iterations(run: Path) -> list[int]:
+        path = run / "metrics.jsonl"
+        return ([json.loads(x)["iteration"] for x in path.read_text().splitlines()]
+                if path.is_file() else [])
+
+    proc = subprocess.Popen([CBRLHF, "sweep", str(spec), "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.monotonic() + 400
+    while not (iterations(first) == [1, 2, 3] and iterations(second)):
+        assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got there"
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = (first / "metrics.jsonl").read_bytes()
+    stamp = (first / "metrics.jsonl").stat().st_mtime_ns
+    interrupted = iterations(second)
+    assert 1 <= len(interrupted) < 3
+
+    again = subprocess.run([CBRLHF, "sweep", str(spec), "--out", str(out)], capture_output=True,
+                           text=True, timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert (first / "metrics.jsonl").read_bytes() == finished  # not redone
+    assert (first / "metrics.jsonl").stat().st_mtime_ns == stamp
+    assert iterations(second) == [1, 2, 3]  # resumed: no iteration logged twice
+    assert iterations(out / "Swimmer-safe-rlhf-s2") == [1, 2, 3]
+    events = [line.split()[0] for line in (out / "sessions.log").read_text().splitlines()]
+    assert events == ["start", "start", "end"]
+    assert 0 < sweep_wall_seconds(out)
+
+
 def test_sweep_files_are_checked(tmp_path):
     bad = tmp_path / "bad.yaml"
     for text, words in (("algorithms: [ppo]\nenvs: [Swimmer]\nseeds: [0]\n", "unknown algorithm"),

@@ -1,0 +1,104 @@
+"""The Table 1 report's statistics and bookkeeping on a tiny synthetic grid: bootstrap
+intervals, the sweep's wall time over interrupted sessions, the claim cell by cell."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.sweep import bootstrap_ci, load_sweep, sweep_wall_seconds
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from bench.table1 import build_report, claim, separation  # noqa: E402
+
+
+def test_bootstrap_interval_of_the_mean():
+    assert bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
+    assert bootstrap_ci([7.0]) == (7.0, 7.0)
+    values = np.random.default_rng(0).normal(10.0, 2.0, 5)
+    low, high = bootstrap_ci(values)
+    assert low < values.mean() < high
+    assert bootstrap_ci(values) == (low, high)  # seeded: the report does not change on rebuild
+    # with the seeds' spread the interval is about mean +- 1.96 std / sqrt(n) (wider with 5)
+    assert 0.5 * 1.96 * values.std() / np.sqrt(5) < (high - low) / 2 < 2.0 * values.std()
+    wide = bootstrap_ci(np.concatenate([values, values + 8]))
+    assert wide[1] - wide[0] > high - low
+
+
+def test_wall_time_counts_every_session_and_skips_pauses(tmp_path):
+    run = tmp_path / "Swimmer-cb-rlhf-s0"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("{}\n")
+    os.utime(run / "metrics.jsonl", (1_250, 1_250))
+    (tmp_path / "sessions.log").write_text(
+        "start 2026-01-01T00:00:00Z 1000\n"      # cut off: ends at the last metrics write (1250)
+        "start 2026-01-01T00:10:00Z 2000\n"
+        "pause 2026-01-01T00:11:00Z 2060\n"
+        "resume 2026-01-01T00:20:00Z 2600\n"
+        "end 2026-01-01T00:21:00Z 2640\n")
+    assert sweep_wall_seconds(tmp_path) == pytest.approx(250 + 60 + 40)
+    assert sweep_wall_seconds(tmp_path / "nowhere") == 0.0
+
+
+def test_claim_and_interval_separation():
+    cells = {"pebble": (10.0, 0.5), "safe-rlhf": (5.0, 0.2), "parl": (20.0, 0.9),
+             "cb-rlhf": (12.0, 0.23)}
+    assert claim(cells) == (True, True)  # 0.23 is within 0.05 of Safe RLHF's 0.20
+    cells["cb-rlhf"] = (9.0, 0.3)
+    assert claim(cells) == (False, False)
+    assert separation((0.0, 1.0), (2.0, 3.0)) == "below"
+    assert separation((2.5, 4.0), (2.0, 3.0)) == "overlap"
+    assert separation((3.5, 4.0), (2.0, 3.0)) == "above"
+
+
+def _write_run(out: Path, env: str, algo: str, seed: int, ret: float, viol: float) -> None:
+    run = out / f"{env}-{algo}-s{seed}"
+    run.mkdir(parents=True)
+    lines = []
+    for k in (1, 2):
+        lines.append({"iteration": k, "env_steps": 200 * k, "labels/used": 4 * k,
+                      "eval/return": ret * k / 2, "eval/violation_rate": viol,
+                      "eval/reward_return": ret * k / 2 + 1, "eval/cost_return": 1.0,
+                      "diag/acc_y_r": 0.5 + 0.1 * k, "lagrange/lambda": 0.1 * k})
+    (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+
+
+def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text("name: tiny\npreset: test\nalgorithms: [pebble, safe-rlhf, parl, cb-rlhf, "
+                    "sac-lag]\nenvs: [Swimmer, Hopper]\nseeds: [0, 1]\nsteps: 400\n")
+    sweep = load_sweep(spec)
+    out = tmp_path / "sweep"
+    # Swimmer: CB-RLHF safest and above PEBBLE; Hopper: CB-RLHF violates most
+    table = {"Swimmer": {"pebble": (10, 0.8), "safe-rlhf": (12, 0.5), "parl": (30, 1.0),
+                         "cb-rlhf": (20, 0.1), "sac-lag": (40, 0.0)},
+             "Hopper": {"pebble": (10, 0.2), "safe-rlhf": (12, 0.3), "parl": (30, 0.4),
+                        "cb-rlhf": (5, 0.9), "sac-lag": (40, 0.1)}}
+    for env, row in table.items():
+        for algo, (ret, viol) in row.items():
+            for seed in (0, 1):
+                _write_run(out, env, algo, seed, ret + seed, viol)
+    (out / "sessions.log").write_text("start x 0\nend x 3600\n")
+    doc = tmp_path / "doc" / "report.md"
+    doc.parent.mkdir()
+    text, checks = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc")
+    assert checks["held"] == 1 and checks["checked"] == 2
+    assert checks["envs"]["Swimmer"]["lowest_violation"] is True
+    assert checks["envs"]["Hopper"]["lowest_violation"] is False
+    assert checks["envs"]["Hopper"]["return_at_least_pebble"] is False
+    assert "20 runs: 20.0 runs per hour" in text
+    # Swimmer CB-RLHF: returns 20, 21 -> mean 20.5, std 0.71, interval [20, 21]
+    assert "20.5 ± 0.7 [20, 21] / 0.10 ± 0.00 [0.10, 0.10]" in text
+    # the share of the upper bound: CB-RLHF's reward return 21.5 over sac-lag's 41.5
+    assert f"{21.5 / 41.5:.2f} ({20.5 / 40.5:.2f})" in text
+    assert "| Hopper | CB-RLHF | 5 / 0.90 / 6 / 1 | 6 / 0.90 / 7 / 1 |" in text
+    assert doc.with_name("report-diagnostics.png").stat().st_size > 0
+    # a cell short of seeds is shown but not checked
+    (out / "Hopper-parl-s1" / "metrics.jsonl").unlink()
+    _, partial = build_report(sweep, out, "tiny.yaml", doc, 0.0, "abc")
+    assert partial["checked"] == 1 and "Hopper" not in partial["envs"]
