@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-sac-learning bench-learning lint clean
+.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -72,6 +72,12 @@ bench-learning: install
 # Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
 bench-table1: install
 	$(PY) bench/table1.py
+
+# Table 1 at the medium budget: configs/table1-medium.yaml, 100 runs (hours on 2 cores; run it
+# again after an interruption and it resumes), report in docs/results/table1-medium.md
+bench-table1-medium: install
+	$(PY) bench/table1.py --config configs/table1-medium.yaml --out bench/results/table1-medium \
+		--doc docs/results/table1-medium.md
 
 lint: install
 	$(VENV)/bin/ruff check cbrlhf_core services tests bench
