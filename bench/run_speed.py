@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -21,6 +20,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.machine import describe  # noqa: E402
 from cbrlhf_core.config import build_config  # noqa: E402
 from cbrlhf_core.feedback.oracle import SyntheticOracle  # noqa: E402
 from cbrlhf_core.trainer import Trainer  # noqa: E402
@@ -118,7 +118,7 @@ def main() -> None:
     torch.set_num_threads(1)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
                             capture_output=True, text=True).stdout.strip()
-    result = {"meta": {"env": args.env, "commit": commit, "cpu": platform.processor() or "?",
+    result = {"meta": {**describe(), "env": args.env, "commit": commit,
                        "torch": torch.__version__, "threads": 1},
               "per_env_step_us": inner_pieces(args.env), **clips_and_evaluation(args.env),
               "upper_s": {a: upper_level(args.env, a)
@@ -127,7 +127,8 @@ def main() -> None:
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     step = result["per_env_step_us"]
-    print(f"inner loop per env step: {sum(step.values()):.0f} us "
+    one_step = sum(v for k, v in step.items() if k != "sac_update_unconstrained")
+    print(f"inner loop per env step (cb-rlhf): {one_step:.0f} us "
           f"(SAC update {step['sac_update']:.0f}); clips {result['clips_s']:.1f} s "
           f"({result['clip_env_steps']} env steps); evaluation {result['evaluation_s']:.1f} s; "
           f"upper {', '.join(f'{a} {t:.1f} s' for a, t in result['upper_s'].items())}")
