@@ -34,9 +34,11 @@ from services.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
     bootstrap_ci,
+    env_steps_done,
     final_evaluations,
     load_sweep,
     run_history,
+    sweep_commits,
     sweep_wall_seconds,
 )
 
@@ -150,7 +152,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     fb, ev = cfg.feedback, cfg.eval
     runs_done = sum(len(c.seeds) for c in cells.values())
     runs_total = len(sweep.configs())
-    env_steps = sum(m["env_steps"] for f in finals.values() for m in f.values())
+    env_steps = env_steps_done(sweep, out)
     lines = [f"# Table 1: `{config}`", ""]
     if runs_done < runs_total:
         lines += [f"**Incomplete: {runs_done} of {runs_total} runs have finished.** Cells show "
@@ -178,7 +180,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
          f"{runs_done / (seconds / 3600):.1f} runs per hour, "
          f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
          if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
-        f"- machine: {cpu_model()}, {os.cpu_count()} CPUs; commit {commit}; "
+        f"- machine: {cpu_model()}, {os.cpu_count()} CPUs; the runs ran at commit "
+        f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",
         "## Final return / violation rate", "",
         "Mean ± std over seeds [95 % bootstrap interval of the mean]; the paper's mean below.", "",

@@ -169,8 +169,33 @@ SESSIONS = "sessions.log"
 
 
 def log_session(out_dir: Path, event: str) -> None:
+    """One line of sessions.log; a start names the commit of the code that runs, if known."""
+    line = f"{event} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {time.time():.0f}"
+    if event == "start":
+        import subprocess
+
+        try:
+            commit = subprocess.run(["git", "-C", str(Path(__file__).resolve().parent),
+                                     "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            commit = ""
+        line += f" commit {commit}" if commit else ""
     with open(out_dir / SESSIONS, "a") as f:
-        f.write(f"{event} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {time.time():.0f}\n")
+        f.write(line + "\n")
+
+
+def sweep_commits(out_dir: Path) -> list[str]:
+    """The commits the sweep's sessions ran, in order, as sessions.log names them."""
+    path = out_dir / SESSIONS
+    commits: list[str] = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        parts = line.split()
+        if parts and parts[0] == "start" and "commit" in parts:
+            commit = parts[parts.index("commit") + 1] if parts.index("commit") + 1 < len(parts) else ""
+            if commit and commit not in commits:
+                commits.append(commit)
+    return commits
 
 
 def sweep_wall_seconds(out_dir: Path) -> float:
@@ -213,13 +238,23 @@ def bootstrap_ci(values, confidence: float = 0.95, resamples: int = 10_000,
 
 
 def final_evaluations(sweep: Sweep, out_dir: Path) -> dict[tuple[str, str], dict[int, dict]]:
-    """Each finished-or-running cell's last evaluation, by (algorithm, env) and seed."""
+    """The final evaluation of each finished run, by (algorithm, env) and seed."""
     out: dict[tuple[str, str], dict[int, dict]] = {}
-    for algo, env, seed in itertools.product(sweep.algorithms, sweep.envs, sweep.seeds):
-        evals = [m for m in run_history(out_dir / run_name(env, algo, seed)) if "eval/return" in m]
-        if evals:
-            out.setdefault((algo, env), {})[seed] = evals[-1]
+    for cfg in sweep.configs():
+        run_dir = out_dir / cfg.run_name
+        if _finished(run_dir, cfg):
+            final = run_history(run_dir)[-1]  # the last iteration is always evaluated
+            out.setdefault((cfg.algorithm, cfg.env), {})[cfg.seed] = final
     return out
+
+
+def env_steps_done(sweep: Sweep, out_dir: Path) -> int:
+    """Env steps of training logged by every run of the sweep, finished or not."""
+    total = 0
+    for cfg in sweep.configs():
+        history = run_history(out_dir / cfg.run_name)
+        total += history[-1]["env_steps"] if history else 0
+    return total
 
 
 def _finished(run_dir: Path, cfg: ExperimentConfig) -> bool:

@@ -285,8 +285,9 @@ def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
     assert (first / "metrics.jsonl").stat().st_mtime_ns == stamp
     assert iterations(second) == [1, 2, 3]  # resumed: no iteration logged twice
     assert iterations(out / "Swimmer-safe-rlhf-s2") == [1, 2, 3]
-    events = [line.split()[0] for line in (out / "sessions.log").read_text().splitlines()]
-    assert events == ["start", "start", "end"]
+    sessions = (out / "sessions.log").read_text().splitlines()
+    assert [line.split()[0] for line in sessions] == ["start", "start", "end"]
+    assert "commit" in sessions[0]  # the code each session ran
     assert 0 < sweep_wall_seconds(out)
 
 

@@ -83,7 +83,7 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
         for algo, (ret, viol) in row.items():
             for seed in (0, 1):
                 _write_run(out, env, algo, seed, ret + seed, viol)
-    (out / "sessions.log").write_text("start x 0\nend x 3600\n")
+    (out / "sessions.log").write_text("start x 0 commit 1234abc\nend x 3600\n")
     doc = tmp_path / "doc" / "report.md"
     doc.parent.mkdir()
     text, checks = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc")
@@ -92,13 +92,17 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert checks["envs"]["Hopper"]["lowest_violation"] is False
     assert checks["envs"]["Hopper"]["return_at_least_pebble"] is False
     assert "20 runs: 20.0 runs per hour" in text
+    assert "the runs ran at commit 1234abc, the report was built at abc" in text
     # Swimmer CB-RLHF: returns 20, 21 -> mean 20.5, std 0.71, interval [20, 21]
     assert "20.5 ± 0.7 [20, 21] / 0.10 ± 0.00 [0.10, 0.10]" in text
     # the share of the upper bound: CB-RLHF's reward return 21.5 over sac-lag's 41.5
     assert f"{21.5 / 41.5:.2f} ({20.5 / 40.5:.2f})" in text
     assert "| Hopper | CB-RLHF | 5 / 0.90 / 6 / 1 | 6 / 0.90 / 7 / 1 |" in text
     assert doc.with_name("report-diagnostics.png").stat().st_size > 0
-    # a cell short of seeds is shown but not checked
-    (out / "Hopper-parl-s1" / "metrics.jsonl").unlink()
-    _, partial = build_report(sweep, out, "tiny.yaml", doc, 0.0, "abc")
+    # a run still going counts for the throughput, not in the table; its cell is not checked
+    metrics = out / "Hopper-parl-s1" / "metrics.jsonl"
+    metrics.write_text(metrics.read_text().splitlines()[0] + "\n")
+    text, partial = build_report(sweep, out, "tiny.yaml", doc, 3600.0, "abc")
     assert partial["checked"] == 1 and "Hopper" not in partial["envs"]
+    assert "Incomplete: 19 of 20 runs have finished" in text
+    assert "19 runs: 19.0 runs per hour" in text and f"{(19 * 400 + 200) / 3600:.0f} env steps/s" in text
