@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import cpu_model  # noqa: E402
+from cbrlhf_core.algorithms import ALGORITHMS  # noqa: E402
 from cbrlhf_core.config import run_name  # noqa: E402
 from services.sweep import (  # noqa: E402
     PAPER_ORDER,
@@ -314,10 +315,20 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
     rows = len(DIAGNOSTIC_ROWS)
     fig, axes = plt.subplots(rows, len(sweep.envs), figsize=(4 * len(sweep.envs), 2.8 * rows),
                              squeeze=False)
+    colour = {algo: f"C{i}" for i, algo in enumerate(algos)}  # one per algorithm in every panel
     for j, env in enumerate(sweep.envs):
         for i, (x_key, y_key, title) in enumerate(DIAGNOSTIC_ROWS):
             ax = axes[i][j]
             for algo in algos:
+                if x_key == "labels/used" and not ALGORITHMS[algo].uses_labels:
+                    # an upper bound uses no labels: its final return as a line across
+                    finals = [h[-1][y_key] for seed in sweep.seeds
+                              if (h := [m for m in run_history(out / run_name(env, algo, seed))
+                                        if y_key in m])]
+                    if finals:
+                        ax.axhline(np.mean(finals), color=colour[algo], ls="--", lw=1,
+                                   label=f"{NAMES.get(algo, algo)}, final")
+                    continue
                 series = []
                 for seed in sweep.seeds:
                     history = [m for m in run_history(out / run_name(env, algo, seed))
@@ -330,8 +341,8 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
                 x = np.array([series[0][k][x_key] for k in range(n)], float)
                 y = np.array([[s[k][y_key] for k in range(n)] for s in series], float)
                 mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
-                ax.plot(x, mean, marker="o", ms=3, label=NAMES.get(algo, algo))
-                ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+                ax.plot(x, mean, marker="o", ms=3, color=colour[algo], label=NAMES.get(algo, algo))
+                ax.fill_between(x, mean - std, mean + std, color=colour[algo], alpha=0.2)
             ax.set_title(f"{env}: {title}", fontsize=9)
             ax.set_xlabel(x_key.replace("labels/used", "labels used"), fontsize=8)
             ax.grid(alpha=0.3)
