@@ -185,7 +185,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",
         "## Final return / violation rate", "",
-        "Mean ± std over seeds [95 % bootstrap interval of the mean]; the paper's mean below.", "",
+        "Mean ± sample std (n - 1) over seeds [95 % percentile-bootstrap interval of the mean, "
+        "10,000 resamples of the seeds]; the paper's mean below.", "",
         "| env | " + " | ".join(NAMES.get(a, a) for a in columns) + " |",
         "| --- |" + " --- |" * len(columns)]
     for env in sweep.envs:
