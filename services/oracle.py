@@ -32,22 +32,33 @@ def answer(oracle: SyntheticOracle, leased: dict):
 def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
                experiment: int | None = None, max_labels: int | None = None,
                idle_exit_s: float | None = None, poll_s: float | None = None,
+               max_poll_s: float | None = None,
                on_label: Callable[[dict], None] | None = None,
                should_stop: Callable[[], bool] = lambda: False, delay_s: float = 0.0) -> int:
     """Label pending queries until `max_labels` are given, nothing was pending for `idle_exit_s`
-    seconds, or `should_stop()`; returns the number of labels given. `delay_s`: seconds spent
-    on each pair before answering, as a person watching the clips would (a slow annotator)."""
+    seconds, or `should_stop()`; returns the number of labels given. With nothing pending it
+    asks again after `poll_s` (default: the service's `retry_after_s`), and with `max_poll_s`
+    the wait doubles with each empty answer up to that bound, back to `poll_s` after a label:
+    a trainer's queries come in bursts, and every empty ask costs the service a request.
+    `delay_s`: seconds spent on each pair before answering, as a person watching the clips
+    would (a slow annotator)."""
     oracle = SyntheticOracle(teacher, seed=seed)
     given = 0
     idle_since = time.monotonic()
+    empty = 0  # empty answers since the last label
     while not should_stop() and (max_labels is None or given < max_labels):
         nxt = client.next_query(experiment)
         leased = nxt["query"]
         if leased is None:
             if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
                 break
-            time.sleep(poll_s if poll_s is not None else nxt["retry_after_s"])
+            wait = poll_s if poll_s is not None else nxt["retry_after_s"]
+            if max_poll_s is not None:
+                wait = min(wait * 2 ** min(empty, 30), max(max_poll_s, wait))
+            empty += 1
+            time.sleep(wait)
             continue
+        empty = 0
         lab = answer(oracle, leased)
         if delay_s > 0:
             time.sleep(delay_s)

@@ -144,3 +144,46 @@ def _traj(exp: int, tau: Trajectory, key: str) -> dict:
                 length=len(tau), reward_return=float(tau.rewards.sum()),
                 cost_return=float(tau.costs.sum()), rewards=[float(x) for x in tau.rewards],
                 costs=[float(x) for x in tau.costs])
+
+
+def test_an_idle_oracle_backs_off_and_still_answers_a_new_burst(server):
+    """While nothing is pending the oracle's wait doubles up to max_poll_s (fewer empty asks
+    of the service); queries that then arrive are answered within about that bound."""
+    import time
+
+    admin = LabelingClient(server, ADMIN_TOKEN)
+    exp = admin.create_experiment("backoff", "Swimmer", "parl")["id"]
+    trainer = LabelingClient(server, admin.create_account("trainer-b", "trainer")["token"])
+
+    class CountingClient(LabelingClient):  # the real client, counting its asks
+        asks = 0
+
+        def next_query(self, experiment_id=None):
+            CountingClient.asks += 1
+            return super().next_query(experiment_id)
+
+    oracle = CountingClient(server, admin.create_account("oracle-b", "oracle")["token"])
+    done = threading.Event()
+    worker = threading.Thread(target=run_oracle, args=(oracle, teacher_from_names(["rational"])),
+                              kwargs={"experiment": exp, "poll_s": 0.05, "max_poll_s": 0.4,
+                                      "should_stop": done.is_set}, daemon=True)
+    worker.start()
+    time.sleep(2.0)
+    idle_asks = CountingClient.asks
+    # 0.05, 0.1, 0.2, 0.4, 0.4, ... s: about 7 asks in 2 s, where a fixed 0.05 s would make 40
+    assert 3 <= idle_asks <= 12, idle_asks
+    pairs = random_pairs(6, 1, np.random.default_rng(3))
+    queries = []
+    for p in pairs:
+        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_key}/0"))["id"]
+        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_key}/1"))["id"]
+        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_key,
+                        "traj0_id": t0, "traj1_id": t1})
+    trainer.create_queries(queries)
+    asked = time.monotonic()
+    while len(trainer.labels_since(exp, 0)["labels"]) < len(pairs):
+        assert time.monotonic() - asked < 5, "the burst was not answered"
+        time.sleep(0.05)
+    done.set()
+    worker.join(5)
+    assert time.monotonic() - asked < 0.4 + 2.0  # the backed-off wait, plus the answering
