@@ -493,8 +493,12 @@ def sweep(
         progress.update(task, completed=state["done"], status=active + failed)
 
     started = time.monotonic()
-    with progress:
-        summary = run_sweep(spec, out_dir, ray_address, on_update)
+    try:
+        with progress:
+            summary = run_sweep(spec, out_dir, ray_address, on_update)
+    except KeyboardInterrupt:
+        _fail(f"interrupted: finished runs are kept and the others resume from their last "
+              f"checkpoint when you run `cbrlhf sweep {config} --out {out_dir}` again", code=130)
     console.print(summary["markdown"])
     console.print(f"{out_dir / 'table.md'}  {out_dir / 'table.csv'}  {out_dir / 'table.png'}  "
                   f"(wall time {time.monotonic() - started:.0f} s)")

@@ -30,6 +30,10 @@ class SweepError(ValueError):
     """A sweep file that cannot be run; the message says what to change."""
 
 
+class SweepInterrupted(Exception):
+    """Raised inside a running cell when the sweep is being stopped."""
+
+
 @dataclass
 class Sweep:
     name: str
@@ -106,7 +110,11 @@ def load_sweep(path: str | Path) -> Sweep:
 
 def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
               on_update: Callable[[dict], None] = lambda s: None) -> dict:
-    """Run every cell (those already finished in `out_dir` are kept); returns the summary."""
+    """Run every cell (those already finished in `out_dir` are kept); returns the summary.
+
+    Ctrl-C (KeyboardInterrupt) stops the sweep: no new cell starts, the running ones stop
+    where their last checkpoint left them (nothing is marked failed), and the interrupt is
+    raised again; the same call later resumes them."""
     from services.labeling.embedded import EmbeddedService
     from services.pipeline import RunTarget, run_experiment, start_ray
 
@@ -115,7 +123,9 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
     started = start_ray(ray_address)
     service = EmbeddedService(out_dir / "service", port=0)
     lock = threading.Lock()
+    stopping = threading.Event()
     state: dict = {"done": 0, "failed": {}, "active": {}, "total": 0}
+    pool = ThreadPoolExecutor(max_workers=sweep.concurrency)
     try:
         cells = sweep.configs()
         state["total"] = len(cells)
@@ -123,6 +133,8 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
         def one(cfg: ExperimentConfig) -> None:
             name = cfg.run_name
             run_dir = out_dir / name
+            if stopping.is_set():
+                return
             if _finished(run_dir, cfg):
                 with lock:
                     state["done"] += 1
@@ -130,6 +142,8 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                 return
 
             def progress(p: dict) -> None:
+                if stopping.is_set():  # the run's own cleanup ends its actors, Ray still up
+                    raise SweepInterrupted(name)
                 with lock:
                     state["active"][name] = ("queued" if p.get("waiting") else
                                              f"{p['iteration']}/{p['iterations']}")
@@ -139,7 +153,10 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                 run_experiment(cfg, run_dir, RunTarget(api=service.url, token=service.admin_token,
                                                        teacher=cfg.feedback.teacher),
                                sweep.pipeline, on_progress=progress)
+                (run_dir / "error.txt").unlink(missing_ok=True)  # an earlier attempt's
             except Exception as exc:  # noqa: BLE001 - one failed cell does not stop the grid
+                if stopping.is_set():  # interrupted, not failed: it resumes next time
+                    return
                 text = str(exc).strip() or type(exc).__name__
                 (run_dir / "error.txt").write_text(text + "\n")
                 with lock:
@@ -150,15 +167,21 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                     state["done"] += 1
                 on_update(dict(state))
 
-        with ThreadPoolExecutor(max_workers=sweep.concurrency) as pool:
-            list(pool.map(one, cells))
+        futures = [pool.submit(one, cfg) for cfg in cells]
+        for future in futures:
+            future.result()
+    except KeyboardInterrupt:
+        stopping.set()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
     finally:
+        pool.shutdown(wait=True)  # interrupted: the running cells stop at their next progress
         service.stop()
         if started:
             import ray
 
             ray.shutdown()
-    log_session(out_dir, "end")
+        log_session(out_dir, "end")
     summary = aggregate(sweep, out_dir)
     summary["failed"] = state["failed"]
     return summary

@@ -247,10 +247,12 @@ def test_sweep_runs_a_grid_and_writes_the_table(tmp_path):
 
 
 @pytest.mark.chaos
-def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
-    """`cbrlhf sweep` killed mid-grid (every process of it, as a reboot would): the next call
-    keeps the finished runs as they are, resumes the interrupted one from its checkpoint and
-    runs the rest; the wall time counts both sessions."""
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
+def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path, how):
+    """`cbrlhf sweep` killed mid-grid (SIGKILL to every process of it, as a reboot would) or
+    interrupted (Ctrl-C: SIGINT to its process group): the next call keeps the finished runs
+    as they are, resumes the interrupted one from its checkpoint and runs the rest; the wall
+    time counts both sessions. Ctrl-C says how to resume and marks nothing failed."""
     from services.sweep import sweep_wall_seconds
 
     spec = tmp_path / "grid.yaml"
@@ -265,14 +267,17 @@ def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
                 if path.is_file() else [])
 
     proc = subprocess.Popen([CBRLHF, "sweep", str(spec), "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     deadline = time.monotonic() + 400
     while not (iterations(first) == [1, 2, 3] and iterations(second)):
         assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got there"
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    os.killpg(proc.pid, getattr(signal, how))
+    _, err = proc.communicate(timeout=120)
+    if how == "SIGINT":
+        assert proc.returncode == 130 and "resume" in err and "Traceback" not in err, err
+        assert not list(out.glob("*/error.txt"))  # interrupted, not failed
     finished = (first / "metrics.jsonl").read_bytes()
     stamp = (first / "metrics.jsonl").stat().st_mtime_ns
     interrupted = iterations(second)
@@ -286,7 +291,8 @@ def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
     assert iterations(second) == [1, 2, 3]  # resumed: no iteration logged twice
     assert iterations(out / "Swimmer-safe-rlhf-s2") == [1, 2, 3]
     sessions = (out / "sessions.log").read_text().splitlines()
-    assert [line.split()[0] for line in sessions] == ["start", "start", "end"]
+    ends = ["end"] if how == "SIGINT" else []
+    assert [line.split()[0] for line in sessions] == ["start", *ends, "start", "end"]
     assert "commit" in sessions[0]  # the code each session ran
     assert 0 < sweep_wall_seconds(out)
 
