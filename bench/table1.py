@@ -198,8 +198,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     if UPPER_BOUND in sweep.algorithms:
         lines += ["", "## Share of the upper bound", "",
                   f"Each method's mean GT reward return over {NAMES[UPPER_BOUND]}'s (the "
-                  "cumulative return, reward minus cost, in brackets), and its violation rate "
-                  "against the bound's:", "",
+                  "cumulative return, reward minus cost, in brackets; n/a where the bound's is "
+                  "not positive), and the bound's own figures:", "",
                   "| env | " + " | ".join(NAMES[a] for a in algos) + f" | {NAMES[UPPER_BOUND]} |",
                   "| --- |" + " --- |" * (len(algos) + 1)]
         for env in sweep.envs:
@@ -207,11 +207,15 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
             if bound is None:
                 continue
             b_rew, b_ret = np.mean(bound.rewards), bound.ret[0]
+
+            def share(value: float, of: float) -> str:  # a share of a bound <= 0 means nothing
+                return f"{value / of:.2f}" if of > 0 else "n/a"
+
             parts = []
             for a in algos:
                 c = cells.get((a, env))
                 parts.append("-" if c is None else
-                             f"{np.mean(c.rewards) / b_rew:.2f} ({c.ret[0] / b_ret:.2f})")
+                             f"{share(np.mean(c.rewards), b_rew)} ({share(c.ret[0], b_ret)})")
             lines.append(f"| {env} | " + " | ".join(parts) +
                          f" | reward {b_rew:.0f}, return {b_ret:.0f}, violation {bound.viol[0]:.2f} |")
     checks = {}
