@@ -113,13 +113,7 @@ def test_concurrent_annotators_never_share_a_query(server):
     trainer = LabelingClient(server, admin.create_account("trainer", "trainer")["token"])
     n = 80
     pairs = random_pairs(n, 1, np.random.default_rng(1))
-    queries = []
-    for p in pairs:
-        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_key}/0"))["id"]
-        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_key}/1"))["id"]
-        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_key,
-                        "traj0_id": t0, "traj1_id": t1})
-    trainer.create_queries(queries)
+    _ask(trainer, exp, pairs)
     clients = [LabelingClient(server, admin.create_account(f"o{i}", "oracle")["token"])
                for i in range(12)]
     counts = [0] * len(clients)
@@ -137,6 +131,17 @@ def test_concurrent_annotators_never_share_a_query(server):
     assert len(labels) == n and sum(counts) == n  # every 2xx answer stored, once
     assert sorted(lab["seq"] for lab in labels) == list(range(1, n + 1))
     assert sum(c > 0 for c in counts) >= 2  # the work was shared
+
+
+def _ask(trainer: LabelingClient, exp: int, pairs: list[TrajectoryPair]) -> None:
+    """Register the pairs' clips and queue them as queries of iteration 1."""
+    queries = []
+    for p in pairs:
+        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_key}/0"))["id"]
+        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_key}/1"))["id"]
+        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_key,
+                        "traj0_id": t0, "traj1_id": t1})
+    trainer.create_queries(queries)
 
 
 def _traj(exp: int, tau: Trajectory, key: str) -> dict:
@@ -173,13 +178,7 @@ def test_an_idle_oracle_backs_off_and_still_answers_a_new_burst(server):
     # 0.05, 0.1, 0.2, 0.4, 0.4, ... s: about 7 asks in 2 s, where a fixed 0.05 s would make 40
     assert 3 <= idle_asks <= 12, idle_asks
     pairs = random_pairs(6, 1, np.random.default_rng(3))
-    queries = []
-    for p in pairs:
-        t0 = trainer.register_trajectory(**_traj(exp, p.tau0, f"{p.pair_key}/0"))["id"]
-        t1 = trainer.register_trajectory(**_traj(exp, p.tau1, f"{p.pair_key}/1"))["id"]
-        queries.append({"experiment_id": exp, "iteration": 1, "pair_key": p.pair_key,
-                        "traj0_id": t0, "traj1_id": t1})
-    trainer.create_queries(queries)
+    _ask(trainer, exp, pairs)
     asked = time.monotonic()
     while len(trainer.labels_since(exp, 0)["labels"]) < len(pairs):
         assert time.monotonic() - asked < 5, "the burst was not answered"
