@@ -38,6 +38,7 @@ from services.sweep import (  # noqa: E402
     env_steps_done,
     final_evaluations,
     load_sweep,
+    mean_std,
     run_history,
     sweep_commits,
     sweep_wall_seconds,
@@ -114,18 +115,13 @@ class Cell:
         self.violations = [finals[s]["eval/violation_rate"] for s in self.seeds]
         self.rewards = [finals[s]["eval/reward_return"] for s in self.seeds]
 
-    @staticmethod
-    def _mean_std(values) -> tuple[float, float]:
-        a = np.asarray(values, float)
-        return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
-
     @property
     def ret(self) -> tuple[float, float]:
-        return self._mean_std(self.returns)
+        return mean_std(self.returns)
 
     @property
     def viol(self) -> tuple[float, float]:
-        return self._mean_std(self.violations)
+        return mean_std(self.violations)
 
     @property
     def ret_ci(self) -> tuple[float, float]:

@@ -30,6 +30,13 @@ def make_experiment_env(cfg: ExperimentConfig, **kwargs) -> ConstrainedEnv:
     return make_env(cfg.env, cfg.cost.spec(cfg.env), max_episode_steps=cfg.episode_steps, **kwargs)
 
 
+def grow_lanes(envs: list[ConstrainedEnv], tasks: int, cfg: ExperimentConfig) -> list:
+    """`envs` with simulators added, up to one per task and at most LANES (made on first use)."""
+    while len(envs) < min(tasks, LANES):
+        envs.append(make_experiment_env(cfg))
+    return envs
+
+
 def actor_policy(actor: torch.nn.Module) -> BatchPolicy:
     """The actor as a batched policy: sampled with the rows' noise, its mean without."""
     device = next(actor.parameters()).device
@@ -61,7 +68,8 @@ def run_lockstep(envs: Sequence[ConstrainedEnv], tasks: Sequence[Lockstep],
                  policy: BatchPolicy) -> None:
     """Run every task, up to len(envs) at a time, with one policy call per step for all the
     running ones; a simulator that finishes its task takes the next. A task's result does not
-    depend on its neighbours (the policy computes each row alone)."""
+    depend on its neighbours (the policy computes each row alone). The tasks of one call all
+    sample (noise) or all take the mean."""
     queue = iter(tasks)
     running: dict[int, tuple[Lockstep, np.ndarray]] = {}
 
@@ -75,9 +83,8 @@ def run_lockstep(envs: Sequence[ConstrainedEnv], tasks: Sequence[Lockstep],
     while running:
         lanes = list(running)
         obs = np.stack([running[lane][1] for lane in lanes])
-        with_noise = [running[lane][0] for lane in lanes if running[lane][0].noise is not None]
-        noise = (np.stack([t.noise[t.steps] for t in with_noise])
-                 if len(with_noise) == len(lanes) else None)
+        noise = None if tasks[0].noise is None else np.stack(
+            [task.noise[task.steps] for task, _ in map(running.get, lanes)])
         actions = policy(obs, noise)
         for lane, action in zip(lanes, actions):
             task = running[lane][0]
@@ -181,9 +188,8 @@ class LocalRollout:
                  seeds: Sequence[int]) -> list[Trajectory]:
         self.actor.load_state_dict(actor_state)
         fb = self.cfg.feedback
-        while len(self._lanes) < min(len(seeds), LANES):
-            self._lanes.append(make_experiment_env(self.cfg))
-        return rollout_clips(self._lanes, actor_policy(self.actor), seeds,
+        return rollout_clips(grow_lanes(self._lanes, len(seeds), self.cfg),
+                             actor_policy(self.actor), seeds,
                              clip_length=fb.clip_length,
                              start_max=fb.start_max(self.cfg.episode_steps),
                              policy_version=policy_version, env_name=self.cfg.env,

@@ -41,7 +41,7 @@ from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
 from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
-from cbrlhf_core.rollout import LANES, LocalRollout, actor_policy, make_experiment_env
+from cbrlhf_core.rollout import LocalRollout, actor_policy, grow_lanes, make_experiment_env
 from cbrlhf_core.upper.rollout_scores import clip_score_sums, select_points
 from cbrlhf_core.upper.steps import make_upper_step
 from cbrlhf_core.upper.successor import SuccessorCritic, last_layer_params, successor_score_sums
@@ -448,8 +448,7 @@ class Trainer:
         ev, seed = self.cfg.eval, 10_000_019 + self.cfg.seed
         count = (ev.final_episodes if k == self.cfg.iterations and ev.final_episodes > 0
                  else ev.episodes)
-        while len(self.eval_envs) < min(count, LANES):
-            self.eval_envs.append(make_experiment_env(self.cfg))
+        grow_lanes(self.eval_envs, count, self.cfg)
         policy = actor_policy(self.sac.actor)
         episodes = run_episodes(self.eval_envs, policy, count, ev.max_steps, seed=seed)
         out = summarize(episodes)

@@ -293,7 +293,8 @@ def run_history(run_dir: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """The mean and the sample std (n - 1) over seeds; one seed has std 0."""
     a = np.asarray(values, float)
     return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
 
@@ -315,7 +316,7 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
             continue
         returns = [m["eval/return"] for m in finals]
         violations = [m["eval/violation_rate"] for m in finals]
-        ret, viol = _mean_std(returns), _mean_std(violations)
+        ret, viol = mean_std(returns), mean_std(violations)
         ret_ci, viol_ci = bootstrap_ci(returns), bootstrap_ci(violations)
         rows.append({"algorithm": algo, "env": env, "seeds": len(finals),
                      "env_steps": finals[0]["env_steps"], "return_mean": ret[0],

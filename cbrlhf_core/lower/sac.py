@@ -100,7 +100,12 @@ class Actor(nn.Module):
         self.register_buffer("offset", (high + low) / 2)
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        return self._heads(self.net(obs))
+
+    @staticmethod
+    def _heads(out: Tensor) -> tuple[Tensor, Tensor]:
+        """(mean, log_std) from the network's output, log_std squashed into its range."""
+        mean, log_std = out.chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mean, log_std
 
@@ -134,9 +139,8 @@ class Actor(nn.Module):
                               lin.weight.t().unsqueeze(0).expand(n, -1, -1))
             if i < len(linears) - 1:
                 x = x.relu_()
-        mean, log_std = x.squeeze(1).chunk(2, dim=-1)
+        mean, log_std = self._heads(x.squeeze(1))
         if noise is not None:
-            log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
             mean = mean + noise * log_std.exp()
         return torch.tanh(mean) * self.scale + self.offset
 
@@ -164,7 +168,6 @@ class LagrangianSAC:
                  action_low: np.ndarray, action_high: np.ndarray,
                  device: torch.device | str = "cpu", cost_critic: bool = True):
         self.cfg, self.lagrange, self.device = cfg, lagrange, torch.device(device)
-        self.has_cost_critic = cost_critic
         if cfg.flush_denormal:
             torch.set_flush_denormal(True)  # process-wide; a no-op where unsupported
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, action_low, action_high).to(self.device)
@@ -194,6 +197,10 @@ class LagrangianSAC:
         for dst, src in zip(self._target_params, self._critic_params):
             dst.copy_(src)
         self.critic_opt.reset()
+
+    @property
+    def has_cost_critic(self) -> bool:
+        return self.critic.members > COST
 
     @property
     def alpha(self) -> float:
