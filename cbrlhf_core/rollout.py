@@ -156,14 +156,37 @@ def rollout_clips(envs: Sequence[ConstrainedEnv], policy: BatchPolicy, seeds: Se
     policy and its seed alone)."""
     tasks = []
     for seed in map(int, seeds):
-        skip = int(np.random.default_rng(seed).integers(0, start_max + 1))
-        noise = None
-        if act_dim is not None:
-            gen = torch.Generator().manual_seed(seed)
-            noise = torch.randn((skip + clip_length, act_dim), generator=gen).numpy()
+        skip, noise = clip_plan(seed, start_max, clip_length, act_dim)
         tasks.append(ClipTask(seed, skip, clip_length, noise, policy_version, env_name))
     run_lockstep(envs, tasks, policy)
     return [t.trajectory for t in tasks]
+
+
+def clip_plan(seed: int, start_max: int, clip_length: int,
+              act_dim: int | None) -> tuple[int, np.ndarray | None]:
+    """A seed's clip: its unrecorded lead-in (0..start_max steps) and the policy noise of the
+    lead-in and the clip (None without `act_dim`: the policy's mean)."""
+    skip = int(np.random.default_rng(seed).integers(0, start_max + 1))
+    if act_dim is None:
+        return skip, None
+    gen = torch.Generator().manual_seed(seed)
+    return skip, torch.randn((skip + clip_length, act_dim), generator=gen).numpy()
+
+
+def rollout_clips_with_lead_ins(envs: Sequence[ConstrainedEnv], policy: BatchPolicy,
+                                seeds: Sequence[int], *, clip_length: int, start_max: int,
+                                policy_version: int, env_name: str,
+                                act_dim: int | None = None) -> list[tuple[Trajectory, int]]:
+    """`rollout_clips`' clips with their lead-ins recorded: per seed, the trajectory from the
+    episode's start to the clip's end and the clip's first step in it. Where the episode does
+    not end inside the lead-in, trajectory[skip:] is that seed's clip, step for step."""
+    tasks, skips = [], []
+    for seed in map(int, seeds):
+        skip, noise = clip_plan(seed, start_max, clip_length, act_dim)
+        tasks.append(ClipTask(seed, 0, skip + clip_length, noise, policy_version, env_name))
+        skips.append(skip)
+    run_lockstep(envs, tasks, policy)
+    return [(t.trajectory, skip) for t, skip in zip(tasks, skips)]
 
 
 class LocalRollout:

@@ -19,6 +19,10 @@ passed in as the batch's score_r*/score_c* sums, and drops the other layers' as 
 "rollout" does the same with sums from counterfactual rollouts (cbrlhf_core.upper.rollout_scores). Their
 measured error against the exact tabular answer is in docs/hypergradient-estimators.md and is
 printed by `cbrlhf gradcheck`.
+
+Every estimator sums scores over the clip's own steps and leaves out its unrecorded lead-in
+(a truncation): on HalfCheetah the lead-in's scores made the path through lambda 3.5x noisier
+per iteration and removed no measurable bias (bench/lead_in_check.py).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ import torch
 
 from cbrlhf_core.config import preset
 from cbrlhf_core.lower.sac import Actor
-from cbrlhf_core.rollout import LocalRollout
+from cbrlhf_core.rollout import LocalRollout, actor_policy, grow_lanes, rollout_clips_with_lead_ins
 
 
 def test_clips_record_states_and_are_deterministic():
@@ -66,3 +66,27 @@ def test_a_clip_does_not_depend_on_the_clips_rolled_out_beside_it():
         assert a.seed == b.seed and a.start_step == b.start_step
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.qpos, b.qpos)
+
+
+def test_a_clip_with_its_lead_in_recorded_ends_in_the_same_clip():
+    """bench/lead_in_check.py sums scores over a clip's lead-in: the re-simulated trajectory
+    must end in exactly the clip the trainer labels."""
+    cfg = preset("test")
+    cfg.env = "HalfCheetah"  # never terminates: no lead-in restarts
+    cfg.feedback.clip_length = 12
+    rollout = LocalRollout(cfg)
+    weights = rollout.actor.state_dict()
+    seeds = [5, 6, 7, 8]
+    clips = rollout(weights, 2, seeds)
+    whole = rollout_clips_with_lead_ins(
+        grow_lanes([], len(seeds), cfg), actor_policy(rollout.actor), seeds, clip_length=12,
+        start_max=cfg.feedback.start_max(cfg.episode_steps), policy_version=2,
+        env_name=cfg.env, act_dim=rollout.env.action_space.shape[0])
+    rollout.close()
+    assert {skip for _, skip in whole} != {0}  # some lead-ins to record
+    for clip, (tau, skip) in zip(clips, whole):
+        assert skip == clip.start_step and len(tau) == skip + 12
+        np.testing.assert_array_equal(tau.actions[skip:], clip.actions)
+        np.testing.assert_array_equal(tau.obs[skip:], clip.obs)
+        np.testing.assert_array_equal(tau.qpos[skip:], clip.qpos)
+        np.testing.assert_array_equal(tau.costs[skip:], clip.costs)
