@@ -10,7 +10,7 @@ buffer, the rollout estimate of M(s,a) - E_{a'} M(s,a') for each learned model's
 `--horizon` steps from the stored MuJoCo state) is compared with these estimators:
 - `checkpointed`: the run's successor critic as the next iteration would use it (fitted to the
   model before the last upper update);
-- `full`, `next`: a fresh successor critic of that head (upper.successor_head) fitted by
+- `full`, `next`, `dueling`: a fresh successor critic of that head (upper.successor_head) fitted by
   `--refit` TD steps on the replay buffer to the current model;
 - `first-step`: g(s,a) - E g(s,a') alone, the part of M - E M the model gives in closed form.
 Reported per model and estimator: the cosine per point (mean ± standard error over the
@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-ESTIMATORS = ("checkpointed", "full", "next", "first-step")
+ESTIMATORS = ("checkpointed", "full", "next", "dueling", "first-step")
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -63,7 +63,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--estimators", default=",".join(ESTIMATORS))
     parser.add_argument("--refit", type=int, default=10_000,
-                        help="TD steps for the fresh critics (`full`, `next`)")
+                        help="TD steps for the fresh critics (`full`, `next`, `dueling`)")
     parser.add_argument("--fit-seed", type=int, default=None,
                         help="seed of the fresh critics' initialisation and minibatches (default: "
                              "the checkpoint's stream); another seed measures the fit-to-fit spread")
@@ -97,7 +97,7 @@ def main() -> None:
     for est in estimators:
         if est == "checkpointed":
             critics[est] = dict(trainer.successors)
-        elif est in ("full", "next"):
+        elif est in ("full", "next", "dueling"):
             critics[est] = {name: SuccessorCritic(m, actor, gamma, up.successor_hidden,
                                                   up.successor_lr, trainer.cfg.sac.tau,
                                                   trainer.device, head=est,
@@ -162,7 +162,7 @@ def main() -> None:
                         value = g - last_layer_gradient(models[n], many, a_pi).mean(0)
                     else:
                         critic = critics[est][n]
-                        value = critic.value(obs, act)[0] - critic.value(many, a_pi).mean(0)
+                        value = critic.centred(obs, act, a_pi.unsqueeze(1))[0]
                 learned[est][n].append(value.cpu())
         print(f"point {k + 1}/{args.points}: " + ", ".join(
             f"{est}/{n} {cosine(learned[est][n][-1], rolled[n][-1]):.2f}"

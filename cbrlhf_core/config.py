@@ -150,7 +150,8 @@ class UpperConfig:
     """Its Adam step size; it takes one TD step per SAC update, with SAC's Polyak factor."""
     successor_head: str = "full"
     """What the successor critic's network learns: "full" = M(s,a); "next" = E[M(s',a')], with
-    M = grad r + gamma x that, so the first step of M - E M is exact (upper/successor.py)."""
+    M = grad r + gamma x that, so the first step of M - E M is exact; "dueling" = the same as
+    V(s) + A(s,a) - E A(s,a'), two networks (upper/successor.py)."""
     rollout_points: int = 4
     """score_estimator=rollout: steps of each fresh clip the score sum is estimated from
     (drawn uniformly, reweighted to the clip's length: unbiased)."""
@@ -344,8 +345,8 @@ class ExperimentConfig:
                 f"upper.score_estimator must be one of auto, {', '.join(SCORE_ESTIMATORS)}, "
                 f"got {self.upper.score_estimator!r}"
             )
-        if self.upper.successor_head not in ("full", "next"):
-            raise ConfigError(f"upper.successor_head must be 'full' or 'next', "
+        if self.upper.successor_head not in SUCCESSOR_HEADS:
+            raise ConfigError(f"upper.successor_head must be one of {', '.join(SUCCESSOR_HEADS)}, "
                               f"got {self.upper.successor_head!r}")
         if self.upper.optimizer not in ("adam", "sgd"):
             raise ConfigError(f"upper.optimizer must be 'adam' or 'sgd', got {self.upper.optimizer!r}")
@@ -393,6 +394,7 @@ def run_name(env: str, algo: str, seed: int) -> str:
 
 
 SCORE_ESTIMATORS = ("lambda-only", "mc", "successor", "rollout")
+SUCCESSOR_HEADS = ("full", "next", "dueling")
 """Estimators of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 PRESETS = ("paper", "medium", "demo", "test")

@@ -39,7 +39,7 @@ class FixedActor(torch.nn.Module):
         return self.action.expand(obs.shape[0], -1), torch.zeros(obs.shape[0])
 
 
-@pytest.mark.parametrize("head,next_actions", [("full", 1), ("next", 1), ("next", 4)])
+@pytest.mark.parametrize("head,next_actions", [("full", 1), ("next", 1), ("next", 4), ("dueling", 1)])
 def test_td_learns_the_successor_features_of_a_self_loop(head, next_actions):
     torch.manual_seed(0)
     model = StateActionModel(2, 1, (16,), output="linear")
