@@ -12,6 +12,7 @@ buffer, the rollout estimate of M(s,a) - E_{a'} M(s,a') for each learned model's
   model before the last upper update);
 - `full`, `next`, `dueling`: a fresh successor critic of that head (upper.successor_head) fitted by
   `--refit` TD steps on the replay buffer to the current model;
+- `lstd`: M ~ g W with W from least-squares TD on the replay buffer (`LinearSuccessor`);
 - `first-step`: g(s,a) - E g(s,a') alone, the part of M - E M the model gives in closed form.
 Reported per model and estimator: the cosine per point (mean ± standard error over the
 points), the cosine of all points' vectors stacked, the relative error ||D_hat - D|| / ||D||
@@ -33,8 +34,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cbrlhf_core.upper.successor import last_layer_gradient, last_layer_params
+
 ROOT = Path(__file__).resolve().parents[1]
-ESTIMATORS = ("checkpointed", "full", "next", "dueling", "first-step")
+ESTIMATORS = ("checkpointed", "full", "next", "dueling", "lstd", "first-step")
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -47,12 +50,66 @@ def perfect(c: float) -> float:
     return float(np.sqrt(2 * c / (1 + c)))
 
 
+class LinearSuccessor:
+    """M(s, a) ~ phi(s, a) W, W by least-squares TD (LSTD-Q) on replay transitions, with the
+    model's own last-layer gradient g as features (`features="gradient"`), or g beside the
+    last hidden layer's features unscaled by the output's slope (`"gradient+hidden"`). With g
+    among the features the first step (W = I) is representable, and the future is the best
+    linear map of the features that TD's fixed point allows. A closed form: no step count,
+    learning rate or initialisation to fit."""
+
+    def __init__(self, model, actor, gamma: float,
+                 obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor,
+                 done: torch.Tensor, *,
+                 features: str = "gradient", next_actions: int = 8, ridge: float = 1e-6,
+                 chunk: int = 4096):
+        if features not in ("gradient", "gradient+hidden"):
+            raise ValueError(f"features must be 'gradient' or 'gradient+hidden', got {features!r}")
+        self.model, self.actor, self.features = model, actor, features
+        dim = sum(p.numel() for p in last_layer_params(model))
+        width = self._phi(obs[:1], act[:1]).shape[-1]
+        a_mat = torch.zeros(width, width, dtype=torch.float64)
+        b_mat = torch.zeros(width, dim, dtype=torch.float64)
+        with torch.no_grad():
+            for start in range(0, obs.shape[0], chunk):
+                sl = slice(start, start + chunk)
+                n = obs[sl].shape[0]
+                phi = self._phi(obs[sl], act[sl]).double()
+                g = last_layer_gradient(model, obs[sl], act[sl]).double()
+                nxt = next_obs[sl].repeat(next_actions, 1)
+                a2, _ = actor.sample(nxt)
+                phi2 = self._phi(nxt, a2).double().view(next_actions, n, -1).mean(0)
+                phi2 = phi2 * (1 - done[sl].double()).unsqueeze(-1)
+                a_mat += phi.t() @ (phi - gamma * phi2)
+                b_mat += phi.t() @ g
+        # a ridge relative to the features' scale: dead ReLU units make A singular
+        scale = float(torch.diagonal(a_mat).abs().mean())
+        a_mat += ridge * scale * torch.eye(width, dtype=torch.float64)
+        self.weight = torch.linalg.solve(a_mat, b_mat).float()
+
+    def _phi(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        g = last_layer_gradient(self.model, obs, act)
+        if self.features == "gradient":
+            return g
+        x = self.model.net.hidden(self.model.inputs(obs, act))  # (members, B, hidden)
+        x = x.permute(1, 0, 2).reshape(obs.shape[0], -1)
+        return torch.cat([g, x, torch.ones_like(x[:, :1])], dim=-1)
+
+    @torch.no_grad()
+    def centred(self, obs: torch.Tensor, act: torch.Tensor, pi_actions: torch.Tensor) -> torch.Tensor:
+        """M(s, a) - mean_k M(s, pi_actions[k]) per row: obs, act (B, .), pi_actions (K, B, .)."""
+        k, n = pi_actions.shape[:2]
+        phi_pi = self._phi(obs.repeat(k, 1), pi_actions.reshape(k * n, -1))
+        diff = self._phi(obs, act) - phi_pi.view(k, n, -1).mean(0)
+        return diff @ self.weight
+
+
 def main() -> None:
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.rollout import make_experiment_env
     from cbrlhf_core.trainer import Trainer
     from cbrlhf_core.upper.rollout_scores import rollout_score_differences
-    from cbrlhf_core.upper.successor import SuccessorCritic, last_layer_gradient
+    from cbrlhf_core.upper.successor import SuccessorCritic
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path)
@@ -69,6 +126,12 @@ def main() -> None:
                              "the checkpoint's stream); another seed measures the fit-to-fit spread")
     parser.add_argument("--next-actions", type=int, default=1,
                         help="the fresh critics' TD targets average over this many next actions")
+    parser.add_argument("--lstd-window", type=int, default=0,
+                        help="`lstd` solves on the last N replay steps (0: the whole buffer)")
+    parser.add_argument("--lstd-ridge", type=float, default=1e-6,
+                        help="`lstd`'s ridge, relative to the features' mean square")
+    parser.add_argument("--lstd-features", default="gradient",
+                        choices=("gradient", "gradient+hidden"))
     parser.add_argument("--rollout-cache", type=Path, default=None,
                         help="keep the rollouts here and reuse them on the next call with the "
                              "same checkpoint, seed, points, rollouts and horizon")
@@ -109,6 +172,16 @@ def main() -> None:
                     critic.update(batch)
                 if (step + 1) % 2000 == 0:
                     print(f"{est}: {step + 1}/{args.refit} TD steps", flush=True)
+        elif est == "lstd":
+            window = slice(max(0, buf.size - args.lstd_window) if args.lstd_window else 0,
+                           buf.size)
+            d = {k: buf.data[k][window] for k in ("obs", "act", "next_obs", "done")}
+            critics[est] = {name: LinearSuccessor(m, actor, gamma, d["obs"], d["act"],
+                                                  d["next_obs"], d["done"],
+                                                  next_actions=max(args.next_actions, 8),
+                                                  ridge=args.lstd_ridge,
+                                                  features=args.lstd_features)
+                            for name, m in models.items()}
     fit_seconds = time.perf_counter() - started
 
     recent = np.arange(max(0, buf.size - 5000), buf.size)
@@ -173,6 +246,9 @@ def main() -> None:
                     "fit_seed": args.fit_seed, "next_actions": args.next_actions,
                     "tail_weight": gamma**args.horizon, "fit_seconds": fit_seconds,
                     "rollout_seconds": time.perf_counter() - started, "models": {}}
+    if "lstd" in estimators:
+        result["lstd"] = {"features": args.lstd_features, "ridge": args.lstd_ridge,
+                          "window": args.lstd_window}
     for n in names:
         halves = [cosine(a, b) for a, b in zip(first[n], second[n])]
         stacked_ceiling = cosine(torch.stack(first[n]), torch.stack(second[n]))
