@@ -38,6 +38,7 @@ from cbrlhf_core.upper.successor import last_layer_gradient, last_layer_params
 
 ROOT = Path(__file__).resolve().parents[1]
 ESTIMATORS = ("checkpointed", "full", "next", "dueling", "lstd", "first-step")
+LSTD_FEATURES = ("gradient", "gradient+hidden", "gradient+critic")
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -61,11 +62,12 @@ class LinearSuccessor:
     def __init__(self, model, actor, gamma: float,
                  obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor,
                  done: torch.Tensor, *,
-                 features: str = "gradient", next_actions: int = 8, ridge: float = 1e-6,
+                 features: str = "gradient", critic=None, next_actions: int = 8,
+                 ridge: float = 1e-6,
                  chunk: int = 4096):
-        if features not in ("gradient", "gradient+hidden"):
-            raise ValueError(f"features must be 'gradient' or 'gradient+hidden', got {features!r}")
-        self.model, self.actor, self.features = model, actor, features
+        if features not in LSTD_FEATURES:
+            raise ValueError(f"features must be one of {LSTD_FEATURES}, got {features!r}")
+        self.model, self.actor, self.features, self.critic = model, actor, features, critic
         dim = sum(p.numel() for p in last_layer_params(model))
         width = self._phi(obs[:1], act[:1]).shape[-1]
         a_mat = torch.zeros(width, width, dtype=torch.float64)
@@ -91,7 +93,10 @@ class LinearSuccessor:
         g = last_layer_gradient(self.model, obs, act)
         if self.features == "gradient":
             return g
-        x = self.model.net.hidden(self.model.inputs(obs, act))  # (members, B, hidden)
+        if self.features == "gradient+hidden":
+            x = self.model.net.hidden(self.model.inputs(obs, act))  # (members, B, hidden)
+        else:  # the SAC critics' last hidden features: they encode Q's dependence on the action
+            x = self.critic.hidden(torch.cat([obs, act], dim=-1))
         x = x.permute(1, 0, 2).reshape(obs.shape[0], -1)
         return torch.cat([g, x, torch.ones_like(x[:, :1])], dim=-1)
 
@@ -131,7 +136,7 @@ def main() -> None:
     parser.add_argument("--lstd-ridge", type=float, default=1e-6,
                         help="`lstd`'s ridge, relative to the features' mean square")
     parser.add_argument("--lstd-features", default="gradient",
-                        choices=("gradient", "gradient+hidden"))
+                        choices=LSTD_FEATURES)
     parser.add_argument("--rollout-cache", type=Path, default=None,
                         help="keep the rollouts here and reuse them on the next call with the "
                              "same checkpoint, seed, points, rollouts and horizon")
@@ -180,7 +185,8 @@ def main() -> None:
                                                   d["next_obs"], d["done"],
                                                   next_actions=max(args.next_actions, 8),
                                                   ridge=args.lstd_ridge,
-                                                  features=args.lstd_features)
+                                                  features=args.lstd_features,
+                                                  critic=trainer.sac.critic)
                             for name, m in models.items()}
     fit_seconds = time.perf_counter() - started
 
