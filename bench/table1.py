@@ -256,6 +256,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
               "Return against labels used; the reward and cost models' accuracy on each "
               "iteration's new labels before fitting them (y_r, y_c, z); lambda per iteration "
               "(mean over seeds, band ± std):", "", f"![diagnostics]({diagnostics.name})"]
+    lines += diagnostics_table(sweep, out, finals, columns)
     lines += every_run_table(sweep, finals, columns)
     return "\n".join(lines) + "\n", {"held": held, "checked": len(checks), "envs": checks}
 
@@ -279,6 +280,50 @@ def ordering_table(cells: dict, algos: list[str], envs: list[str]) -> list[str]:
         lines.append(f"| {env} | {ordering(ret, True)} | {ordering(pret, True)} | "
                      f"{kendall_tau(ret, pret):+.2f} | {ordering(viol, False)} | "
                      f"{ordering(pviol, False)} | {kendall_tau(viol, pviol):+.2f} |")
+    return lines
+
+
+# (metric, header, "late": the mean of the last LATE iterations, or "final": the last value)
+END_DIAGNOSTICS = (
+    ("diag/acc_y_r", "y_r accuracy", "late"),
+    ("diag/acc_y_c", "y_c accuracy", "late"),
+    ("diag/acc_z", "z accuracy", "late"),
+    ("diag/violating_share_z", "labelled clips that violate", "late"),
+    ("diag/cost_sign_agreement", "learned cost's sign right (final episodes)", "final"),
+    ("lagrange/lambda", "lambda", "final"),
+)
+LATE = 3
+
+
+def diagnostics_table(sweep: Sweep, out: Path, finals: dict, columns: list[str]) -> list[str]:
+    """The diagnostics at the end of the finished runs, in numbers, mean over seeds: what the
+    discussion of why a method wins or loses can cite."""
+    lines = ["", "## Diagnostics at the end of training", "",
+             f"Mean over the finished seeds of each run's last {LATE} iterations (accuracies "
+             "on each iteration's new labels before fitting them, and the share of those "
+             "labels' clips that violate), or of its final value (the learned cost's sign "
+             "against each final evaluation episode's violation, and lambda); '-' where the "
+             "algorithm has no such model or multiplier:", "",
+             "| env | algorithm | " + " | ".join(h for _, h, _ in END_DIAGNOSTICS) + " |",
+             "| --- | --- |" + " --- |" * len(END_DIAGNOSTICS)]
+    for env in sweep.envs:
+        for a in columns:
+            seeds = sorted(finals.get((a, env), {}))
+            if not seeds:
+                continue
+            histories = [run_history(out / run_name(env, a, s)) for s in seeds]
+            cells = []
+            for key, _, when in END_DIAGNOSTICS:
+                if key == "lagrange/lambda" and not ALGORITHMS[a].lagrangian:
+                    cells.append("-")  # logged as 0 where there is no constraint
+                    continue
+                values = []
+                for history in histories:
+                    series = [m[key] for m in history if key in m]
+                    if series:
+                        values.append(np.mean(series[-LATE:]) if when == "late" else series[-1])
+                cells.append(f"{np.mean(values):.2f}" if values else "-")
+            lines.append(f"| {env} | {NAMES.get(a, a)} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -99,6 +99,10 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert f"{21.5 / 41.5:.2f} ({20.5 / 40.5:.2f})" in text
     assert "| Hopper | CB-RLHF | 5 / 0.90 / 6 / 1 | 6 / 0.90 / 7 / 1 |" in text
     assert doc.with_name("report-diagnostics.png").stat().st_size > 0
+    # the end-of-training diagnostics: accuracies over the last iterations (0.6, 0.7), lambda
+    # final, and '-' for what a run does not have (no y_c here; no lambda without a constraint)
+    assert "| Swimmer | CB-RLHF | 0.65 | - | - | - | - | 0.20 |" in text
+    assert "| Swimmer | PEBBLE | 0.65 | - | - | - | - | - |" in text
     # a run still going counts for the throughput, not in the table; its cell is not checked
     metrics = out / "Hopper-parl-s1" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().splitlines()[0] + "\n")
