@@ -38,6 +38,15 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _interruptible() -> None:
+    """Make SIGINT raise KeyboardInterrupt here even where it was inherited ignored: a command
+    started in the background (`nohup cbrlhf sweep ... &`) has SIGINT ignored, and `kill -INT`
+    must still stop it cleanly."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 @app.command()
 def gradcheck(
     seed: Annotated[int, typer.Option(help="Seed of the random tabular CMDP.")] = 0,
@@ -346,6 +355,7 @@ def oracle(
                                  skip_threshold=skip_threshold, equal_threshold=equal_threshold)
     except (TypeError, ValueError) as exc:
         _fail(str(exc))
+    _interruptible()
     with LabelingClient(api, token, retry_s=retry) as client:
         try:
             me = client.me()
@@ -493,6 +503,7 @@ def sweep(
         progress.update(task, completed=state["done"], status=active + failed)
 
     started = time.monotonic()
+    _interruptible()
     try:
         with progress:
             summary = run_sweep(spec, out_dir, ray_address, on_update)

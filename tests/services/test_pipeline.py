@@ -266,9 +266,12 @@ def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path, how):
         return ([json.loads(x)["iteration"] for x in path.read_text().splitlines()]
                 if path.is_file() else [])
 
+    # started as `nohup cbrlhf sweep ... &` starts it, with SIGINT inherited ignored: Ctrl-C
+    # (kill -INT) must stop it all the same
     proc = subprocess.Popen([CBRLHF, "sweep", str(spec), "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.monotonic() + 400
     while not (iterations(first) == [1, 2, 3] and iterations(second)):
         assert proc.poll() is None and time.monotonic() < deadline, "the sweep never got there"
