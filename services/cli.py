@@ -173,13 +173,23 @@ def train(
             trainer = Trainer(cfg, oracle, out_dir=out_dir, on_iteration=on_iteration)
     except ConfigError as exc:  # e.g. async feedback, which the in-process oracle cannot give
         _fail(str(exc))
+    cfg = trainer.cfg  # resumed: the checkpoint's settings, not the flags' defaults
     console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations of "
                   f"{cfg.steps_per_iter} env steps, {cfg.feedback.pairs_per_iter} pairs each; "
                   f"device {trainer.device}; run directory {out_dir}")
-    with progress:
-        task = progress.add_task("outer iterations", total=cfg.iterations,
-                                 completed=trainer.iteration, status="")
-        history = trainer.run()
+    _interruptible()
+    try:
+        with progress:
+            task = progress.add_task("outer iterations", total=cfg.iterations,
+                                     completed=trainer.iteration, status="")
+            history = trainer.run()
+    except KeyboardInterrupt:
+        trainer.close()
+        if checkpoint.is_file():  # written at the end of every outer iteration
+            _fail(f"interrupted: `cbrlhf train --out {out_dir} --resume` continues the run after "
+                  f"its last finished outer iteration", code=130)
+        _fail("interrupted before the first outer iteration finished: nothing was saved",
+              code=130)
     trainer.close()
     _print_results(history, cfg, out_dir, f"checkpoint: {checkpoint}")
 
@@ -458,9 +468,13 @@ def run(
                   f"viol {last.get('eval/violation_rate', float('nan')):.2f}")
         progress.update(task, completed=p["iteration"], status=status)
 
+    _interruptible()
     try:
         with progress:
             history = run_experiment(cfg, out_dir, target, pipeline, on_start, on_progress)
+    except KeyboardInterrupt:
+        _fail(f"interrupted: the same command again resumes the run in {out_dir} after its "
+              f"last finished outer iteration", code=130)
     except (ApiError, RenderError) as exc:
         _fail(str(exc))
     except Exception as exc:  # noqa: BLE001 - a failed run says why, in one line

@@ -56,3 +56,34 @@ def test_train_writes_metrics_checkpoint_and_plots_and_resumes(tmp_path):
                   "--resume")
     assert more.returncode == 0, more.stderr
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 2  # budget already reached
+
+
+def test_ctrl_c_on_train_says_how_to_resume_and_the_resume_needs_no_flags(tmp_path):
+    """Ctrl-C (SIGINT, even where it was inherited ignored, as `nohup ... &` leaves it) stops
+    `cbrlhf train` with exit code 130 and the command that continues it; that command alone,
+    without the run's flags, continues with the checkpoint's settings."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "train", "--preset", "test", "--algo",
+         "safe-rlhf", "--env", "Swimmer", "--steps", "600", "--out", str(run)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    deadline = time.monotonic() + 300
+    while not (run / "checkpoint.pt").is_file():
+        assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint was written"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    err = " ".join(err.split())  # the console wraps long lines
+    assert proc.returncode == 130, err
+    assert f"cbrlhf train --out {run} --resume" in err and "Traceback" not in err
+    done = len((run / "metrics.jsonl").read_text().splitlines())
+    assert 1 <= done < 3
+    more = cbrlhf("train", "--out", str(run), "--resume")
+    assert more.returncode == 0, more.stderr
+    assert "safe-rlhf on Swimmer: 3 outer iterations" in " ".join(more.stdout.split())
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [1, 2, 3]
