@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from bench.machine import describe  # noqa: E402
 from cbrlhf_core.config import build_config  # noqa: E402
 from cbrlhf_core.feedback.oracle import SyntheticOracle  # noqa: E402
 from cbrlhf_core.trainer import Trainer  # noqa: E402
+from services.sweep import code_commit  # noqa: E402
 
 
 def per_call(fn, calls: int, warmup: int = 10) -> float:
@@ -116,8 +116,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(ROOT / "bench/results/run_speed.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                            capture_output=True, text=True).stdout.strip()
+    commit = code_commit()
     result = {"meta": {**describe(), "env": args.env, "commit": commit,
                        "torch": torch.__version__, "threads": 1},
               "per_env_step_us": inner_pieces(args.env), **clips_and_evaluation(args.env),

@@ -35,6 +35,7 @@ from services.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
     bootstrap_ci,
+    code_commit,
     env_steps_done,
     final_evaluations,
     load_sweep,
@@ -414,8 +415,7 @@ def main() -> None:
         from services.sweep import aggregate
 
         aggregate(sweep, out)
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                            capture_output=True, text=True).stdout.strip()
+    commit = code_commit()
     doc = Path(args.doc)
     doc.parent.mkdir(parents=True, exist_ok=True)
     seconds = sweep_wall_seconds(out)

@@ -394,8 +394,9 @@ def run_name(env: str, algo: str, seed: int) -> str:
 
 
 SCORE_ESTIMATORS = ("lambda-only", "mc", "successor", "rollout")
-SUCCESSOR_HEADS = ("full", "next", "dueling")
 """Estimators of the f-weighted score terms (cbrlhf_core.upper.estimators)."""
+SUCCESSOR_HEADS = ("full", "next", "dueling")
+"""What the successor critic's network learns (cbrlhf_core.upper.successor)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 PRESETS = ("paper", "medium", "demo", "test")
 

@@ -191,19 +191,23 @@ SESSIONS = "sessions.log"
 """A sweep's spans of work, one line each: "start|end|pause|resume <UTC time> <epoch s>"."""
 
 
+def code_commit() -> str:
+    """The short commit of the code running now ("" outside a git checkout)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "-C", str(Path(__file__).resolve().parent), "rev-parse",
+                               "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
 def log_session(out_dir: Path, event: str) -> None:
     """One line of sessions.log; a start names the commit of the code that runs, if known."""
     line = f"{event} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {time.time():.0f}"
-    if event == "start":
-        import subprocess
-
-        try:
-            commit = subprocess.run(["git", "-C", str(Path(__file__).resolve().parent),
-                                     "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            commit = ""
-        line += f" commit {commit}" if commit else ""
+    if event == "start" and (commit := code_commit()):
+        line += f" commit {commit}"
     with open(out_dir / SESSIONS, "a") as f:
         f.write(line + "\n")
 
@@ -214,9 +218,9 @@ def sweep_commits(out_dir: Path) -> list[str]:
     commits: list[str] = []
     for line in path.read_text().splitlines() if path.is_file() else []:
         parts = line.split()
-        if parts and parts[0] == "start" and "commit" in parts:
-            commit = parts[parts.index("commit") + 1] if parts.index("commit") + 1 < len(parts) else ""
-            if commit and commit not in commits:
+        if parts and parts[0] == "start" and "commit" in parts[:-1]:
+            commit = parts[parts.index("commit") + 1]
+            if commit not in commits:
                 commits.append(commit)
     return commits
 

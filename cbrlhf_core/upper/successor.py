@@ -199,4 +199,3 @@ def successor_score_sums(critics: dict[str, SuccessorCritic], fresh, samples: in
         out[f"score_{part}0"] = critic.score_sums(fresh.obs0, fresh.act0, fresh.step0, samples)
         out[f"score_{part}1"] = critic.score_sums(fresh.obs1, fresh.act1, fresh.step1, samples)
     return out
-
