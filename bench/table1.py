@@ -107,6 +107,27 @@ def separation(a: tuple[float, float], b: tuple[float, float]) -> str:
     return "overlap"
 
 
+def run_times(sweep: Sweep, out: Path, columns: list[str]) -> list[str]:
+    """The report's line on how long one finished run takes: the sum of its iterations'
+    `time/iteration_s`, whose median and range say what the wall time's mean hides (runs that
+    shared the machine with other work, the spans sessions.log notes, are the slow end)."""
+    seconds: dict[str, list[float]] = {}
+    for (algo, env), by_seed in final_evaluations(sweep, out).items():
+        for seed in by_seed:
+            history = run_history(out / run_name(env, algo, seed))
+            seconds.setdefault(algo, []).append(
+                sum(m.get("time/iteration_s", 0.0) for m in history))
+    every = [t for ts in seconds.values() for t in ts]
+    if not every or not any(every):
+        return []
+    by_algo = "; ".join(f"{NAMES.get(a, a)} {np.median(seconds[a]):,.0f} s"
+                        for a in columns if a in seconds)
+    return [f"- one run (the sum of its iterations' logged times, without the work an "
+            f"interruption lost): median {np.median(every):,.0f} s, {min(every):,.0f}-"
+            f"{max(every):,.0f} s over the {len(every)} finished runs; median by algorithm: "
+            f"{by_algo};"]
+
+
 class Cell:
     """One (algorithm, env) over its seeds' final evaluations."""
 
@@ -178,6 +199,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
          f"{runs_done / (seconds / 3600):.1f} runs per hour, "
          f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
          if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
+        *run_times(sweep, out, columns),
         f"- machine: {cpu_model()}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",

@@ -64,7 +64,8 @@ def _write_run(out: Path, env: str, algo: str, seed: int, ret: float, viol: floa
         lines.append({"iteration": k, "env_steps": 200 * k, "labels/used": 4 * k,
                       "eval/return": ret * k / 2, "eval/violation_rate": viol,
                       "eval/reward_return": ret * k / 2 + 1, "eval/cost_return": 1.0,
-                      "diag/acc_y_r": 0.5 + 0.1 * k, "lagrange/lambda": 0.1 * k})
+                      "diag/acc_y_r": 0.5 + 0.1 * k, "lagrange/lambda": 0.1 * k,
+                      "time/iteration_s": 10.0 * k + seed})
     (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
 
 
@@ -93,6 +94,9 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert checks["envs"]["Hopper"]["return_at_least_pebble"] is False
     assert "20 runs: 20.0 runs per hour" in text
     assert "the runs ran at commit 1234abc, the report was built at abc" in text
+    # a run's time: iterations of 10 and 20 s, plus its seed (0 or 1)
+    assert "median 31 s, 30-32 s over the 20 finished runs; median by algorithm: PEBBLE 31 s" \
+        in text
     # Swimmer CB-RLHF: returns 20, 21 -> mean 20.5, std 0.71, interval [20, 21]
     assert "20.5 ± 0.7 [20, 21] / 0.10 ± 0.00 [0.10, 0.10]" in text
     # the share of the upper bound: CB-RLHF's reward return 21.5 over sac-lag's 41.5
