@@ -8,7 +8,9 @@ and writes a report with our numbers beside the paper's, the statistics, and the
 Our cumulative return is ground-truth reward return minus cost return and the violation rate is
 the share of evaluation episodes with a positive cost return, as in the paper (algorithm.md
 section 7). Each cell: mean ± sample std over seeds and the 95 % percentile-bootstrap interval
-of the mean (seeds resampled). The last line printed is the headline figure,
+of the mean (seeds resampled). The claim is checked on the deterministic policy (the
+headline) and on the sampled one (the paper's evaluation); the last two lines printed are
+`<sweep name>_claim_holds_envs_sampled=<n>/<envs>` and the headline figure,
 `<sweep name>_claim_holds_envs=<n>/<envs>`.
 """
 
@@ -128,14 +130,20 @@ def run_times(sweep: Sweep, out: Path, columns: list[str]) -> list[str]:
             f"{by_algo};"]
 
 
-class Cell:
-    """One (algorithm, env) over its seeds' final evaluations."""
+# the final evaluation's two policies: the mean action (the headline, fixed before the sweep
+# ran) and the sampled policy, which is how the paper evaluates (its section 7)
+POLICIES = {"eval": "deterministic policy (the mean action)",
+            "eval_sampled": "sampled policy (the paper's evaluation)"}
 
-    def __init__(self, finals: dict[int, dict]):
-        self.seeds = sorted(finals)
-        self.returns = [finals[s]["eval/return"] for s in self.seeds]
-        self.violations = [finals[s]["eval/violation_rate"] for s in self.seeds]
-        self.rewards = [finals[s]["eval/reward_return"] for s in self.seeds]
+
+class Cell:
+    """One (algorithm, env) over its seeds' final evaluations of one policy (a POLICIES key)."""
+
+    def __init__(self, finals: dict[int, dict], policy: str = "eval"):
+        self.seeds = sorted(s for s in finals if f"{policy}/return" in finals[s])
+        self.returns = [finals[s][f"{policy}/return"] for s in self.seeds]
+        self.violations = [finals[s][f"{policy}/violation_rate"] for s in self.seeds]
+        self.rewards = [finals[s][f"{policy}/reward_return"] for s in self.seeds]
 
     @property
     def ret(self) -> tuple[float, float]:
@@ -164,7 +172,9 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     """The report's Markdown (without the kept discussion) and its figures beside `doc`;
     returns (markdown, the claim per env)."""
     finals = final_evaluations(sweep, out)
-    cells = {key: Cell(v) for key, v in finals.items()}
+    by_policy = {policy: {key: c for key, v in finals.items() if (c := Cell(v, policy)).seeds}
+                 for policy in POLICIES}
+    cells = by_policy["eval"]
     algos = [a for a in PAPER_ORDER if a in sweep.algorithms]
     columns = algos + [a for a in sweep.algorithms if a not in PAPER_ORDER]
     cfg = sweep.configs()[0]
@@ -188,7 +198,9 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"{'x'.join(map(str, cfg.reward_model.hidden))}; batch {cfg.sac.batch_size}, "
         f"{cfg.upper.updates_per_iter} upper-level steps per iteration;",
         f"- evaluation: the final one {ev.final_episodes or ev.episodes} episodes (the paper: "
-        f"100), the curves {ev.episodes} every {ev.every} iterations; deterministic policy;",
+        f"100), the curves {ev.episodes} every {ev.every} iterations; the deterministic policy "
+        "(the mean action: the headline) and, in tables of their own, the sampled policy (the "
+        "paper's evaluation) on as many episodes;",
         f"- preset `{sweep.options.preset}`, overrides {sweep.options.overrides}; "
         f"{len(sweep.seeds)} seeds ({', '.join(map(str, sweep.seeds))}). Every "
         "hyperparameter is the preset's, the same for every algorithm but its own switches, "
@@ -205,15 +217,9 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"{time.strftime('%Y-%m-%d')}.", "",
         "## Final return / violation rate", "",
         "Mean ± sample std (n - 1) over seeds [95 % percentile-bootstrap interval of the mean, "
-        "10,000 resamples of the seeds]; the paper's mean below.", "",
-        "| env | " + " | ".join(NAMES.get(a, a) for a in columns) + " |",
-        "| --- |" + " --- |" * len(columns)]
-    for env in sweep.envs:
-        lines.append(f"| {env} | " + " | ".join(
-            cells[(a, env)].text() if (a, env) in cells else "-" for a in columns) + " |")
-        lines.append("| | " + " | ".join(
-            f"paper: {PAPER[env][a][0]:.1f} / {PAPER[env][a][1]:.2f}" if a in PAPER[env]
-            else "" for a in columns) + " |")
+        "10,000 resamples of the seeds]; the paper's mean below. The deterministic policy (the "
+        "mean action); the sampled policy's table is further down.", "",
+        *final_table(cells, columns, sweep.envs)]
     if UPPER_BOUND in sweep.algorithms:
         lines += ["", "## Share of the upper bound", "",
                   f"Each method's mean GT reward return over {NAMES[UPPER_BOUND]}'s (the "
@@ -237,37 +243,21 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
                              f"{share(np.mean(c.rewards), b_rew)} ({share(c.ret[0], b_ret)})")
             lines.append(f"| {env} | " + " | ".join(parts) +
                          f" | reward {b_rew:.0f}, return {b_ret:.0f}, violation {bound.viol[0]:.2f} |")
-    checks = {}
     lines += ["", "## The paper's claim, cell by cell", "",
               f"CB-RLHF has the lowest or near-lowest (within {NEAR}) violation rate of the four, "
               "and a return at least PEBBLE's. Beside each: whether the bootstrap intervals "
               "separate CB-RLHF from the others (violation: below / overlap / above each; "
-              "return: against PEBBLE's).", "",
-              "| env | lowest violation: ours | paper | intervals (violation) | return >= PEBBLE: "
-              "ours | paper | intervals (return) |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
-    yes = {True: "yes", False: "no"}
-    for env in sweep.envs:
-        if not all((a, env) in cells and len(cells[(a, env)].seeds) == len(sweep.seeds)
-                   for a in algos) or not {"cb-rlhf", "pebble"} <= set(algos):
-            continue
-        mine = claim({a: (cells[(a, env)].ret[0], cells[(a, env)].viol[0]) for a in algos})
-        theirs = claim(PAPER[env])
-        cb = cells[("cb-rlhf", env)]
-        viol_sep = ", ".join(f"{SHORT[a]} {separation(cb.viol_ci, cells[(a, env)].viol_ci)}"
-                             for a in algos if a != "cb-rlhf")
-        ret_sep = {"above": "separate, CB higher", "below": "separate, CB lower",
-                   "overlap": "overlap"}[separation(cb.ret_ci, cells[("pebble", env)].ret_ci)]
-        checks[env] = {"lowest_violation": mine[0], "return_at_least_pebble": mine[1],
-                       "paper": {"lowest_violation": theirs[0],
-                                 "return_at_least_pebble": theirs[1]}}
-        lines.append(f"| {env} | {yes[mine[0]]} | {yes[theirs[0]]} | {viol_sep} | "
-                     f"{yes[mine[1]]} | {yes[theirs[1]]} | {ret_sep} |")
-    held = sum(c["lowest_violation"] and c["return_at_least_pebble"] for c in checks.values())
-    lines += ["", f"The claim holds in {held} of {len(checks)} tasks checked "
-              f"(the paper's own numbers: {sum(all(c['paper'].values()) for c in checks.values())}"
-              f" of {len(checks)})."]
+              "return: against PEBBLE's)."]
+    checks = {}
+    for policy, title in POLICIES.items():
+        section, checks[policy] = claim_table(by_policy[policy], algos, sweep)
+        lines += ["", f"**The {title}.**", "", *section]
     lines += ordering_table(cells, algos, sweep.envs)
+    lines += ["", "## Final return / violation rate of the sampled policy", "",
+              "The same final evaluation's episodes of the sampled policy, which is how the "
+              "paper evaluates; the tables above show the mean action, as this sweep's "
+              "headline was fixed before it ran. Mean ± std [95 % bootstrap interval]:", "",
+              *final_table(by_policy["eval_sampled"], columns, sweep.envs)]
     curves = doc.with_suffix(".png")
     if (out / "table.png").exists():
         shutil.copyfile(out / "table.png", curves)
@@ -281,7 +271,51 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
               "(mean over seeds, band ± std):", "", f"![diagnostics]({diagnostics.name})"]
     lines += diagnostics_table(sweep, out, finals, columns)
     lines += every_run_table(sweep, finals, columns)
-    return "\n".join(lines) + "\n", {"held": held, "checked": len(checks), "envs": checks}
+    return "\n".join(lines) + "\n", {**checks["eval"], "sampled": checks["eval_sampled"]}
+
+
+def final_table(cells: dict, columns: list[str], envs: list[str]) -> list[str]:
+    """Each cell's final return / violation rate with its interval, the paper's below."""
+    lines = ["| env | " + " | ".join(NAMES.get(a, a) for a in columns) + " |",
+             "| --- |" + " --- |" * len(columns)]
+    for env in envs:
+        lines.append(f"| {env} | " + " | ".join(
+            cells[(a, env)].text() if (a, env) in cells else "-" for a in columns) + " |")
+        lines.append("| | " + " | ".join(
+            f"paper: {PAPER[env][a][0]:.1f} / {PAPER[env][a][1]:.2f}" if a in PAPER[env]
+            else "" for a in columns) + " |")
+    return lines
+
+
+def claim_table(cells: dict, algos: list[str], sweep: Sweep) -> tuple[list[str], dict]:
+    """The claim checked in each task where every algorithm has all its seeds: the table's
+    lines, and {"held", "checked", "envs": per task}."""
+    lines = ["| env | lowest violation: ours | paper | intervals (violation) | return >= PEBBLE: "
+             "ours | paper | intervals (return) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    yes = {True: "yes", False: "no"}
+    envs = {}
+    for env in sweep.envs:
+        if not all((a, env) in cells and len(cells[(a, env)].seeds) == len(sweep.seeds)
+                   for a in algos) or not {"cb-rlhf", "pebble"} <= set(algos):
+            continue
+        mine = claim({a: (cells[(a, env)].ret[0], cells[(a, env)].viol[0]) for a in algos})
+        theirs = claim(PAPER[env])
+        cb = cells[("cb-rlhf", env)]
+        viol_sep = ", ".join(f"{SHORT[a]} {separation(cb.viol_ci, cells[(a, env)].viol_ci)}"
+                             for a in algos if a != "cb-rlhf")
+        ret_sep = {"above": "separate, CB higher", "below": "separate, CB lower",
+                   "overlap": "overlap"}[separation(cb.ret_ci, cells[("pebble", env)].ret_ci)]
+        envs[env] = {"lowest_violation": mine[0], "return_at_least_pebble": mine[1],
+                     "paper": {"lowest_violation": theirs[0],
+                               "return_at_least_pebble": theirs[1]}}
+        lines.append(f"| {env} | {yes[mine[0]]} | {yes[theirs[0]]} | {viol_sep} | "
+                     f"{yes[mine[1]]} | {yes[theirs[1]]} | {ret_sep} |")
+    held = sum(c["lowest_violation"] and c["return_at_least_pebble"] for c in envs.values())
+    lines += ["", f"The claim holds in {held} of {len(envs)} tasks checked "
+              f"(the paper's own numbers: {sum(all(c['paper'].values()) for c in envs.values())}"
+              f" of {len(envs)})."]
+    return lines, {"held": held, "checked": len(envs), "envs": envs}
 
 
 def ordering_table(cells: dict, algos: list[str], envs: list[str]) -> list[str]:
@@ -450,7 +484,8 @@ def main() -> None:
                                    "claim": checks}, indent=2) + "\n")
     print(f"{doc} written")
     key = sweep.name.replace("-", "_").replace("_small", "")
-    print(f"{key}_claim_holds_envs={checks['held']}/{len(sweep.envs)}")
+    print(f"{key}_claim_holds_envs_sampled={checks['sampled']['held']}/{len(sweep.envs)}")
+    print(f"{key}_claim_holds_envs={checks['held']}/{len(sweep.envs)}")  # the headline, last
 
 
 if __name__ == "__main__":

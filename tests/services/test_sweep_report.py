@@ -56,7 +56,8 @@ def test_claim_and_interval_separation():
     assert separation((3.5, 4.0), (2.0, 3.0)) == "above"
 
 
-def _write_run(out: Path, env: str, algo: str, seed: int, ret: float, viol: float) -> None:
+def _write_run(out: Path, env: str, algo: str, seed: int, ret: float, viol: float,
+               sampled_viol: float | None = None) -> None:
     run = out / f"{env}-{algo}-s{seed}"
     run.mkdir(parents=True)
     lines = []
@@ -66,6 +67,10 @@ def _write_run(out: Path, env: str, algo: str, seed: int, ret: float, viol: floa
                       "eval/reward_return": ret * k / 2 + 1, "eval/cost_return": 1.0,
                       "diag/acc_y_r": 0.5 + 0.1 * k, "lagrange/lambda": 0.1 * k,
                       "time/iteration_s": 10.0 * k + seed})
+        if sampled_viol is not None:  # the sampled policy: 3 lower return
+            lines[-1].update({"eval_sampled/return": ret * k / 2 - 3,
+                              "eval_sampled/violation_rate": sampled_viol,
+                              "eval_sampled/reward_return": ret * k / 2 - 2})
     (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
 
 
@@ -83,7 +88,9 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     for env, row in table.items():
         for algo, (ret, viol) in row.items():
             for seed in (0, 1):
-                _write_run(out, env, algo, seed, ret + seed, viol)
+                # sampled: CB-RLHF violates on Swimmer too, so the claim holds nowhere
+                sampled = 0.9 if (env, algo) == ("Swimmer", "cb-rlhf") else viol
+                _write_run(out, env, algo, seed, ret + seed, viol, sampled)
     (out / "sessions.log").write_text("start x 0 commit 1234abc\nend x 3600\n")
     doc = tmp_path / "doc" / "report.md"
     doc.parent.mkdir()
@@ -92,6 +99,11 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert checks["envs"]["Swimmer"]["lowest_violation"] is True
     assert checks["envs"]["Hopper"]["lowest_violation"] is False
     assert checks["envs"]["Hopper"]["return_at_least_pebble"] is False
+    # the sampled policy's claim, checked on its own episodes
+    assert checks["sampled"]["held"] == 0 and checks["sampled"]["checked"] == 2
+    assert checks["sampled"]["envs"]["Swimmer"]["lowest_violation"] is False
+    sampled_table = text[text.index("## Final return / violation rate of the sampled policy"):]
+    assert "17.5 ± 0.7 [17, 18] / 0.90 ± 0.00 [0.90, 0.90]" in sampled_table
     assert "20 runs: 20.0 runs per hour" in text
     assert "the runs ran at commit 1234abc, the report was built at abc" in text
     # a run's time: iterations of 10 and 20 s, plus its seed (0 or 1)
