@@ -109,12 +109,13 @@ def separation(a: tuple[float, float], b: tuple[float, float]) -> str:
     return "overlap"
 
 
-def run_times(sweep: Sweep, out: Path, columns: list[str]) -> list[str]:
-    """The report's line on how long one finished run takes: the sum of its iterations'
-    `time/iteration_s`, whose median and range say what the wall time's mean hides (runs that
-    shared the machine with other work, the spans sessions.log notes, are the slow end)."""
+def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:
+    """The report's line on how long one finished run (a key of `finals`) takes: the sum of its
+    iterations' `time/iteration_s`, whose median and range say what the wall time's mean hides
+    (runs that shared the machine with other work, the spans sessions.log notes, are the slow
+    end)."""
     seconds: dict[str, list[float]] = {}
-    for (algo, env), by_seed in final_evaluations(sweep, out).items():
+    for (algo, env), by_seed in finals.items():
         for seed in by_seed:
             history = run_history(out / run_name(env, algo, seed))
             seconds.setdefault(algo, []).append(
@@ -170,7 +171,8 @@ class Cell:
 def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float,
                  commit: str) -> tuple[str, dict]:
     """The report's Markdown (without the kept discussion) and its figures beside `doc`;
-    returns (markdown, the claim per env)."""
+    returns (markdown, the claim on the deterministic policy, with the sampled policy's under
+    "sampled")."""
     finals = final_evaluations(sweep, out)
     by_policy = {policy: {key: c for key, v in finals.items() if (c := Cell(v, policy)).seeds}
                  for policy in POLICIES}
@@ -211,7 +213,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
          f"{runs_done / (seconds / 3600):.1f} runs per hour, "
          f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
          if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
-        *run_times(sweep, out, columns),
+        *run_times(finals, out, columns),
         f"- machine: {cpu_model()}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",
