@@ -340,10 +340,11 @@ class Trainer:
             metrics["labels/staleness_mean"] = float((k - asked_at).double().mean())
         return len(pairs), arrived, asked_at
 
-    def _current_policy_labels(self, k: int) -> PairBatch:
+    def _score_window_labels(self, k: int) -> PairBatch:
         """The labels the hypergradient's score terms may use, which assume clips of the
-        current policy: those whose clips are at most `feedback.max_staleness` policy versions
-        old in async, and 0 (the iteration's own) in sync."""
+        current policy: those asked at most `feedback.max_staleness` policy versions ago in
+        async, and this iteration's own in sync. Their clips are the current policy's only
+        for the algorithms that query it (parl, cb-rlhf); the others have no score terms."""
         fb = self.cfg.feedback
         limit = fb.max_staleness if fb.mode == "async" else 0
         recent = self.label_iteration >= k - limit
@@ -415,9 +416,9 @@ class Trainer:
             self.sac.reset_critics()
             metrics["train/critic_reset"] = 1.0
         if self.labels is not None:
-            on_policy = self._current_policy_labels(k)
-            metrics["labels/current_policy"] = float(len(on_policy))
-            metrics.update(self._upper_update(k, on_policy))
+            in_window = self._score_window_labels(k)
+            metrics["labels/score_window"] = float(len(in_window))
+            metrics.update(self._upper_update(k, in_window))
             self._relabel()
         t_upper = time.perf_counter()
         metrics.update({"env_steps": self.env_steps, "labels/used": self.labels_used,

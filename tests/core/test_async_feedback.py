@@ -87,7 +87,7 @@ def test_labels_one_iteration_late_feed_every_term():
     assert history[-1]["labels/used"] == 12
     assert [m.get("labels/staleness_mean") for m in history[1:]] == [1.0, 1.0, 1.0]
     # staleness 1 <= max_staleness 1: the score terms get the iteration's arrivals
-    assert [m["labels/current_policy"] for m in history[1:]] == [4, 4, 4]
+    assert [m["labels/score_window"] for m in history[1:]] == [4, 4, 4]
     assert trainer.label_iteration.tolist() == [1] * 4 + [2] * 4 + [3] * 4
 
 
@@ -97,7 +97,7 @@ def test_labels_older_than_the_staleness_limit_feed_only_the_direct_term():
     history = trainer.run()
     trainer.close()
     assert [m["labels/received"] for m in history] == [0, 0, 4, 4, 4]
-    assert [m["labels/current_policy"] for m in history[2:]] == [4, 4, 4]
+    assert [m["labels/score_window"] for m in history[2:]] == [4, 4, 4]
 
     strict = LateAnnotators(lag=2)
     trainer = Trainer(tiny_async(iterations=5, max_staleness=1, max_pending=8), strict)
@@ -106,7 +106,7 @@ def test_labels_older_than_the_staleness_limit_feed_only_the_direct_term():
     # every query waits two iterations, so at staleness 1 each is withdrawn unanswered
     # (none has been started) and replaced by a fresh one: nothing ever arrives
     assert [m["labels/received"] for m in history] == [0] * 5
-    assert len(strict.withdrawn) == 16 and "labels/current_policy" not in history[-1]
+    assert len(strict.withdrawn) == 16 and "labels/score_window" not in history[-1]
 
 
 def test_the_queue_is_topped_up_to_its_bound_and_no_further():
