@@ -354,6 +354,12 @@ END_DIAGNOSTICS = (
 LATE = 3
 
 
+def logs_metric(algo: str, key: str) -> bool:
+    """Whether `key` means anything for `algo`: lambda is logged as 0 where there is no
+    constraint, and the tables and plots show nothing there rather than a zero."""
+    return key != "lagrange/lambda" or ALGORITHMS[algo].lagrangian
+
+
 def diagnostics_table(sweep: Sweep, out: Path, finals: dict, columns: list[str]) -> list[str]:
     """The diagnostics at the end of the finished runs, in numbers, mean over seeds: what the
     discussion of why a method wins or loses can cite."""
@@ -373,8 +379,8 @@ def diagnostics_table(sweep: Sweep, out: Path, finals: dict, columns: list[str])
             histories = [run_history(out / run_name(env, a, s)) for s in seeds]
             cells = []
             for key, _, when in END_DIAGNOSTICS:
-                if key == "lagrange/lambda" and not ALGORITHMS[a].lagrangian:
-                    cells.append("-")  # logged as 0 where there is no constraint
+                if not logs_metric(a, key):
+                    cells.append("-")
                     continue
                 values = []
                 for history in histories:
@@ -425,6 +431,8 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
         for i, (x_key, y_key, title) in enumerate(DIAGNOSTIC_ROWS):
             ax = axes[i][j]
             for algo in algos:
+                if not logs_metric(algo, y_key):
+                    continue
                 if x_key == "labels/used" and not ALGORITHMS[algo].uses_labels:
                     # an upper bound uses no labels: its final return as a line across
                     finals = [h[-1][y_key] for seed in sweep.seeds
