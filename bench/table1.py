@@ -270,7 +270,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
               "", f"![learning curves]({curves.name})", "",
               "Return against labels used; the reward and cost models' accuracy on each "
               "iteration's new labels before fitting them (y_r, y_c, z); lambda per iteration "
-              "(mean over seeds, band ± std):", "", f"![diagnostics]({diagnostics.name})"]
+              "(mean over the seeds that have a value there, band ± std):", "",
+              f"![diagnostics]({diagnostics.name})"]
     lines += diagnostics_table(sweep, out, finals, columns)
     lines += every_run_table(sweep, finals, columns)
     return "\n".join(lines) + "\n", {**checks["eval"], "sampled": checks["eval_sampled"]}
@@ -384,9 +385,11 @@ def diagnostics_table(sweep: Sweep, out: Path, finals: dict, columns: list[str])
                     continue
                 values = []
                 for history in histories:
-                    series = [m[key] for m in history if key in m]
+                    # "late" is the last LATE iterations, whichever of them logged the key
+                    last = history[-1]["iteration"] - LATE if when == "late" else -np.inf
+                    series = [m[key] for m in history if key in m and m["iteration"] > last]
                     if series:
-                        values.append(np.mean(series[-LATE:]) if when == "late" else series[-1])
+                        values.append(np.mean(series) if when == "late" else series[-1])
                 cells.append(f"{np.mean(values):.2f}" if values else "-")
             lines.append(f"| {env} | {NAMES.get(a, a)} | " + " | ".join(cells) + " |")
     return lines
@@ -442,17 +445,16 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
                         ax.axhline(np.mean(finals), color=colour[algo], ls="--", lw=1,
                                    label=f"{NAMES.get(algo, algo)}, final")
                     continue
-                series = []
-                for seed in sweep.seeds:
-                    history = [m for m in run_history(out / run_name(env, algo, seed))
-                               if y_key in m and x_key in m]
-                    if history:
-                        series.append(history)
+                # by x, not by position: an accuracy is missing where no new label decides
+                # it, so a seed's series can skip iterations that another seed has
+                series = [{m[x_key]: m[y_key]
+                           for m in run_history(out / run_name(env, algo, seed))
+                           if y_key in m and x_key in m} for seed in sweep.seeds]
+                series = [s for s in series if s]
                 if not series:
                     continue
-                n = min(len(s) for s in series)
-                x = np.array([series[0][k][x_key] for k in range(n)], float)
-                y = np.array([[s[k][y_key] for k in range(n)] for s in series], float)
+                x = np.array(sorted(set().union(*series)), float)
+                y = np.array([[s.get(v, np.nan) for v in x] for s in series], float)
                 mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
                 ax.plot(x, mean, marker="o", ms=3, color=colour[algo], label=NAMES.get(algo, algo))
                 ax.fill_between(x, mean - std, mean + std, color=colour[algo], alpha=0.2)
