@@ -420,6 +420,20 @@ DIAGNOSTIC_ROWS = (
 )
 
 
+def seed_band(histories: list[list[dict]], x_key: str, y_key: str
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, and the mean and std of y over the runs that logged it at that x. Runs are matched
+    by x, not by position: an accuracy is missing where no new label decides it, so one run's
+    series can skip iterations that another's has."""
+    series = [{m[x_key]: m[y_key] for m in h if y_key in m and x_key in m} for h in histories]
+    series = [s for s in series if s]
+    if not series:
+        return np.array([]), np.array([]), np.array([])
+    x = np.array(sorted(set().union(*series)), float)
+    y = np.array([[s.get(v, np.nan) for v in x] for s in series], float)
+    return x, np.nanmean(y, 0), np.nanstd(y, 0)
+
+
 def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> None:
     import matplotlib
 
@@ -445,17 +459,10 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
                         ax.axhline(np.mean(finals), color=colour[algo], ls="--", lw=1,
                                    label=f"{NAMES.get(algo, algo)}, final")
                     continue
-                # by x, not by position: an accuracy is missing where no new label decides
-                # it, so a seed's series can skip iterations that another seed has
-                series = [{m[x_key]: m[y_key]
-                           for m in run_history(out / run_name(env, algo, seed))
-                           if y_key in m and x_key in m} for seed in sweep.seeds]
-                series = [s for s in series if s]
-                if not series:
+                x, mean, std = seed_band([run_history(out / run_name(env, algo, seed))
+                                          for seed in sweep.seeds], x_key, y_key)
+                if not len(x):
                     continue
-                x = np.array(sorted(set().union(*series)), float)
-                y = np.array([[s.get(v, np.nan) for v in x] for s in series], float)
-                mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
                 ax.plot(x, mean, marker="o", ms=3, color=colour[algo], label=NAMES.get(algo, algo))
                 ax.fill_between(x, mean - std, mean + std, color=colour[algo], alpha=0.2)
             ax.set_title(f"{env}: {title}", fontsize=9)

@@ -14,7 +14,7 @@ import pytest
 from services.sweep import bootstrap_ci, load_sweep, sweep_wall_seconds
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from bench.table1 import build_report, claim, separation  # noqa: E402
+from bench.table1 import build_report, claim, seed_band, separation  # noqa: E402
 
 
 def test_bootstrap_interval_of_the_mean():
@@ -126,3 +126,14 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert partial["checked"] == 1 and "Hopper" not in partial["envs"]
     assert "Incomplete: 19 of 20 runs have finished" in text
     assert "19 runs: 19.0 runs per hour" in text and f"{(19 * 400 + 200) / 3600:.0f} env steps/s" in text
+
+
+def test_seed_bands_match_runs_by_iteration_where_one_skips_an_iteration():
+    # the second run logged no y_c accuracy at iteration 2 (no new label decided it)
+    a = [{"iteration": 1, "acc": 0.5}, {"iteration": 2, "acc": 0.7}, {"iteration": 3, "acc": 0.9}]
+    b = [{"iteration": 1, "acc": 0.7}, {"iteration": 2}, {"iteration": 3, "acc": 0.5}]
+    x, mean, std = seed_band([a, b, []], "iteration", "acc")
+    assert x.tolist() == [1.0, 2.0, 3.0]
+    assert mean.tolist() == pytest.approx([0.6, 0.7, 0.7])  # not 0.6, 0.8 by position
+    assert std.tolist() == pytest.approx([0.1, 0.0, 0.2])
+    assert all(len(v) == 0 for v in seed_band([b], "iteration", "missing"))
