@@ -134,6 +134,7 @@ def test_seed_bands_match_runs_by_iteration_where_one_skips_an_iteration():
     b = [{"iteration": 1, "acc": 0.7}, {"iteration": 2}, {"iteration": 3, "acc": 0.5}]
     x, mean, std = seed_band([a, b, []], "iteration", "acc")
     assert x.tolist() == [1.0, 2.0, 3.0]
-    assert mean.tolist() == pytest.approx([0.6, 0.7, 0.7])  # not 0.6, 0.8 by position
+    # by position: 0.6 and 0.6 at iterations 1 and 2, and iteration 3 dropped
+    assert mean.tolist() == pytest.approx([0.6, 0.7, 0.7])
     assert std.tolist() == pytest.approx([0.1, 0.0, 0.2])
     assert all(len(v) == 0 for v in seed_band([b], "iteration", "missing"))
