@@ -281,8 +281,11 @@ class ExperimentConfig:
     value the entropy reward, not r_phi. The actor keeps what it learned."""
     device: str = "auto"
     """"auto" (cuda when available), "cpu" or "cuda"."""
-    torch_threads: int = 0
-    """torch intra-op threads; 0 leaves torch's default."""
+    torch_threads: int = 1
+    """torch intra-op threads. A sum over threads is added in another order, so the count is
+    part of the result: with a fixed count `train`, `run` and a sweep (whose Ray actors get
+    one thread per CPU they hold) log the same numbers. 0 leaves torch's default, which
+    differs between a plain process and a Ray actor."""
     cost: CostConfig = field(default_factory=CostConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)

@@ -196,14 +196,18 @@ class LocalRollout:
                  actor_factory: Callable[[], torch.nn.Module] | None = None):
         self.cfg = cfg
         self.env = make_experiment_env(cfg)
-        if actor_factory is None:  # the Lagrangian SAC actor of the experiment's task
-            from cbrlhf_core.lower.sac import Actor
+        # Every call loads the weights it is given: the initial ones are never used, and
+        # drawing them must not shift the caller's random numbers (an in-process rollout and
+        # a Ray worker must leave the trainer's torch RNG alike).
+        with torch.random.fork_rng(devices=[]):
+            if actor_factory is None:  # the Lagrangian SAC actor of the experiment's task
+                from cbrlhf_core.lower.sac import Actor
 
-            space = self.env.action_space
-            self.actor = Actor(self.env.observation_space.shape[0], space.shape[0],
-                               cfg.sac.hidden, space.low, space.high)
-        else:
-            self.actor = actor_factory()
+                space = self.env.action_space
+                self.actor = Actor(self.env.observation_space.shape[0], space.shape[0],
+                                   cfg.sac.hidden, space.low, space.high)
+            else:
+                self.actor = actor_factory()
         self._lanes: list = []  # simulators for clips in lockstep, made on first use
         self._branch_envs: list = []  # simulators for counterfactual rollouts, made on first use
 
