@@ -114,18 +114,28 @@ services:
 
   trainer:
     <<: *image
-    restart: "no"
+    # A crash starts it again, and `cbrlhf run --resume` into the same run directory goes on
+    # from its last checkpoint (the first start has none: a new run); a finished run (exit 0)
+    # stays finished.
+    restart: on-failure:5
     environment:
       RAY_AUTH_MODE: disabled
       CBRLHF_TOKEN: ${CBRLHF_TRAINER_TOKEN:?set CBRLHF_TRAINER_TOKEN}
     shm_size: 2gb
     # A Ray driver needs a raylet on its own machine: the container joins the cluster as a
     # node without CPUs (the trainer actor and the workers run on the others), then drives.
-    command: ["sh", "-c", "ray start --address=ray-head:6379 --num-cpus=0 --disable-usage-stats
-              && exec cbrlhf run --ray-address auto --api http://api:8000
+    # On a busy machine joining can time out ("the GCS has become overloaded"): it is tried
+    # again after growing waits, and after the last the container fails for its restart policy.
+    command: ["sh", "-c", "for retry_in_s in 5 10 20 40 0; do
+              ray start --address=ray-head:6379 --num-cpus=0 --disable-usage-stats && break;
+              [ $$retry_in_s = 0 ] && echo 'ray start failed: giving up' >&2 && exit 1;
+              echo \"ray start failed: trying again in $$retry_in_s s\" >&2;
+              ray stop --force; sleep $$retry_in_s; done;
+              exec cbrlhf run --ray-address auto --api http://api:8000
               --env ${CBRLHF_ENV:-Swimmer} --algo ${CBRLHF_ALGO:-cb-rlhf}
               --preset ${CBRLHF_PRESET:-demo} --seed ${CBRLHF_SEED:-0}
-              --workers ${CBRLHF_WORKERS:-2} --no-clips --out /runs/compose"]
+              --workers ${CBRLHF_WORKERS:-2} --no-clips --out /runs/compose
+              $$([ -f /runs/compose/checkpoint.pt ] && echo --resume)"]
     volumes:
       - runs:/runs
     depends_on:

@@ -70,7 +70,7 @@ def checkpoint_diagnostics(path: Path, seed: int) -> dict | None:
     trainer = Trainer.resume(ckpt, SyntheticOracle())
     fb = trainer.cfg.feedback
     rng = np.random.default_rng(10_000 + seed)
-    cands = _pair_up(trainer.buffer.segments(1000, fb.clip_length, rng, trainer.cfg.env, 99), 99)
+    cands = _pair_up(trainer.buffer.segments(1000, fb.clip_length, rng, trainer.cfg.env), 99)
     batch = pairs_to_batch(cands, [Label(p.pair_key, None, None, None, -1) for p in cands],
                            fb.clip_length, trainer.device)
     model = trainer.reward_model

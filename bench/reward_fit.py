@@ -57,7 +57,7 @@ def main() -> None:
     oracle = SyntheticOracle()
 
     def batch(k: int, tag: str):
-        clips = buf.segments(2 * k, CLIP, rng, cfg.env, 0)
+        clips = buf.segments(2 * k, CLIP, rng, cfg.env)
         pairs = [TrajectoryPair(clips[2 * i], clips[2 * i + 1], 0, f"{tag}-{i}") for i in range(k)]
         return pairs_to_batch(pairs, oracle.label(pairs, 0), CLIP, torch.device("cpu"))
 

@@ -237,6 +237,14 @@ class FeedbackConfig:
     current policy; the direct term uses every label. Sync uses exactly the iteration's own
     clips (staleness 0). Unlabelled queries of the current policy past it are withdrawn to
     make room for fresh ones, unless someone is labelling them."""
+    wait_first_label: bool = False
+    """Train the policy on the learned reward only once a label has fitted it. Until the
+    first label the inner loop collects env steps without updating the policy (PEBBLE's
+    state-entropy pre-training aside); an async iteration, having asked its pairs, then waits
+    for an answer, however long that takes (the progress bar shows the labels it waits for),
+    and a sync one waits as always, up to the label timeout, asking again next iteration
+    if none came. Off: the policy trains on the unfitted reward from the start, as Algorithm
+    1 does."""
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
     @property
@@ -274,7 +282,9 @@ class ExperimentConfig:
     """Episode length limit while training."""
     unsupervised_steps: int = -1
     """Env steps of state-entropy pre-training before the first labels; -1 = the algorithm's
-    default (PEBBLE: half of the first outer iteration; the others: none)."""
+    default (PEBBLE: the whole first outer iteration, so that its first query comes right
+    after pre-training, as B-Pref asks it, and the actor never trains on a reward model that
+    no label has fitted; the others: none)."""
     reset_critic_after_unsupervised: bool = True
     """After state-entropy pre-training, re-initialise the critics (with their targets and
     optimiser moments) when the first labels arrive, as B-Pref does: the pre-trained critics
@@ -404,16 +414,24 @@ DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
 PRESETS = ("paper", "medium", "demo", "test")
 
 
-def build_config(preset_name: str, env: str, algo: str, seed: int = 0, *,
-                 steps: int | None = None, steps_per_iter: int | None = None,
-                 pairs_per_iter: int | None = None, overrides: list[str] | tuple[str, ...] = (),
-                 device: str = "auto") -> ExperimentConfig:
-    """A preset with the usual command-line choices and `key=value` overrides, validated
-    (raises ConfigError or ValueError with a message for people)."""
+def build_config(preset_name: str | ExperimentConfig, env: str | None, algo: str | None,
+                 seed: int | None = 0, *, steps: int | None = None,
+                 steps_per_iter: int | None = None, pairs_per_iter: int | None = None,
+                 overrides: list[str] | tuple[str, ...] = (),
+                 device: str | None = "auto") -> ExperimentConfig:
+    """A preset (or a copy of a config, e.g. a checkpoint's) with the usual command-line
+    choices (None keeps its own) and `key=value` overrides, validated (raises ConfigError or
+    ValueError with a message for people)."""
+    import copy
+
     from cbrlhf_core.envs import get_task
 
-    cfg = preset(preset_name)
-    cfg.env, cfg.algorithm, cfg.seed, cfg.device = get_task(env).name, algo, seed, device
+    cfg = (copy.deepcopy(preset_name) if isinstance(preset_name, ExperimentConfig)
+           else preset(preset_name))
+    for name, value in (("env", None if env is None else get_task(env).name),
+                        ("algorithm", algo), ("seed", seed), ("device", device)):
+        if value is not None:
+            setattr(cfg, name, value)
     if steps is not None:
         cfg.total_steps = steps
     if steps_per_iter is not None:
@@ -492,6 +510,20 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def config_text(cfg: ExperimentConfig) -> str:
+    """The settings as YAML, every one with its value (what `cbrlhf config show` prints and a
+    run directory's config.yaml holds; `from_dict(yaml.safe_load(text))` reads it back)."""
+    import yaml
+
+    class Dumper(yaml.SafeDumper):
+        pass
+
+    # sections as blocks, a tuple on one line: `hidden: [256, 256]`
+    Dumper.add_representer(tuple, lambda d, v: d.represent_sequence(
+        "tag:yaml.org,2002:seq", v, flow_style=True))
+    return yaml.dump(to_dict(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False)
+
+
 # settings renamed since checkpoints were first written: (section, old, new)
 _RENAMED = ((None, "algo", "algorithm"), ("upper", "steps_per_iter", "updates_per_iter"))
 
@@ -512,7 +544,7 @@ def _fill(obj: Any, data: dict, prefix: str) -> None:
     names = {f.name for f in dataclasses.fields(obj)}
     for key, value in data.items():
         if key not in names:
-            raise ConfigError(f"unknown setting {prefix}{key!r}")
+            raise ConfigError(f"unknown setting '{prefix}{key}'{_did_you_mean(prefix + key)}")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
@@ -533,9 +565,15 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
         return _coerce(value, inner[0], name)
     if origin is tuple:
         if isinstance(value, str):
-            value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
-        elem = args[0]
-        return tuple(_coerce(v, elem, name) for v in value)
+            value = [v for v in value.strip("()[] ").split(",") if v.strip()]
+        elif not isinstance(value, list | tuple):  # one number: a one-element tuple
+            value = [value]
+        fixed = len(args) != 2 or args[1] is not Ellipsis
+        if fixed and len(value) != len(args):
+            raise ConfigError(f"{name} expects {len(args)} values (e.g. "
+                              f"{','.join(['0.9'] * len(args))}), got {len(value)}")
+        elems = args if fixed else [args[0]] * len(value)
+        return tuple(_coerce(v, elem, name) for v, elem in zip(value, elems))
     try:
         if hint is bool:
             if isinstance(value, str):
@@ -554,8 +592,33 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
         if hint is str:
             return str(value)
     except (TypeError, ValueError):
-        raise ConfigError(f"{name} expects {getattr(hint, '__name__', hint)}, got {value!r}") from None
+        kind = "true or false" if hint is bool else getattr(hint, "__name__", hint)
+        raise ConfigError(f"{name} expects {kind}, got {value!r}") from None
     return value
+
+
+def setting_names(obj: Any = None, prefix: str = "") -> list[str]:
+    """Every setting's dotted name (`sac.lr`, `feedback.teacher.beta`, ...)."""
+    obj = ExperimentConfig() if obj is None else obj
+    names = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            names += setting_names(value, f"{prefix}{f.name}.")
+        else:
+            names.append(prefix + f.name)
+    return names
+
+
+def _did_you_mean(name: str) -> str:
+    """"; did you mean 'sac.lr'?" for a misspelt setting (the closest names), or ""."""
+    import difflib
+
+    names = setting_names()
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
+    leaf = name.rsplit(".", 1)[-1]  # the right field in the wrong section
+    close += [n for n in names if n.rsplit(".", 1)[-1] == leaf and n not in close]
+    return f"; did you mean {' or '.join(repr(c) for c in close[:3])}?" if close else ""
 
 
 def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:

@@ -77,3 +77,53 @@ def summarize(episodes: list[Episode]) -> dict[str, float]:
         "eval/episode_length": float(np.mean([e.length for e in episodes])),
         "eval/episodes": float(len(episodes)),
     }
+
+
+EVAL_SEED = 10_000_019
+"""Evaluation episodes start from seeds EVAL_SEED + cfg.seed, + 1, ...: apart from every
+training and clip seed."""
+
+
+def evaluate_policy(envs: list[ConstrainedEnv], actor, cfg, episodes: int, iteration: int,
+                    sampled: bool) -> tuple[dict[str, float], list[Episode]]:
+    """The deterministic policy (`eval/*`, the mean action, which the tables show) and, with
+    `sampled`, the sampled one (`eval_sampled/*`, as the paper evaluates) on the same seeds.
+    The sampled actions' noise comes from a generator seeded by (cfg.seed, iteration), so
+    evaluating shifts no training random numbers and an evaluation can be repeated exactly
+    (`cbrlhf eval`). Returns the metrics and the deterministic episodes. `envs` grows to the
+    lanes it needs."""
+    import torch
+
+    from cbrlhf_core.rollout import actor_policy, grow_lanes
+
+    seed, max_steps = EVAL_SEED + cfg.seed, cfg.eval.max_steps
+    grow_lanes(envs, episodes, cfg)
+    policy = actor_policy(actor)
+    runs = run_episodes(envs, policy, episodes, max_steps, seed=seed)
+    out = summarize(runs)
+    if sampled:
+        gen = torch.Generator().manual_seed(seed + iteration)
+        act_dim = envs[0].action_space.shape[0]
+        noise = torch.randn((episodes, max_steps, act_dim), generator=gen).numpy()
+        noisy = run_episodes(envs, policy, episodes, max_steps, seed=seed, noise=noise)
+        out.update({k.replace("eval/", "eval_sampled/"): v for k, v in summarize(noisy).items()})
+    return out, runs
+
+
+def checkpoint_policy(path) -> tuple:
+    """(the run's config, its actor, the outer iteration it was saved after) from a
+    checkpoint."""
+    from cbrlhf_core.checkpoint import load_checkpoint
+    from cbrlhf_core.config import from_dict
+    from cbrlhf_core.lower.sac import Actor
+    from cbrlhf_core.rollout import make_experiment_env
+
+    state = load_checkpoint(path)
+    cfg = from_dict(state["config"])
+    env = make_experiment_env(cfg)
+    space = env.action_space
+    actor = Actor(env.observation_space.shape[0], space.shape[0], cfg.sac.hidden, space.low,
+                  space.high)
+    env.close()
+    actor.load_state_dict(state["sac"]["actor"])
+    return cfg, actor.eval(), state["iteration"]

@@ -134,15 +134,35 @@ def log_likelihood(
     return parts["f_r"] + parts["f_c"] + parts["f_z"], parts
 
 
+def questions(batch: PairBatch, parts: dict[str, Tensor]) -> list[tuple[Tensor, Tensor]]:
+    """Each question's log-likelihood per pair and its answer mask: y_r, and with a cost
+    model y_c, z0 and z1 (`parts` from log_likelihood or its pieces)."""
+    out = [(parts["f_r"], batch.m_r)] if "f_r" in parts else []
+    if "f_c" in parts:
+        out += [(parts["f_c"], batch.m_c),
+                (violation_loglik(parts["j_c0"], batch.z0, batch.m_z0), batch.m_z0),
+                (violation_loglik(parts["j_c1"], batch.z1, batch.m_z1), batch.m_z1)]
+    return out
+
+
+def answered_mean(batch: PairBatch, parts: dict[str, Tensor]) -> Tensor:
+    """The log-likelihood that F = L_r + L_c is minus: each question's mean over the pairs
+    that answered it, summed over the questions. The one normalisation of the upper level:
+    the direct term, the score terms' weights (upper/estimators.reinforce_weights) and the
+    logged losses all use it. An unanswered question adds nothing (a skipped y_r is no
+    perfect fit); with every answer given it is the mean of f over the pairs. Over the last
+    axis: (..., N) gives (...)."""
+    total = 0.0
+    for f_q, m_q in questions(batch, parts):
+        total = total + f_q.sum(-1) / m_q.sum(-1).clamp(min=1)
+    return total
+
+
 def reward_loss(batch: PairBatch, reward_model: nn.Module, gamma: float = 1.0) -> Tensor:
     """Eq. 3, averaged over the pairs whose y_r was answered."""
-    f, _ = log_likelihood(batch, reward_model, None, gamma)
-    return -f.sum() / batch.m_r.sum().clamp(min=1)
+    return -answered_mean(batch, reward_loglik(batch, reward_model, gamma))
 
 
 def cost_loss(batch: PairBatch, cost_model: nn.Module, gamma: float = 1.0) -> Tensor:
-    """Eq. 4, averaged over the pairs (skipped answers contribute nothing)."""
-    parts = cost_loglik(batch, cost_model, gamma)
-    f = parts["f_c"] + parts["f_z"]
-    answered = ((batch.m_c + batch.m_z0 + batch.m_z1) > 0).to(f.dtype).sum().clamp(min=1)
-    return -f.sum() / answered
+    """Eq. 4, each of its questions (y_c, z0, z1) averaged over the pairs that answered it."""
+    return -answered_mean(batch, cost_loglik(batch, cost_model, gamma))

@@ -162,7 +162,7 @@ class ReplayQueries:
         ranked = self.disagreement and self.fitted()
         factor = fb.candidates_factor if ranked else 1
         cands = _pair_up(self.buffer.segments(2 * n * factor, fb.clip_length, self.rng,
-                                              self.cfg.env, k), k)
+                                              self.cfg.env), k)
         self.last_metrics = {}
         if not ranked:
             return cands

@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import logging
 import math
 import random
 import time
@@ -30,21 +31,33 @@ import torch
 
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import load_checkpoint, save_checkpoint
-from cbrlhf_core.config import ConfigError, ExperimentConfig, from_dict, to_dict
+from cbrlhf_core.config import ConfigError, ExperimentConfig, config_text, from_dict, to_dict
 from cbrlhf_core.data.replay import ReplayBuffer
 from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.device import pick_device
 from cbrlhf_core.diagnostics import cost_agreement, label_accuracy, worst_clip_cost
-from cbrlhf_core.evaluation import run_episodes, summarize
+from cbrlhf_core.evaluation import evaluate_policy
 from cbrlhf_core.feedback.base import AsyncFeedbackSource, FeedbackSource
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
 from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
-from cbrlhf_core.rollout import LocalRollout, actor_policy, grow_lanes, make_experiment_env
+from cbrlhf_core.rollout import LocalRollout, make_experiment_env
 from cbrlhf_core.upper.rollout_scores import clip_score_sums, select_points
 from cbrlhf_core.upper.steps import make_upper_step
 from cbrlhf_core.upper.successor import SuccessorCritic, last_layer_params, successor_score_sums
+
+log = logging.getLogger("cbrlhf.trainer")
+
+
+def unanswered_warning(metrics: dict) -> str | None:
+    """What to say about an iteration's metrics whose queries got no label (none: they got
+    some, or none was asked yet); the trainer logs it, and `cbrlhf run` shows it."""
+    waited_on = int(metrics.get("labels/none_arrived", 0))
+    if not waited_on:
+        return None
+    return (f"iteration {metrics['iteration']}: no label arrived for the {waited_on} queries "
+            f"waiting ({int(metrics['labels/used'])} labels so far)")
 
 
 def knn_entropy_reward(obs: torch.Tensor, reference: torch.Tensor, k: int = 5) -> torch.Tensor:
@@ -64,9 +77,11 @@ class Trainer:
             labeling service (services/trainer/feedback.py).
         rollout: clips of the current actor from (actor weights, policy version, seeds); the
             default rolls them out in this process, services/ passes Ray workers.
-        out_dir: where metrics.jsonl and checkpoint.pt go after every outer iteration (none:
+        out_dir: where metrics.jsonl, tensorboard/ and checkpoint.pt go after every outer
+            iteration, and config.yaml (the settings in force) when a run starts (none:
             nothing is written).
         on_iteration: called with each iteration's metrics (progress bars, the API).
+        tensorboard: also log every metric to TensorBoard in out_dir/tensorboard.
 
     `run()` runs the remaining iterations; `Trainer.resume(checkpoint, ...)` continues a run
     exactly where its last checkpoint left it.
@@ -74,12 +89,14 @@ class Trainer:
 
     def __init__(self, cfg: ExperimentConfig, feedback: FeedbackSource,
                  rollout: RolloutFn | None = None, out_dir: str | Path | None = None,
-                 on_iteration: Callable[[dict], None] | None = None):
+                 on_iteration: Callable[[dict], None] | None = None, tensorboard: bool = True):
         self.cfg = cfg.validate()
         self.spec = ALGORITHMS[cfg.algorithm]
         self.feedback = feedback
         self.out_dir = Path(out_dir) if out_dir else None
         self.on_iteration = on_iteration
+        self.tensorboard = tensorboard and self.out_dir is not None
+        self._tb = None  # the SummaryWriter, opened with the first iteration's metrics
         self.device = pick_device(cfg.device)
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
@@ -125,6 +142,11 @@ class Trainer:
             raise ConfigError(f"feedback.mode 'async' needs a source that takes queries without "
                               f"waiting (the labeling service: `cbrlhf run`); "
                               f"{type(feedback).__name__} answers synchronously")
+        if (cfg.feedback.wait_first_label and cfg.feedback.mode == "async"
+                and not hasattr(feedback, "wait_for_labels")):
+            raise ConfigError(f"feedback.wait_first_label in async mode needs a source that can "
+                              f"wait for a label (the labeling service: `cbrlhf run`); "
+                              f"{type(feedback).__name__} cannot")
         self.rollout = rollout or LocalRollout(
             cfg, lambda: Actor(obs_dim, act_dim, cfg.sac.hidden, low, high))
         self.iteration = 0
@@ -133,7 +155,7 @@ class Trainer:
         self.labels_used = 0
         self.history: list[dict] = []
         self.unsupervised_steps = (cfg.unsupervised_steps if cfg.unsupervised_steps >= 0 else
-                                   (cfg.steps_per_iter // 2 if self.spec.unsupervised_pretrain
+                                   (cfg.steps_per_iter if self.spec.unsupervised_pretrain
                                     else 0))
         # the algorithm's two strategies: which pairs are labelled, and the upper-level step
         self.queries = None
@@ -240,6 +262,12 @@ class Trainer:
         return sum(self.cfg.sac.gamma**h for h in range(self.cfg.feedback.clip_length))
 
     @property
+    def _reward_unfitted(self) -> bool:
+        """`feedback.wait_first_label` and no label yet: the policy must not train on the
+        learned reward, which nothing has fitted."""
+        return self.cfg.feedback.wait_first_label and self.spec.uses_labels and self.labels is None
+
+    @property
     def _dual_active(self) -> bool:
         """Dual steps need a cost to measure: from the first labels on, or from the start for
         the ground-truth cost."""
@@ -264,7 +292,8 @@ class Trainer:
             r_hat, c_hat = self._step_values(obs, action, reward, info["cost"])
             self.buffer.add(obs=obs, act=action, next_obs=next_obs, done=float(terminated),
                             r_gt=reward, c_gt=info["cost"], r_hat=r_hat, c_hat=c_hat,
-                            qpos=q, qvel=v, episode=self.episodes, step=ep_step)
+                            qpos=q, qvel=v, episode=self.episodes, step=ep_step,
+                            policy_version=k - 1)  # the actor of version k - 1, learning
             self.env_steps += 1
             ep_step += 1
             obs = next_obs
@@ -274,10 +303,12 @@ class Trainer:
                 obs, _ = self.env.reset()
                 self.start_obs.append(obs)
                 self.start_obs = self.start_obs[-cfg.lagrange.start_states:]
-            if self.env_steps >= cfg.sac.learning_starts:
+            pretraining_step = self.env_steps <= self.unsupervised_steps and self.labels is None
+            if self.env_steps >= cfg.sac.learning_starts and (
+                    pretraining_step or not self._reward_unfitted):
                 for _ in range(cfg.sac.updates_per_step):
                     batch = self.buffer.sample(cfg.sac.batch_size)
-                    if self.env_steps <= self.unsupervised_steps and self.labels is None:
+                    if pretraining_step:
                         batch = batch._replace(rew=knn_entropy_reward(
                             batch.next_obs, self.buffer.sample_obs(512)))
                         pretraining += 1
@@ -305,7 +336,8 @@ class Trainer:
         asked in). Sync: the iteration's pairs and their labels. Async: the labels that
         arrived since the last iteration, for any pending pair; then stale unstarted queries
         of the current policy are withdrawn and the queue is topped up to its bound (the
-        last iteration asks nothing: no update would use the answers)."""
+        last iteration asks nothing: no update would use the answers); with
+        `feedback.wait_first_label`, an iteration before any label then waits for one."""
         fb = self.cfg.feedback
         if self.queries is None:
             return 0, pairs_to_batch([], [], fb.clip_length, self.device), self.label_iteration[:0]
@@ -314,31 +346,66 @@ class Trainer:
             metrics.update(self.queries.last_metrics)  # what the selector measured
             labels = self.feedback.label(pairs, k) if pairs else []
             arrived = pairs_to_batch(pairs, labels, fb.clip_length, self.device)
+            self._note_unanswered(len(pairs), len(arrived), metrics)
             return len(pairs), arrived, torch.full((len(arrived),), k, dtype=torch.int64)
-        labels = [lab for lab in self.feedback.collect()
-                  if lab.pair_key in self.pending and not lab.empty]
-        arrived = pairs_to_batch(list(self.pending.values()), labels, fb.clip_length, self.device)
-        asked_at = torch.tensor([self.pending[lab.pair_key].iteration for lab in labels],
-                                dtype=torch.int64)
+        waited_on = len(self.pending)
+        labels = self.feedback.collect()
         waiting = self.feedback.pending()
         last = k == self.cfg.iterations
         stale = [key for key in waiting if last or (
             self.spec.queries == "current-policy"
             and k - self.pending[key].iteration >= fb.max_staleness)]
         withdrawn = set(self.feedback.withdraw(stale, keep_started=not last)) if stale else set()
-        still = set(waiting) - withdrawn
-        self.pending = {key: p for key, p in self.pending.items() if key in still}
+        if last and stale:  # what was answered before the cancel is stored: it counts
+            labels += self.feedback.collect()
+        asked = dict(self.pending)  # the pairs an answer may be for
+        self._keep_pending()
         room = 0 if last else fb.pending_bound - len(self.pending)
         pairs = self.queries(k, min(fb.pairs_per_iter, room)) if room > 0 else []
         if pairs:
             metrics.update(self.queries.last_metrics)
             self.feedback.submit(pairs, k)
             self.pending.update({p.pair_key: p for p in pairs})
+            asked.update(self.pending)
+        labels = [lab for lab in labels if lab.pair_key in asked and not lab.empty]
+        if fb.wait_first_label and self.labels is None and not labels and self.pending:
+            labels = self._wait_first_label(k, asked)
+            self._keep_pending()
+        arrived = pairs_to_batch(list(asked.values()), labels, fb.clip_length, self.device)
+        asked_at = torch.tensor([asked[lab.pair_key].iteration for lab in labels],
+                                dtype=torch.int64)
         metrics.update({"labels/pending": float(len(self.pending)),
                         "labels/withdrawn": float(len(withdrawn))})
         if len(labels):
             metrics["labels/staleness_mean"] = float((k - asked_at).double().mean())
+        self._note_unanswered(waited_on, len(labels), metrics)
         return len(pairs), arrived, asked_at
+
+    def _keep_pending(self) -> None:
+        """Keep the pairs the source still waits on."""
+        waiting = set(self.feedback.pending())
+        self.pending = {key: p for key, p in self.pending.items() if key in waiting}
+
+    def _wait_first_label(self, k: int, asked: dict[str, TrajectoryPair]) -> list:
+        """`feedback.wait_first_label`: block until an answer to one of the asked pairs has
+        arrived, however long that takes (the source reports its progress meanwhile), or until
+        nothing is left to answer."""
+        log.warning("iteration %d: waiting for the first label before the policy trains on "
+                    "the learned reward (%d queries asked)", k, len(self.pending))
+        labels: list = []
+        while not labels and self.feedback.pending():
+            labels = [lab for lab in self.feedback.wait_for_labels()
+                      if lab.pair_key in asked and not lab.empty]
+        return labels
+
+    def _note_unanswered(self, waited_on: int, received: int, metrics: dict) -> None:
+        """`labels/none_arrived`: the queries the iteration waited on when no label came (0
+        when one did, or when nothing had been asked yet), with a warning, since a run
+        nobody labels trains on a reward no label has fitted."""
+        metrics["labels/none_arrived"] = float(waited_on if received == 0 else 0)
+        warning = unanswered_warning({**metrics, "labels/used": self.labels_used})
+        if warning:
+            log.warning(warning)
 
     def _score_window_labels(self, k: int) -> PairBatch:
         """The labels the hypergradient's score terms may use, which assume clips of the
@@ -437,42 +504,52 @@ class Trainer:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             with open(self.out_dir / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(metrics) + "\n")
+            self._log_tensorboard(metrics)
             self.save(self.out_dir / "checkpoint.pt")
         if self.on_iteration is not None:
             self.on_iteration(metrics)
         return metrics
 
     def _evaluate(self, k: int) -> dict:
-        """The deterministic policy (`eval/*`) and, with `eval.sampled`, the sampled one
-        (`eval_sampled/*`), on the same evaluation seeds; the sampled actions come from a
-        generator of their own, so evaluating never shifts the training's random numbers."""
-        ev, seed = self.cfg.eval, 10_000_019 + self.cfg.seed
+        """The policy's evaluation (evaluation.evaluate_policy), and how well the learned cost
+        tells the evaluation episodes' violations apart."""
+        ev = self.cfg.eval
         count = (ev.final_episodes if k == self.cfg.iterations and ev.final_episodes > 0
                  else ev.episodes)
-        grow_lanes(self.eval_envs, count, self.cfg)
-        policy = actor_policy(self.sac.actor)
-        episodes = run_episodes(self.eval_envs, policy, count, ev.max_steps, seed=seed)
-        out = summarize(episodes)
+        out, episodes = evaluate_policy(self.eval_envs, self.sac.actor, self.cfg, count, k,
+                                        sampled=ev.sampled)
         if self.cost_model is not None:
             learned = [worst_clip_cost(self.cost_model, e.obs, e.actions,
                                        self.cfg.feedback.clip_length, self.cfg.sac.gamma,
                                        self.device) for e in episodes]
             out.update(cost_agreement(np.asarray(learned), np.asarray([e.cost for e in episodes])))
-        if ev.sampled:
-            gen = torch.Generator().manual_seed(seed + k)
-            act_dim = self.env.action_space.shape[0]
-            noise = torch.randn((count, ev.max_steps, act_dim), generator=gen).numpy()
-            runs = run_episodes(self.eval_envs, policy, count, ev.max_steps, seed=seed,
-                                noise=noise)
-            out.update({k.replace("eval/", "eval_sampled/"): v for k, v in summarize(runs).items()})
         return out
 
+    def _log_tensorboard(self, metrics: dict) -> None:
+        if not self.tensorboard:
+            return
+        if self._tb is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+        k = metrics["iteration"]
+        for name, value in metrics.items():
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                self._tb.add_scalar(name, value, k)
+        self._tb.flush()
+
     def run(self) -> list[dict]:
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "config.yaml").write_text(config_text(self.cfg))
         for k in range(self.iteration + 1, self.cfg.iterations + 1):
             self.outer_iteration(k)
         return self.history
 
     def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
         self.env.close()
         for env in self.eval_envs:
             env.close()
@@ -533,9 +610,12 @@ class Trainer:
 
     @classmethod
     def resume(cls, path: str | Path, feedback: FeedbackSource, rollout: RolloutFn | None = None,
-               out_dir: str | Path | None = None, **kwargs) -> Trainer:
+               out_dir: str | Path | None = None, config: ExperimentConfig | None = None,
+               **kwargs) -> Trainer:
+        """The run of checkpoint `path`, where it left off; `config` replaces the checkpoint's
+        settings, as `checkpoint.open_run_dir` resolved them (e.g. more steps)."""
         state = load_checkpoint(path)
-        trainer = cls(from_dict(state["config"]), feedback, rollout, out_dir, **kwargs)
+        trainer = cls(config or from_dict(state["config"]), feedback, rollout, out_dir, **kwargs)
         trainer.load_state_dict(state)
         if trainer.out_dir is not None:  # drop lines of an iteration that did not checkpoint
             with open(trainer.out_dir / "metrics.jsonl", "w") as f:

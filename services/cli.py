@@ -12,7 +12,7 @@ from rich.table import Table
 
 from cbrlhf_core.config import ExperimentConfig
 from services.cli_options import experiment_flags
-from services.run_options import ExperimentOptions, PipelineOptions
+from services.run_options import ExperimentOptions, GivenFlags, PipelineOptions
 
 app = typer.Typer(
     help="cbrlhf: constrained RL from human feedback (CB-RLHF and its baselines).",
@@ -24,13 +24,51 @@ console = Console()
 err_console = Console(stderr=True)
 
 
-def _progress():
-    """The one progress bar of every long command: what it counts, a bar, n/N, the time, and
-    a status line the command keeps current."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+class Progress:
+    """The progress of every long command: what it counts, n/N, the time, and a status line
+    the command keeps current. On a terminal a live bar; elsewhere (output to a file, nohup,
+    SLURM, a Ray job's log) one plain line each time the count moves, with the same fields;
+    nothing with `quiet`."""
 
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TextColumn("{task.fields[status]}"), console=console)
+    def __init__(self, description: str, total: int, completed: int = 0, quiet: bool = False):
+        import time
+
+        self.description, self.total, self.quiet = description, total, quiet
+        self.completed, self.started = completed, time.monotonic()
+        self.live = None
+        if not quiet and console.is_terminal:
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import Progress as Bar
+
+            self.live = Bar(TextColumn("[bold]{task.description}"), BarColumn(),
+                            MofNCompleteColumn(), TimeElapsedColumn(),
+                            TextColumn("{task.fields[status]}"), console=console)
+            self.task = self.live.add_task(description, total=total, completed=completed,
+                                           status="")
+
+    def __enter__(self) -> Progress:
+        if self.live is not None:
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.live is not None:
+            self.live.__exit__(*exc)
+
+    def update(self, completed: int, status: str) -> None:
+        import time
+
+        if self.live is not None:
+            self.live.update(self.task, completed=completed, status=status)
+        elif not self.quiet and completed != self.completed:
+            elapsed = time.strftime("%H:%M:%S", time.gmtime(time.monotonic() - self.started))
+            console.print(f"{self.description} {completed}/{self.total}  {elapsed}  {status}",
+                          soft_wrap=True, highlight=False)
+        self.completed = completed
+
+
+Quiet = Annotated[bool, typer.Option(
+    "--quiet", "-q", help="No progress and no per-iteration lines: errors and the results only.")]
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -53,20 +91,25 @@ def gradcheck(
     states: Annotated[int, typer.Option(help="Number of states.")] = 3,
     actions: Annotated[int, typer.Option(help="Number of actions.")] = 2,
     horizon: Annotated[int, typer.Option(help="Horizon H.")] = 3,
-    samples: Annotated[str, typer.Option(help="Pair counts for the sampled estimators.")] = (
-        "100,1000,10000"
-    ),
+    samples: Annotated[str | None, typer.Option(
+        help="Also run the studies (sampled estimators, clips after a lead-in) at these pair "
+             "counts, e.g. 100,1000.")] = None,
+    studies: Annotated[bool, typer.Option(
+        "--studies", help="Also run the studies, at 100,1000,10000 pairs.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Check the hypergradients (eq. 7-10) against finite differences on a tabular CMDP.
 
     Exits non-zero when an exact relative error exceeds 1e-6."""
-    from cbrlhf_core.gradcheck import GradcheckSettings, run_gradcheck
+    from cbrlhf_core.gradcheck import STUDY_NOTES, STUDY_SAMPLES, GradcheckSettings, run_gradcheck
 
     try:
-        counts = tuple(int(x) for x in samples.split(",") if x.strip())
-        if not counts or min(counts) < 2:
-            raise ValueError("--samples needs comma-separated counts >= 2, e.g. 100,1000")
+        if samples is None:
+            counts = STUDY_SAMPLES if studies else ()
+        else:
+            counts = tuple(int(x) for x in samples.split(",") if x.strip())
+            if not counts or min(counts) < 2:
+                raise ValueError("--samples needs comma-separated counts >= 2, e.g. 100,1000")
         result = run_gradcheck(GradcheckSettings(
             seed=seed, states=states, actions=actions, horizon=horizon, samples=counts))
     except ValueError as exc:
@@ -87,23 +130,27 @@ def gradcheck(
         table.add_row("kink", f"{k['lambda_star']:.2g}", f"{k['nu']:.2g}", "-", "-",
                       f"{k['branch_phi']}/{k['branch_psi']}")
         console.print(table)
-        est = Table(title="sampled estimators: relative error of (H_phi, H_psi) vs exact")
-        est.add_column("estimator")
-        for n in counts:
-            est.add_column(f"{n} pairs")
-        for name, errs in result["sampled"]["estimators"].items():
-            est.add_row(name, *(f"{errs[str(n)]:.3f}" for n in counts))
-        console.print(est)
-        lead = Table(title="clips after a lead-in of unrecorded steps: exact hypergradient vs "
-                           "finite differences, by what the score sum covers")
-        for col in ("lead-in steps", "scores summed over", "exact",
-                    *(f"{n} pairs" for n in counts)):
-            lead.add_column(col)
-        for start, errs in result["lead_in"].items():
-            for name, fmt in (("lead-in and clip", ".2e"), ("clip only", ".3f")):
-                lead.add_row(start, name, format(errs[name], fmt),
-                             *(f"{errs['sampled, ' + name][str(n)]:.3f}" for n in counts))
-        console.print(lead)
+        if "studies" in result:
+            est = Table(title="study: sampled estimators, relative error of (H_phi, H_psi) vs "
+                              "exact")
+            est.add_column("estimator")
+            for n in counts:
+                est.add_column(f"{n} pairs")
+            for name, errs in result["studies"]["sampled"]["estimators"].items():
+                est.add_row(name, *(f"{errs[str(n)]:.3f}" for n in counts))
+            console.print(est)
+            console.print(STUDY_NOTES["sampled"], highlight=False)
+            lead = Table(title="study: clips after a lead-in of unrecorded steps, hypergradient "
+                               "vs finite differences, by what the score sum covers")
+            for col in ("lead-in steps", "scores summed over", "exact",
+                        *(f"{n} pairs" for n in counts)):
+                lead.add_column(col)
+            for start, errs in result["studies"]["lead_in"].items():
+                for name, fmt in (("lead-in and clip", ".2e"), ("clip only", ".3f")):
+                    lead.add_row(start, name, format(errs[name], fmt),
+                                 *(f"{errs['sampled, ' + name][str(n)]:.3f}" for n in counts))
+            console.print(lead)
+            console.print(STUDY_NOTES["lead_in"], highlight=False)
         verdict = "[green]PASSED[/]" if result["passed"] else "[red]FAILED[/]"
         console.print(f"max exact relative error {result['max_rel_err']:.2e} (tolerance 1e-6): "
                       f"{verdict}")
@@ -137,10 +184,12 @@ def envs(
 def train(
     cfg: ExperimentConfig,
     options: ExperimentOptions,
+    given: GivenFlags,
     out: Annotated[str | None, typer.Option(help="Run directory (metrics, checkpoint, plots).")] = (
         None),
     resume: Annotated[bool, typer.Option(
-        help="Continue the run in --out from its checkpoint.")] = False,
+        help="Continue the run in --out from its checkpoint (more --steps extend it).")] = False,
+    quiet: Quiet = False,
 ) -> None:
     """Run one experiment in this process with the synthetic oracle (no Ray, no HTTP)."""
     from pathlib import Path
@@ -149,39 +198,32 @@ def train(
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.trainer import Trainer
 
-    out_dir = Path(out) if out else Path("runs") / cfg.run_name
-    checkpoint = out_dir / "checkpoint.pt"
-    if resume and not checkpoint.is_file():
-        _fail(f"--resume: there is no checkpoint at {checkpoint}")
-    if not resume and (out_dir / "metrics.jsonl").exists():
-        _fail(f"{out_dir} already holds a run; pass --resume to continue it or choose another --out")
-
+    out_dir = Path(out) if out else Path("runs") / given.run_name
+    cfg, checkpoint = _open_run_dir(out_dir, given.on if resume else cfg, resume)
     oracle = SyntheticOracle(cfg.feedback.teacher, seed=cfg.seed)
-    progress = _progress()
+    progress = Progress("outer iterations", cfg.iterations, quiet=quiet)
 
     def on_iteration(m: dict) -> None:
-        status = (f"steps {m['env_steps']}  labels {m['labels/used']}  "
-                  f"return {m.get('eval/return', float('nan')):.1f}  "
-                  f"viol {m.get('eval/violation_rate', float('nan')):.2f}  "
-                  f"lambda {m.get('lagrange/lambda', 0.0):.3f}")
-        progress.update(task, completed=m["iteration"], status=status)
+        progress.update(m["iteration"], _iteration_status(m))
 
     try:
-        if resume:
-            trainer = Trainer.resume(checkpoint, oracle, out_dir=out_dir, on_iteration=on_iteration)
+        if checkpoint is not None:
+            trainer = Trainer.resume(checkpoint, oracle, out_dir=out_dir, config=cfg,
+                                     on_iteration=on_iteration)
         else:
             trainer = Trainer(cfg, oracle, out_dir=out_dir, on_iteration=on_iteration)
     except ConfigError as exc:  # e.g. async feedback, which the in-process oracle cannot give
         _fail(str(exc))
-    cfg = trainer.cfg  # resumed: the checkpoint's settings, not the flags' defaults
-    console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations of "
-                  f"{cfg.steps_per_iter} env steps, {cfg.feedback.pairs_per_iter} pairs each; "
-                  f"device {trainer.device}; run directory {out_dir}")
+    progress.completed = trainer.iteration
+    if not quiet:
+        console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations of "
+                      f"{cfg.steps_per_iter} env steps, {cfg.feedback.pairs_per_iter} pairs "
+                      f"each; device {trainer.device}; run directory {out_dir}")
     _interruptible()
+    checkpoint = out_dir / "checkpoint.pt"
     try:
         with progress:
-            task = progress.add_task("outer iterations", total=cfg.iterations,
-                                     completed=trainer.iteration, status="")
+            progress.update(trainer.iteration, "")
             history = trainer.run()
     except KeyboardInterrupt:
         trainer.close()
@@ -191,7 +233,31 @@ def train(
         _fail("interrupted before the first outer iteration finished: nothing was saved",
               code=130)
     trainer.close()
-    _print_results(history, cfg, out_dir, f"checkpoint: {checkpoint}")
+    _print_results(history, cfg, out_dir, f"checkpoint: {checkpoint}  "
+                                          f"tensorboard: {out_dir / 'tensorboard'}")
+
+
+def _open_run_dir(out_dir, requested, resume: bool):
+    """(the config to run, the checkpoint to resume or None) for `out_dir`, or the command
+    ends saying why (checkpoint.open_run_dir); a resume says what it changed."""
+    from cbrlhf_core.checkpoint import open_run_dir
+    from cbrlhf_core.config import ConfigError
+
+    try:
+        cfg, checkpoint, changes = open_run_dir(out_dir, requested, resume)
+    except ConfigError as exc:
+        _fail(str(exc))
+    for change in changes:
+        console.print(f"resuming with {change}")
+    return cfg, checkpoint
+
+
+def _iteration_status(m: dict) -> str:
+    """One outer iteration's line: what to look at first."""
+    return (f"steps {m['env_steps']}  labels {m['labels/used']}  "
+            f"return {m.get('eval/return', float('nan')):.1f}  "
+            f"viol {m.get('eval/violation_rate', float('nan')):.2f}  "
+            f"lambda {m.get('lagrange/lambda', 0.0):.3f}")
 
 
 def _print_results(history: list[dict], cfg, out_dir, extra: str) -> None:
@@ -207,6 +273,96 @@ def _print_results(history: list[dict], cfg, out_dir, extra: str) -> None:
     plot = write_plots(history, out_dir, title=f"{cfg.algorithm} on {cfg.env}")
     console.print(f"metrics: {out_dir / 'metrics.jsonl'}  {extra}"
                   + (f"  plots: {plot}" if plot else ""))
+
+@app.command("eval")
+def evaluate(
+    run_dir: Annotated[str, typer.Argument(help="A run directory (with checkpoint.pt).")],
+    episodes: Annotated[int | None, typer.Option(
+        min=1, max=100_000, help="Episodes (default: as many as the run's last evaluation).")] = None,
+    sampled: Annotated[bool, typer.Option(help="Also evaluate the sampled policy.")] = True,
+    video: Annotated[str | None, typer.Option(
+        help="Render the first deterministic episode to this MP4 file.")] = None,
+    clip_size: Annotated[int, typer.Option(help="The video's width and height in pixels.")] = 256,
+    gl: Annotated[str, typer.Option(help="Off-screen GL for --video: auto, egl or osmesa.")] = (
+        "auto"),
+) -> None:
+    """Evaluate a run's checkpoint on the ground truth, as the run's own evaluations do (the
+    same seeds: a finished run's last row comes out again), and render an episode."""
+    from pathlib import Path
+
+    from cbrlhf_core.evaluation import checkpoint_policy, evaluate_policy
+
+    checkpoint = Path(run_dir) / "checkpoint.pt"
+    if not checkpoint.is_file():
+        _fail(f"there is no checkpoint at {checkpoint}")
+    if video:
+        from services.rollout.gl import configure_gl
+
+        try:  # before MuJoCo's renderer is first imported, which reads MUJOCO_GL once
+            configure_gl(gl)
+        except ValueError as exc:
+            _fail(str(exc))
+    cfg, actor, iteration = checkpoint_policy(checkpoint)
+    ev = cfg.eval
+    count = episodes or (ev.final_episodes if iteration == cfg.iterations and ev.final_episodes
+                         else ev.episodes)
+    envs: list = []
+    metrics, runs = evaluate_policy(envs, actor, cfg, count, iteration, sampled=sampled)
+    for env in envs:
+        env.close()
+    table = Table(title=f"{cfg.algorithm} on {cfg.env} (seed {cfg.seed}) after iteration "
+                        f"{iteration} of {cfg.iterations}, {count} episodes")
+    for col in ("policy", "return", "reward return", "cost return", "violation rate", "length"):
+        table.add_column(col, justify="right", no_wrap=col == "policy")
+    for policy, prefix in (("deterministic", "eval/"), ("sampled", "eval_sampled/")):
+        if f"{prefix}return" in metrics:
+            m = {k.removeprefix(prefix): v for k, v in metrics.items() if k.startswith(prefix)}
+            table.add_row(policy, f"{m['return']:.1f} ± {m['return_std']:.1f}",
+                          f"{m['reward_return']:.1f}", f"{m['cost_return']:.2f}",
+                          f"{m['violation_rate']:.2f}", f"{m['episode_length']:.0f}")
+    console.print(table)
+    if video:
+        _render_episode(cfg, actor, Path(video), clip_size)
+
+
+def _render_episode(cfg, actor, path, size: int) -> None:
+    """The first deterministic evaluation episode as an MP4."""
+    from cbrlhf_core.evaluation import EVAL_SEED
+    from cbrlhf_core.rollout import actor_policy, make_experiment_env, rollout_clips
+    from services.rollout.render import ClipRenderer, RenderError, RenderSettings
+
+    try:
+        settings = RenderSettings(width=size, height=size)
+        renderer = ClipRenderer(cfg.env, settings)
+    except (ValueError, RenderError) as exc:
+        _fail(str(exc))
+    env = make_experiment_env(cfg)
+    # a clip of the whole episode: no lead-in, the mean action, the evaluation's first seed
+    (episode,) = rollout_clips([env], actor_policy(actor), [EVAL_SEED + cfg.seed],
+                               clip_length=cfg.eval.max_steps, start_max=0, policy_version=0,
+                               env_name=cfg.env)
+    env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(renderer.clip(episode))
+    renderer.close()
+    console.print(f"video: {path} ({len(episode)} steps, return "
+                  f"{episode.rewards.sum() - episode.costs.sum():.1f}, cost "
+                  f"{episode.costs.sum():.2f})")
+
+
+config_app = typer.Typer(help="Experiment settings.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+@experiment_flags(_fail)
+def config_show(cfg: ExperimentConfig, options: ExperimentOptions) -> None:
+    """Print every setting of the experiment the same flags give `train` and `run`, as YAML
+    (what a run directory's config.yaml holds)."""
+    from cbrlhf_core.config import config_text
+
+    print(config_text(cfg), end="")
+
 
 # ------------------------------------------------------------------ the labeling service
 def _settings(database_url: str | None, data_dir: str | None, dev: bool):
@@ -389,6 +545,7 @@ def oracle(
 def run(
     cfg: ExperimentConfig,
     options: ExperimentOptions,
+    given: GivenFlags,
     oracle: Annotated[bool, typer.Option(
         "--oracle/--human", help="Labels from the synthetic oracle, or from people in the "
                                  "browser.")] = True,
@@ -399,6 +556,9 @@ def run(
     token: Annotated[str | None, typer.Option(
         help="With --api: a trainer or admin token.", envvar="CBRLHF_TOKEN")] = None,
     out: Annotated[str | None, typer.Option(help="Run directory.")] = None,
+    resume: Annotated[bool, typer.Option(
+        help="Continue the run in --out from its checkpoint (more --steps extend it).")] = False,
+    quiet: Quiet = False,
     feedback: Annotated[str | None, typer.Option(
         help="sync: each outer iteration waits for its labels (Algorithm 1); async: training "
              "never waits, and each update uses the labels that have arrived. Default: async "
@@ -417,12 +577,21 @@ def run(
     from services.rollout.gl import choose_backend, configure_gl
 
     explicit = any(o.startswith("feedback.mode=") for o in options.overrides)
-    if feedback is not None or not (oracle or explicit):
-        cfg.feedback.mode = feedback or "async"
-        try:
-            cfg.validate()
-        except ConfigError as exc:
-            _fail(f"--feedback: {exc}")
+
+    def feedback_mode(c: ExperimentConfig) -> ExperimentConfig:
+        """--feedback, and --human's default (async) where neither it nor --set gives one."""
+        if feedback is not None or not (oracle or explicit):
+            c.feedback.mode = feedback or "async"
+            try:
+                c.validate()
+            except ConfigError as exc:
+                raise ConfigError(f"--feedback: {exc}") from None
+        return c
+
+    try:
+        cfg = None if resume else feedback_mode(cfg)
+    except ConfigError as exc:
+        _fail(str(exc))
 
     try:
         backend = configure_gl(pipeline.gl)
@@ -435,18 +604,22 @@ def run(
               "(GPU), or pass --no-clips")
     from pathlib import Path
 
+    from cbrlhf_core.trainer import unanswered_warning  # after configure_gl: it loads MuJoCo
     from services.labeling.client import ApiError
     from services.pipeline import RunTarget, run_experiment
     from services.rollout.render import RenderError
 
-    out_dir = Path(out) if out else Path("runs") / cfg.run_name
+    out_dir = Path(out) if out else Path("runs") / given.run_name
+    cfg, checkpoint = _open_run_dir(
+        out_dir, (lambda saved: feedback_mode(given.on(saved))) if resume else cfg, resume)
     target = RunTarget(ray_address=ray_address, api=api, token=token, human=not oracle,
                        teacher=cfg.feedback.teacher, annotators=oracle_annotators,
                        label_delay_s=oracle_delay_s)
-    progress = _progress()
-    task = progress.add_task("outer iterations", total=cfg.iterations, status="starting")
+    progress = Progress("outer iterations", cfg.iterations, quiet=quiet)
 
     def on_start(h) -> None:
+        if quiet:
+            return
         console.print(f"{cfg.algorithm} on {cfg.env}: {cfg.iterations} outer iterations, "
                       f"{cfg.feedback.pairs_per_iter} pairs each; labeling service {h.url} "
                       f"(experiment {h.experiment_id}); run directory {out_dir}")
@@ -455,32 +628,50 @@ def run(
         if h.admin_token_file:
             console.print(f"dashboard: {h.url}/dashboard.html  (admin token in {h.admin_token_file})")
 
+    warned: set[int] = set()
+
     def on_progress(p: dict) -> None:
         if p.get("waiting"):
-            progress.update(task, status="waiting for free CPUs on the cluster")
+            progress.update(progress.completed, "waiting for free CPUs on the cluster")
             return
         last = p.get("last") or {}
+        warning = unanswered_warning(last) if last else None
+        if warning and not quiet and last["iteration"] not in warned:
+            warned.add(last["iteration"])
+            err_console.print(f"[yellow]warning:[/] {warning}", highlight=False)
         labels = (f"labels {p['labels_received']} used, {p['labels_pending']} pending"
                   if "labels_pending" in p else
                   f"labels {p['labels_received']}/{p['labels_wanted']}")
         status = (f"steps {p['env_steps']}  {labels}  "
                   f"return {last.get('eval/return', float('nan')):.1f}  "
                   f"viol {last.get('eval/violation_rate', float('nan')):.2f}")
-        progress.update(task, completed=p["iteration"], status=status)
+        progress.update(p["iteration"], status)
 
     _interruptible()
     try:
         with progress:
-            history = run_experiment(cfg, out_dir, target, pipeline, on_start, on_progress)
+            history = run_experiment(cfg, out_dir, target, pipeline, on_start, on_progress,
+                                     resume=checkpoint is not None)
     except KeyboardInterrupt:
-        _fail(f"interrupted: the same command again resumes the run in {out_dir} after its "
-              f"last finished outer iteration", code=130)
+        _fail(f"interrupted: the same command with --resume continues the run in {out_dir} "
+              f"after its last finished outer iteration", code=130)
     except (ApiError, RenderError) as exc:
         _fail(str(exc))
     except Exception as exc:  # noqa: BLE001 - a failed run says why, in one line
         cause = exc.__cause__ or exc
         _fail(f"the run failed: {type(cause).__name__}: {str(cause).strip().splitlines()[-1]}")
     _print_results(history, cfg, out_dir, f"tensorboard: {out_dir / 'tensorboard'}")
+    unanswered = [m["iteration"] for m in history if unanswered_warning(m)]
+    if unanswered and history[-1]["labels/used"] == 0:
+        err_console.print(f"[yellow]warning:[/] no label arrived in this run (iterations "
+                          f"{', '.join(map(str, unanswered))} waited for answers): the reward "
+                          f"model was never fitted, and the policy trained on an unfitted "
+                          f"reward; --set feedback.wait_first_label=true waits for the first "
+                          f"label", highlight=False)
+    elif unanswered:
+        err_console.print(f"[yellow]warning:[/] {len(unanswered)} of {len(history)} iterations "
+                          f"got no label (iterations {', '.join(map(str, unanswered))})",
+                          highlight=False)
 
 
 @app.command()
@@ -490,6 +681,7 @@ def sweep(
     ray_address: Annotated[str | None, typer.Option(
         help="Join this Ray cluster (default: start a local one).")] = None,
     gl: Annotated[str, typer.Option(help="Off-screen GL: auto, egl or osmesa.")] = "auto",
+    quiet: Quiet = False,
 ) -> None:
     """Run a grid of (algorithm, env, seed) as concurrent trainer actors and aggregate it into
     a Table-1-style table (Markdown, CSV) and plots. Finished runs in the directory are kept."""
@@ -508,13 +700,12 @@ def sweep(
     cells = len(spec.configs())
     console.print(f"sweep {spec.name}: {len(spec.algorithms)} algorithms x {len(spec.envs)} envs x "
                   f"{len(spec.seeds)} seeds = {cells} runs, {spec.concurrency} at a time, in {out_dir}")
-    progress = _progress()
-    task = progress.add_task("runs", total=cells, status="")
+    progress = Progress("runs", cells, quiet=quiet)
 
     def on_update(state: dict) -> None:
         active = "  ".join(f"{k} {v}" for k, v in sorted(state["active"].items()))
         failed = f"  [red]{len(state['failed'])} failed[/]" if state["failed"] else ""
-        progress.update(task, completed=state["done"], status=active + failed)
+        progress.update(state["done"], active + failed)
 
     started = time.monotonic()
     _interruptible()

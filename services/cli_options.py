@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
-from services.run_options import ExperimentOptions, PipelineOptions, flag_name
+from services.run_options import ExperimentOptions, GivenFlags, PipelineOptions, flag_name
 
 
 def _flag(name: str, field) -> inspect.Parameter:
@@ -62,7 +62,9 @@ COMMON_FLAGS = [
 def experiment_flags(fail: Callable[[str], None]):
     """Give a typer command the experiment flags (COMMON_FLAGS and ExperimentOptions'), and
     PipelineOptions' when it has a `pipeline` parameter; it receives `cfg`, the validated
-    ExperimentConfig, `options` and `pipeline`. A value that cannot work ends the command with
+    ExperimentConfig, `options` and `pipeline`. A command with a `given` parameter receives
+    the flags as given (GivenFlags), and with `resume` set no `cfg`: a resume builds its
+    settings on the checkpoint's. A value that cannot work ends the command with
     `fail(message)`, never a traceback."""
     from cbrlhf_core.config import ConfigError
 
@@ -74,11 +76,15 @@ def experiment_flags(fail: Callable[[str], None]):
             models["pipeline"] = PipelineOptions
         own = [p.replace(annotation=hints.get(p.name, p.annotation),
                          kind=inspect.Parameter.KEYWORD_ONLY)
-               for p in signature.parameters.values() if p.name not in ("cfg", *models)]
+               for p in signature.parameters.values() if p.name not in ("cfg", "given", *models)]
         flags = COMMON_FLAGS + [_flag(n, f) for model in models.values()
                                 for n, f in model.model_fields.items()]
 
-        def wrapper(**kwargs):
+        def wrapper(ctx: typer.Context, **kwargs):
+            # typer carries a click of its own: compare the sources by name
+            given = {name for name in kwargs
+                     if getattr(ctx.get_parameter_source(name), "name", "DEFAULT")
+                     not in ("DEFAULT", "DEFAULT_MAP")}
             built = {}
             for param, model in models.items():
                 values = {n: kwargs.pop(n) for n in model.model_fields}
@@ -86,15 +92,22 @@ def experiment_flags(fail: Callable[[str], None]):
                     values["overrides"] = values["overrides"] or []
                 built[param] = _options(model, values, fail)
             env, algorithm, device = (kwargs.pop(n) for n in ("env", "algorithm", "device"))
-            try:
-                cfg = built["options"].config(env, algorithm, device=device)
-            except (ConfigError, ValueError) as exc:
-                fail(str(exc))
+            cfg = None
+            if "given" in signature.parameters:
+                kwargs["given"] = GivenFlags(built["options"], env, algorithm, device,
+                                             frozenset(given))
+            if not ("given" in signature.parameters and kwargs.get("resume")):
+                try:  # a resume builds on its checkpoint's settings instead (GivenFlags.on)
+                    cfg = built["options"].config(env, algorithm, device=device)
+                except (ConfigError, ValueError) as exc:
+                    fail(str(exc))
             return command(cfg=cfg, **built, **kwargs)
 
         wrapper.__name__, wrapper.__doc__ = command.__name__, command.__doc__
-        wrapper.__signature__ = signature.replace(parameters=flags + own)
-        wrapper.__annotations__ = {p.name: p.annotation for p in flags + own}
+        context = inspect.Parameter("ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                    annotation=typer.Context)  # which flags were given
+        wrapper.__signature__ = signature.replace(parameters=[context] + flags + own)
+        wrapper.__annotations__ = {p.name: p.annotation for p in [context] + flags + own}
         return wrapper
 
     return decorate

@@ -16,10 +16,23 @@ from services.labeling.client import ApiError, LabelingClient, new_submission_id
 
 
 def answer(oracle: SyntheticOracle, leased: dict):
+    """The teacher's label for a leased query, or an ApiError saying why the ground truth the
+    service holds cannot give it."""
     truth = leased["ground_truth"]
     if truth is None:
         raise ApiError(403, "the service shows no ground truth to this token: the oracle needs a "
                             "token with role oracle")
+    gamma = oracle.teacher.gamma
+    if gamma != 1.0:  # the myopic discount is the one reader of per-step values
+        missing = [c["trajectory_id"] for c, t in zip(leased["clips"], truth)
+                   if t["rewards"] is None]
+        if missing:
+            raise ApiError(422, f"query {leased['query_id']} ({leased['pair_key']}): the myopic "
+                                f"teacher (gamma {gamma:g}) weighs each step, but {len(missing)} "
+                                f"of its trajectories ({', '.join(map(str, missing))}) were "
+                                f"registered without per-step rewards and costs; register them "
+                                f"with the trajectories, or use a teacher with gamma 1")
+    # with gamma 1 every teacher reads sums: a clip known by its returns is one step of them
     trajs = [trajectory_from_returns(t["rewards"] if t["rewards"] is not None else [t["reward_return"]],
                                      t["costs"] if t["costs"] is not None else [t["cost_return"]])
              for t in truth]
@@ -59,7 +72,11 @@ def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
             time.sleep(wait)
             continue
         empty = 0
-        lab = answer(oracle, leased)
+        try:
+            lab = answer(oracle, leased)
+        except ApiError:
+            client.release_lease(leased["query_id"])  # free for an annotator who can answer
+            raise
         if delay_s > 0:
             time.sleep(delay_s)
         try:

@@ -54,6 +54,10 @@ class RunHandles:
     """The embedded service's admin token, for its dashboard."""
 
 
+# Seconds between tries to join a cluster: a busy node's GCS can take a minute to answer.
+JOIN_RETRY_IN_S = (2, 4, 8, 16, 32)
+
+
 def start_ray(address: str | None) -> bool:
     """Join `address`, or start a local Ray; True if this process started it."""
     if ray.is_initialized():
@@ -61,8 +65,18 @@ def start_ray(address: str | None) -> bool:
     kwargs = {"logging_level": logging.WARNING, "log_to_driver": False}
     address = address or os.environ.get("RAY_ADDRESS")  # set for drivers of Ray jobs
     if address:
-        ray.init(address=address, **kwargs)
-        return False
+        for retry_in_s in (*JOIN_RETRY_IN_S, None):
+            try:
+                ray.init(address=address, **kwargs)
+                return False
+            except (ConnectionError, TimeoutError, RuntimeError) as exc:
+                ray.shutdown()  # whatever the failed try had set up
+                if retry_in_s is None:
+                    raise
+                reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                log.warning("joining the Ray cluster at %s failed (%s); trying again in %d s",
+                            address, reason, retry_in_s)
+                time.sleep(retry_in_s)
     # address="local": a new cluster even where `ray start` left a cluster file behind
     ray.init(address="local", num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
     return True
@@ -71,7 +85,10 @@ def start_ray(address: str | None) -> bool:
 def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                    pipeline: PipelineOptions,
                    on_start: Callable[[RunHandles], None] = lambda h: None,
-                   on_progress: Callable[[dict], None] = lambda p: None) -> list[dict]:
+                   on_progress: Callable[[dict], None] = lambda p: None,
+                   resume: bool = False) -> list[dict]:
+    """Run `cfg` into `out_dir`; with `resume`, continue the run its checkpoint holds (the
+    caller has resolved `cfg` against it: checkpoint.open_run_dir)."""
     from services.labeling.embedded import EmbeddedService
     from services.oracle import run_oracle
 
@@ -127,7 +144,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             scheduling_strategy=PlacementGroupSchedulingStrategy(
                 group, placement_group_bundle_index=0,
                 placement_group_capture_child_tasks=True)).remote(
-            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline)
+            to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline,
+            resume)
         done = actor.run.remote()
         while True:
             ready, _ = ray.wait([done], timeout=0.5)

@@ -11,11 +11,12 @@ Adding an option is one field here (and its use).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from cbrlhf_core.config import PRESETS, ExperimentConfig, build_config
+from cbrlhf_core.config import PRESETS, ExperimentConfig, build_config, run_name
 from services.rollout.render import RenderSettings
 
 Override = Annotated[str, Field(max_length=200, pattern=r"^[A-Za-z0-9_.]+=[^\s;&|`$]*$")]
@@ -63,6 +64,40 @@ class ExperimentOptions(BaseModel):
     def to_args(self) -> list[str]:
         """The same options as `cbrlhf train` / `cbrlhf run` flags (defaults left out)."""
         return _to_args(self, ExperimentOptions)
+
+
+
+@dataclass(frozen=True)
+class GivenFlags:
+    """The experiment flags as the command line gave them, for a resume: it builds on the
+    checkpoint's settings, with only the flags given explicitly on top (a preset given sets
+    every setting)."""
+
+    options: ExperimentOptions
+    env: str
+    algorithm: str
+    device: str
+    names: frozenset[str]
+    """The flags given explicitly (field names: env, algorithm, device, seed, steps, ...)."""
+
+    @property
+    def run_name(self) -> str:
+        return run_name(self.env, self.algorithm, self.options.seed)
+
+    def on(self, saved: ExperimentConfig) -> ExperimentConfig:
+        """`saved` with the given flags applied (raises ConfigError or ValueError)."""
+        o, given = self.options, self.names
+        if "preset" in given:
+            return o.config(self.env, self.algorithm, device=self.device)
+
+        def pick(flag, value):
+            return value if flag in given else None
+
+        return build_config(saved, pick("env", self.env), pick("algorithm", self.algorithm),
+                            pick("seed", o.seed), steps=pick("steps", o.steps),
+                            steps_per_iter=pick("steps_per_iter", o.steps_per_iter),
+                            pairs_per_iter=pick("pairs_per_iter", o.pairs_per_iter),
+                            overrides=o.overrides, device=pick("device", self.device))
 
 
 def flag_name(name: str) -> str:

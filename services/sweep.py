@@ -18,6 +18,7 @@ import yaml
 from pydantic import ValidationError
 
 from cbrlhf_core.algorithms import ALGORITHMS
+from cbrlhf_core.checkpoint import open_run_dir
 from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
 from cbrlhf_core.envs import get_task
 from services.run_options import ExperimentOptions, PipelineOptions
@@ -150,9 +151,14 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                 on_update(dict(state))
 
             try:
+                # an interrupted cell continues, if the sweep file still gives its settings
+                resume = (run_dir / "checkpoint.pt").is_file()
+                if resume:
+                    cfg, _, _ = open_run_dir(run_dir, cfg, resume=True,
+                                             resume_hint="resuming this cell")
                 run_experiment(cfg, run_dir, RunTarget(api=service.url, token=service.admin_token,
                                                        teacher=cfg.feedback.teacher),
-                               sweep.pipeline, on_progress=progress)
+                               sweep.pipeline, on_progress=progress, resume=resume)
                 (run_dir / "error.txt").unlink(missing_ok=True)  # an earlier attempt's
             except Exception as exc:  # noqa: BLE001 - one failed cell does not stop the grid
                 if stopping.is_set():  # interrupted, not failed: it resumes next time

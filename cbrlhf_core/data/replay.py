@@ -44,8 +44,9 @@ class ReplayBuffer:
         seed: of the sampling generator (saved in state_dict for exact resume).
 
     Columns: obs, act, next_obs, done, the simulator's r_gt and c_gt, the learned r_hat and
-    c_hat (relabelled whenever a model changes), qpos, qvel, and (episode, step) to cut clips
-    that stay inside one episode.
+    c_hat (relabelled whenever a model changes), qpos, qvel, (episode, step) to cut clips
+    that stay inside one episode, and the policy version that acted (-1: not recorded, as in
+    checkpoints written before the column existed).
     """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, nq: int, nv: int,
@@ -59,6 +60,8 @@ class ReplayBuffer:
             self.data[name] = torch.zeros(shape, dtype=torch.float32, device=self.device)
         self.data["episode"] = torch.zeros(capacity, dtype=torch.int64, device=self.device)
         self.data["step"] = torch.zeros(capacity, dtype=torch.int64, device=self.device)
+        self.data["policy_version"] = torch.full((capacity,), -1, dtype=torch.int64,
+                                                 device=self.device)
         self.pos, self.size = 0, 0
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed)
@@ -127,12 +130,13 @@ class ReplayBuffer:
         runs = torch.tensor(edges, dtype=values.dtype, device=self.device)
         return torch.stack(worst), torch.stack(mean), runs[1:] - runs[:-1]
 
-    def segments(self, n: int, length: int, rng: np.random.Generator, env: str,
-                 policy_version: int) -> list[Trajectory]:
+    def segments(self, n: int, length: int, rng: np.random.Generator,
+                 env: str) -> list[Trajectory]:
         """n clips of up to `length` consecutive steps of one stored episode (PEBBLE's and Safe
         RLHF's queries). A step is drawn uniformly and its clip placed inside its episode; an
         episode shorter than `length` (Hopper and Walker2d fall early in training) gives a
-        shorter clip, which the loss masks, rather than no clip at all."""
+        shorter clip, which the loss masks, rather than no clip at all. Each clip carries the
+        policy version that generated it."""
         if self.size == 0:
             raise ValueError("the replay buffer is empty; there is nothing to make clips of")
         d = {k: v[: self.size].cpu().numpy() for k, v in self.data.items()}
@@ -154,7 +158,7 @@ class ReplayBuffer:
                 costs=d["c_gt"][sl],
                 qpos=np.concatenate([d["qpos"][sl], d["qpos"][tail:tail + 1]]),
                 qvel=np.concatenate([d["qvel"][sl], d["qvel"][tail:tail + 1]]),
-                seed=int(d["episode"][i]), policy_version=policy_version,
+                seed=int(d["episode"][i]), policy_version=int(d["policy_version"][i]),
                 start_step=int(d["step"][i]), meta={"source": "replay"}))
         return out
 
@@ -163,7 +167,14 @@ class ReplayBuffer:
                 "pos": self.pos, "size": self.size, "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.pos, self.size = state["pos"], state["size"]
+        pos, size = state["pos"], state["size"]
+        if size > self.capacity:
+            raise ValueError(f"the saved buffer holds {size} transitions, more than this "
+                             f"one's capacity {self.capacity}")
+        # a full ring loaded into a larger one (a run extended on resume): oldest first, and
+        # the next transition goes after the newest instead of over the oldest
+        unroll = size < self.capacity and pos != size
         for k, v in state["data"].items():
-            self.data[k][: self.size] = v.to(self.device)
+            self.data[k][:size] = (v.roll(-pos, 0) if unroll else v).to(self.device)
+        self.pos, self.size = (size, size) if unroll else (pos, size)
         self.generator.set_state(state["generator"])

@@ -6,7 +6,7 @@ cost return, and z = 1 iff a clip's ground-truth cumulative cost is > 0. The B-P
 "mistake" probability, a "myopic" discount towards the end of the clip, "skip" when both clips
 are below a threshold, and "equal" when returns are within a margin. The default convention is
 B-Pref's code (`TeacherConfig.convention`); the equivalents for y_c and z are in
-docs/algorithm.md section 7.
+docs/algorithm.md section 2.
 """
 
 from __future__ import annotations
@@ -40,6 +40,11 @@ def batch_returns(pairs: Sequence[TrajectoryPair]) -> BatchReturns:
                         float(np.mean([t.costs.sum() for t in clips])))
 
 
+def _sigmoid(x: float) -> float:
+    """1 / (1 + exp(-x)) through tanh, which cannot overflow: exp does past |x| ~ 710."""
+    return 0.5 * (1.0 + math.tanh(0.5 * x))
+
+
 class SyntheticOracle:
     def __init__(self, teacher: TeacherConfig | None = None, seed: int = 0):
         self.teacher = teacher or TeacherConfig()
@@ -53,18 +58,21 @@ class SyntheticOracle:
         return float((w * values).sum())
 
     def _prefer(self, a: float, b: float, a_seen: float, b_seen: float, equal_threshold: float,
-                tie: float, rng: np.random.Generator) -> float:
+                tie: float | None, rng: np.random.Generator) -> float:
         """1.0 if b is preferred to a (higher is better), 0.0 if a, or EQUAL. a, b are the
-        (myopic) returns the preference reads; a_seen, b_seen what the equal margin reads."""
+        (myopic) returns the preference reads; a_seen, b_seen what the equal margin reads.
+        `tie` answers an exact tie a == b for every teacher; None leaves it to the teacher's
+        own rule, as B-Pref's reward answers do (rational: the first clip; stochastic: 1/2)."""
         t = self.teacher
         if equal_threshold > 0 and abs(a_seen - b_seen) < equal_threshold:
             return EQUAL
+        if tie is not None and a == b:
+            return tie
         if math.isinf(t.beta):
-            y = 1.0 if b > a else 0.0 if a > b else tie
+            y = 1.0 if b > a else 0.0
         else:
-            p_b = 1.0 / (1.0 + math.exp(-t.beta * (b - a)))
-            y = 1.0 if rng.random() < p_b else 0.0
-        if y != EQUAL and t.mistake > 0 and rng.random() < t.mistake:
+            y = 1.0 if rng.random() < _sigmoid(t.beta * (b - a)) else 0.0
+        if t.mistake > 0 and rng.random() < t.mistake:
             y = 1.0 - y
         return y
 
@@ -97,11 +105,11 @@ class SyntheticOracle:
         skipped = skip > 0 and (max(seen_r) <= skip if bpref else max(seen_r) < skip)
         if skipped and bpref:  # B-Pref withdraws the query: no answer to any question
             return Label(pair.pair_key, None, None, None, None, annotator="oracle")
-        # B-Pref's rational teacher breaks an exact reward tie towards the first clip. Costs
-        # tie exactly whenever both clips are safe (zero cost), so a hard y_c there would call
-        # one of two safe clips the costlier: a cost tie is "equal" in both conventions.
+        # B-Pref's teachers answer an exact reward tie by their own rule. Costs tie exactly
+        # whenever both clips are safe (zero cost), so a hard y_c there would call one of two
+        # safe clips the costlier: a cost tie is "equal" in both conventions.
         y_r = None if skipped else self._prefer(r0, r1, *seen_r, equal_r,
-                                                0.0 if bpref else EQUAL, rng)
+                                                None if bpref else EQUAL, rng)
         # y_c = 1 means tau0 is safer: "prefer" on negated costs ranks the safer clip higher,
         # and _prefer returns 1 when its second argument wins, so pass tau0 second.
         y_c = self._prefer(-c1, -c0, -seen_c[1], -seen_c[0], equal_c, EQUAL, rng)

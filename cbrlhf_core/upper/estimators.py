@@ -31,7 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from cbrlhf_core.config import SCORE_ESTIMATORS
-from cbrlhf_core.losses import PairBatch, discounts, log_likelihood, per_step, violation_loglik
+from cbrlhf_core.losses import PairBatch, answered_mean, discounts, log_likelihood, per_step, questions
 from cbrlhf_core.upper.hypergradient import UpperTerms
 
 
@@ -52,11 +52,14 @@ def assign_flat_grad(params: list[Tensor], flat: Tensor) -> None:
         offset += n
 
 
-def loss_stats(f: Tensor, parts: dict[str, Tensor], with_cost: bool) -> dict[str, float]:
-    """F, L_r (eq. 3) and L_c (eq. 4) of one batch, as logged."""
-    out = {"F": float(-f.detach().mean()), "L_r": float(-parts["f_r"].detach().mean())}
+def loss_stats(batch: PairBatch, parts: dict[str, Tensor], with_cost: bool) -> dict[str, float]:
+    """F, L_r (eq. 3) and L_c (eq. 4) of one batch, as logged (losses.answered_mean)."""
+    parts = {k: v.detach() for k, v in parts.items()}
+    l_r = float(-answered_mean(batch, {"f_r": parts["f_r"]}))
+    out = {"F": l_r, "L_r": l_r}
     if with_cost:
-        out["L_c"] = float(-(parts["f_c"] + parts["f_z"]).detach().mean())
+        out["L_c"] = float(-answered_mean(batch, {k: v for k, v in parts.items() if k != "f_r"}))
+        out["F"] = l_r + out["L_c"]
     return out
 
 
@@ -67,14 +70,9 @@ def reinforce_weights(batch: PairBatch, parts: dict[str, Tensor]) -> Tensor:
     (what the labels measure), with each question's mean as baseline. An unanswered question
     contributes nothing: weighting it as f_q = 0 (a perfect fit) would steer the policy towards
     clips nobody can judge. With every question answered it is f - mean(f)."""
-    pieces = [(parts["f_r"], batch.m_r)]
-    if "f_c" in parts:
-        pieces += [(parts["f_c"], batch.m_c),
-                   (violation_loglik(parts["j_c0"], batch.z0, batch.m_z0), batch.m_z0),
-                   (violation_loglik(parts["j_c1"], batch.z1, batch.m_z1), batch.m_z1)]
     n = batch.m_r.shape[0]
     weight = torch.zeros_like(batch.m_r)
-    for f_q, m_q in pieces:
+    for f_q, m_q in questions(batch, parts):  # the normalisation of losses.answered_mean
         answered = m_q.sum()
         if float(answered) == 0:
             continue
@@ -119,13 +117,15 @@ def estimate_upper_terms(
     N, T = onpolicy.y_r.shape[0], onpolicy.obs0.shape[1]
     like = onpolicy.y_r
 
-    f_on, parts = log_likelihood(onpolicy, reward_model, cost_model, gamma)
-    f_direct, parts_direct = ((f_on, parts) if direct is None else
-                              log_likelihood(direct, reward_model, cost_model, gamma))
-    surrogate = -f_direct.mean()
+    _, parts = log_likelihood(onpolicy, reward_model, cost_model, gamma)
+    direct = onpolicy if direct is None else direct
+    parts_direct = (parts if direct is onpolicy else
+                    log_likelihood(direct, reward_model, cost_model, gamma)[1])
+    surrogate = -answered_mean(direct, parts_direct)
     # each loss on a stated batch: the direct term's minibatch, and the fresh pairs ("_fresh")
-    stats = {**loss_stats(f_direct, parts_direct, cost_model is not None),
-             **{f"{k}_fresh": v for k, v in loss_stats(f_on, parts, cost_model is not None).items()}}
+    stats = {**loss_stats(direct, parts_direct, cost_model is not None),
+             **{f"{k}_fresh": v for k, v in loss_stats(onpolicy, parts,
+                                                       cost_model is not None).items()}}
 
     has_critic = onpolicy.adv_c0 is not None
     grad_F_lambda = 0.0

@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from cbrlhf_core.config import UpperConfig
-from cbrlhf_core.losses import PairBatch, cost_loglik, log_likelihood, reward_loglik
+from cbrlhf_core.losses import PairBatch, answered_mean, cost_loglik, log_likelihood, reward_loglik
 from cbrlhf_core.lower.sac import LagrangianSAC
 from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms, loss_stats
 from cbrlhf_core.upper.hypergradient import SUBDIFFERENTIAL, combine
@@ -58,9 +58,9 @@ class BradleyTerryStep:
         """`direct`: one minibatch (N, ...), or with `minibatches` > 1 one per member
         (minibatches, N, ...)."""
         if self.minibatches == 1:
-            f, parts = log_likelihood(direct, self.reward_model, self.cost_model, self.gamma)
-            (-f.mean()).backward()
-            return loss_stats(f, parts, self.cost_model is not None)
+            _, parts = log_likelihood(direct, self.reward_model, self.cost_model, self.gamma)
+            (-answered_mean(direct, parts)).backward()
+            return loss_stats(direct, parts, self.cost_model is not None)
         loss, stats = 0.0, {}
         for model, members, part in ((self.reward_model, self.reward_members, "r"),
                                      (self.cost_model, self.cost_members, "c")):
@@ -68,13 +68,10 @@ class BradleyTerryStep:
                 continue
             own = direct.index(slice(0, members))
             value = model.each_member if members > 1 else _first_slice(model)
-            if part == "r":
-                f = reward_loglik(own, value, self.gamma)["f_r"]
-            else:
-                pieces = cost_loglik(own, value, self.gamma)
-                f = pieces["f_c"] + pieces["f_z"]
-            loss = loss - f.mean(-1).sum()  # each member's mean loss, summed over members
-            stats[f"L_{part}"] = float(-f.detach().mean())
+            loglik = (reward_loglik if part == "r" else cost_loglik)(own, value, self.gamma)
+            per_member = answered_mean(own, loglik)  # (members,)
+            loss = loss - per_member.sum()  # each member's loss, summed over members
+            stats[f"L_{part}"] = float(-per_member.detach().mean())
         loss.backward()
         stats["F"] = stats["L_r"] + stats.get("L_c", 0.0)
         return stats

@@ -20,7 +20,8 @@ RETRY_STATUS = {502, 503, 504}
 
 class ApiError(RuntimeError):
     def __init__(self, status: int, message: str, method: str = "", path: str = ""):
-        super().__init__(f"{method} {path}: {status} {message}".strip())
+        super().__init__(f"{method} {path}: {status} {message}" if method else
+                         f"{status} {message}")
         self.status = status
         self.message = message
 
@@ -126,13 +127,19 @@ class LabelingClient:
         params = {"experiment": experiment_id, "iteration": iteration, "status": status}
         return self._json("GET", "/queries", params={k: v for k, v in params.items() if v is not None})
 
-    def cancel_queries(self, query_ids: list[int], keep_leased: bool = False) -> dict:
+    def cancel_queries(self, query_ids: list[int], keep_leased: bool = False,
+                       keep_started: bool = False) -> dict:
         return self._json("POST", "/queries/cancel",
-                          json={"query_ids": query_ids, "keep_leased": keep_leased})
+                          json={"query_ids": query_ids, "keep_leased": keep_leased,
+                                "keep_started": keep_started})
 
     def next_query(self, experiment_id: int | None = None) -> dict:
         params = {} if experiment_id is None else {"experiment": experiment_id}
         return self._json("GET", "/queries/next", params=params)
+
+    def release_lease(self, query_id: int) -> None:
+        """Give a leased query back without labelling it."""
+        self._json("DELETE", f"/queries/{query_id}/lease")
 
     def submit_label(self, query_id: int, y_r, y_c, z0, z1, *, time_ms: int | None = None,
                      submission_id: str | None = None) -> dict:

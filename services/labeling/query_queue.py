@@ -102,19 +102,27 @@ def list_queries(session: Session, experiment_id: int, iteration: int | None,
     return list(session.execute(stmt).scalars())
 
 
-def cancel_queries(session: Session, query_ids: list[int], keep_leased: bool = False) -> list[int]:
+def cancel_queries(session: Session, query_ids: list[int], keep_leased: bool = False,
+                   keep_started: bool = False) -> list[int]:
     """Withdraw the pending queries among `query_ids`; with `keep_leased`, not one that
-    someone holds a live lease on (they are labelling it now). Returns the ids withdrawn."""
+    someone holds a live lease on (they are labelling it now); with `keep_started`, not one
+    with an answer in either. Decided under the row lock that a label takes, so no answer
+    lands in between. Returns the ids among them that are withdrawn, by this call or an earlier
+    one: a retried or repeated withdrawal (a restarted trainer's) gets the same answer."""
     cond = [Query.id.in_(query_ids), Query.status == "pending"]
-    if keep_leased:
+    if keep_leased or keep_started:
         cond.append(_live_leases(Query.id, utcnow()) == 0)
+    if keep_started:
+        cond.append(Query.labels_done == 0)
     ids = list(session.execute(update(Query).where(*cond).values(status="cancelled")
                                .returning(Query.id)).scalars())
     if ids:
         session.execute(update(Lease).where(Lease.query_id.in_(ids), Lease.active)
                         .values(active=False))
+    withdrawn = sorted(session.execute(select(Query.id).where(
+        Query.id.in_(query_ids), Query.status == "cancelled")).scalars())
     session.commit()
-    return sorted(ids)
+    return withdrawn
 
 
 def _live_leases(query_id_col, now, exclude_annotator: int | None = None):

@@ -285,10 +285,14 @@ class QueryCancel(Request):
     query_ids: list[BigInt] = Field(min_length=1, max_length=10_000)
     keep_leased: bool = Field(False, description="Leave the queries someone holds a live "
                                                  "lease on (is labelling now).")
+    keep_started: bool = Field(False, description="Leave the queries someone has started: a "
+                                                  "live lease on them, or an answer in.")
 
 
 class Cancelled(Status):
-    cancelled: list[int] = Field(description="The queries withdrawn (pending ones only).")
+    cancelled: list[int] = Field(description="The queries among these that are withdrawn, by "
+                                             "this call or an earlier one (pending ones only "
+                                             "are withdrawn; a complete one never is).")
 
 
 class Clip(BaseModel):

@@ -5,7 +5,8 @@ workers; queries and their clips registered in the service; labels gathered unti
 or the timeout; the upper-level update; metrics to the service, to metrics.jsonl and to
 TensorBoard; a checkpoint. Ray restarts a killed trainer (`max_restarts`) and retries `run`
 (`max_task_retries`): the new one resumes from the last checkpoint, which holds the label
-cursor too, so it re-registers nothing and reads no label twice."""
+cursor too, so it re-registers nothing and reads no label twice. A first start resumes only
+when asked to (`resume`: the driver has checked the settings, checkpoint.open_run_dir)."""
 
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ log = logging.getLogger("cbrlhf.trainer")
 @ray.remote(max_concurrency=2)  # run() on one thread, progress() answered on the other
 class TrainerActor:
     def __init__(self, cfg: dict, api: str, token: str, experiment_id: int, out_dir: str,
-                 pipeline: PipelineOptions):
+                 pipeline: PipelineOptions, resume: bool = False):
         from cbrlhf_core.trainer import Trainer
         from services.rollout.workers import RolloutPool
 
@@ -46,19 +47,20 @@ class TrainerActor:
             labels_per_query=pipeline.labels_per_query,
             render_clips=self.pool.render_clips if pipeline.clips else None,
             on_progress=self._on_labels)
-        self.tb = None
-        if pipeline.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(self.out_dir / "tensorboard"))
         checkpoint = self.out_dir / "checkpoint.pt"
-        if checkpoint.is_file():
+        restarted = ray.get_runtime_context().was_current_actor_reconstructed
+        if checkpoint.is_file() and not (resume or restarted):
+            raise RuntimeError(f"{self.out_dir} already holds a run; resume it or choose "
+                               f"another run directory")
+        if checkpoint.is_file():  # the same run: asked to resume, or Ray restarted this actor
             self.trainer = Trainer.resume(checkpoint, self.source, self.pool, self.out_dir,
-                                          on_iteration=self._on_iteration)
+                                          config=self.cfg, on_iteration=self._on_iteration,
+                                          tensorboard=pipeline.tensorboard)
             log.warning("resumed from %s at iteration %d", checkpoint, self.trainer.iteration)
         else:
             self.trainer = Trainer(self.cfg, self.source, self.pool, self.out_dir,
-                                   on_iteration=self._on_iteration)
+                                   on_iteration=self._on_iteration,
+                                   tensorboard=pipeline.tensorboard)
         self._progress.update(iteration=self.trainer.iteration, env_steps=self.trainer.env_steps,
                               resumed_from=self.trainer.iteration)
 
@@ -69,11 +71,6 @@ class TrainerActor:
     def _on_iteration(self, metrics: dict) -> None:
         k = metrics["iteration"]
         self.source.post_metrics(k, metrics)
-        if self.tb is not None:
-            for name, value in metrics.items():
-                if isinstance(value, int | float) and not isinstance(value, bool):
-                    self.tb.add_scalar(name, value, k)
-            self.tb.flush()
         with self._lock:
             self._progress.update(iteration=k, env_steps=metrics.get("env_steps", 0),
                                   last=dict(metrics))
@@ -102,6 +99,4 @@ class TrainerActor:
 
     def close(self) -> None:
         self.trainer.close()
-        if self.tb is not None:
-            self.tb.close()
         self.client.close()

@@ -14,6 +14,7 @@ from services.labeling.client import LabelingClient
 
 log = logging.getLogger("cbrlhf.trainer")
 RenderClips = Callable[[Sequence[Trajectory]], list[bytes]]
+STILL_WAITING_LOG_S = 60.0
 
 
 class HttpFeedbackSource:
@@ -25,7 +26,13 @@ class HttpFeedbackSource:
     Async (`submit`, `collect`, `pending`, `withdraw`): never waits; the queries it has asked
     for are kept with the answers each still wants. Every call is idempotent, so a restarted
     trainer re-registers nothing, and the cursor and the waiting queries (in `state_dict`)
-    mean no label is read twice."""
+    mean no label is read twice.
+
+    A trainer resumed from its checkpoint repeats the interrupted iteration, whose queries the
+    service may already hold with answers: the labels read for a query this state has not
+    asked are kept until the repeated `submit` asks it again, and are then read as if they had
+    just arrived. A withdrawn query stays readable until the next `collect`, which reads the
+    answers stored before its cancel."""
 
     def __init__(self, client: LabelingClient, experiment_id: int, *, timeout_s: float = 600.0,
                  poll_s: float = 0.5, labels_per_query: int | None = None,
@@ -40,15 +47,24 @@ class HttpFeedbackSource:
         self.on_progress = on_progress
         self.cursor = 0
         self.waiting: dict[str, dict] = {}
-        """pair key -> {"id": query id, "wanted": answers it asks for, "got": answers read}"""
+        """pair key -> {"id": query id, "wanted": answers it asks for, "got": answers read,
+        "withdrawn": cancelled, read until the next collect}"""
+        self.unasked: dict[str, list[dict]] = {}
+        """Labels read for queries this state has not asked: a resumed iteration's, until its
+        submit asks them again."""
+        self.claimed: list[dict] = []
+        """Those labels once asked again: the next collect reads them first."""
         self.last_round: dict = {}
 
     def state_dict(self) -> dict:
-        return {"cursor": self.cursor, "waiting": {k: dict(v) for k, v in self.waiting.items()}}
+        return {"cursor": self.cursor, "waiting": {k: dict(v) for k, v in self.waiting.items()},
+                "claimed": list(self.claimed)}
 
     def load_state_dict(self, state: dict) -> None:
         self.cursor = int(state.get("cursor", 0))
         self.waiting = {k: dict(v) for k, v in state.get("waiting", {}).items()}
+        self.claimed = list(state.get("claimed", []))
+        self.unasked = {}
 
     def _register(self, tau: Trajectory, key: str, iteration: int) -> dict:
         return self.client.register_trajectory(
@@ -101,46 +117,81 @@ class HttpFeedbackSource:
                 q["labels_wanted"] = self.labels_per_query
             queries.append(q)
         for q in self.client.create_queries(queries):
-            self.waiting.setdefault(q["pair_key"], {"id": q["id"], "wanted": q["labels_wanted"],
-                                                    "got": 0})
+            if q["pair_key"] not in self.waiting:
+                self.waiting[q["pair_key"]] = {"id": q["id"], "wanted": q["labels_wanted"],
+                                               "got": 0}
+                self.claimed += self.unasked.pop(q["pair_key"], [])
+        # labels of this or an earlier iteration still unasked belong to no query it will ask
+        self.unasked = {k: labs for k, labs in self.unasked.items()
+                        if labs[0]["iteration"] > iteration}
         self.last_round.update(wanted=sum(self.waiting[p.pair_key]["wanted"]
                                           - self.waiting[p.pair_key]["got"] for p in pairs),
                                register_s=t_register - started, clips_s=t_clips - t_register)
 
     def collect(self) -> list[Label]:
-        """Every label stored after the cursor for a waiting query (all pages)."""
+        """Every label for a waiting query: those claimed by the last submit, then those
+        stored after the cursor (all pages)."""
         out: list[Label] = []
+        fields = ("pair_key", "iteration", "y_r", "y_c", "z0", "z1", "annotator")
+        arrived, self.claimed = self.claimed, []
         while True:
-            page = self.client.labels_since(self.experiment_id, self.cursor)
-            for lab in page["labels"]:
+            for lab in arrived:
                 entry = self.waiting.get(lab["pair_key"])
                 if entry is None:
-                    continue  # a withdrawn query's late answer, or another run's
+                    self.unasked.setdefault(lab["pair_key"], []).append(
+                        {f: lab[f] for f in fields})
+                    continue
                 out.append(Label(lab["pair_key"], lab["y_r"], lab["y_c"], lab["z0"], lab["z1"],
                                  lab["annotator"]))
                 entry["got"] += 1
                 if entry["got"] >= entry["wanted"]:
                     del self.waiting[lab["pair_key"]]
-            self.cursor = page["cursor"]
+            page = self.client.labels_since(self.experiment_id, self.cursor)
             if not page["labels"]:
-                return out
+                break
+            arrived, self.cursor = page["labels"], page["cursor"]
+        # the cursor is past every cancel made before this call: no answer can follow one
+        self.waiting = {k: e for k, e in self.waiting.items() if not e.get("withdrawn")}
+        return out
 
     def pending(self) -> list[str]:
-        return list(self.waiting)
+        return [k for k, e in self.waiting.items() if not e.get("withdrawn")]
 
     def withdraw(self, pair_keys: Sequence[str], *, keep_started: bool = True) -> list[str]:
-        """Cancel the queries of these pairs in the service. With `keep_started`, a query
-        partly answered, or leased to someone now, stays."""
-        entries = {k: self.waiting[k] for k in pair_keys if k in self.waiting
-                   and not (keep_started and self.waiting[k]["got"] > 0)}
+        """Cancel the queries of these pairs in the service; returns the keys it reports
+        withdrawn, now or by an earlier call (a resumed iteration repeats its withdrawals),
+        never a complete query's. With `keep_started`, the service keeps those someone has
+        started: a live lease, or an answer in, read or not."""
+        live = set(self.pending())
+        entries = {k: self.waiting[k] for k in pair_keys if k in live}
         if not entries:
             return []
         ids = [e["id"] for e in entries.values()]
-        cancelled = set(self.client.cancel_queries(ids, keep_leased=keep_started)["cancelled"])
-        gone = [k for k, e in entries.items() if e["id"] in cancelled or not keep_started]
+        cancelled = set(self.client.cancel_queries(ids, keep_started=keep_started)["cancelled"])
+        gone = [k for k, e in entries.items() if e["id"] in cancelled]
         for k in gone:
-            del self.waiting[k]
+            self.waiting[k]["withdrawn"] = True
         return gone
+
+    def wait_for_labels(self) -> list[Label]:
+        """Block until a label arrives for a waiting query, or none is left waiting, however
+        long that takes (`feedback.wait_first_label`); returns what arrived. Progress goes to
+        `on_progress`, and a line to the log every STILL_WAITING_LOG_S."""
+        started = noted = time.monotonic()
+        while True:
+            got = self.collect()
+            waiting = [self.waiting[k] for k in self.pending()]
+            if got or not waiting:
+                self.last_round["wait_s"] = (self.last_round.get("wait_s", 0.0)
+                                             + time.monotonic() - started)
+                return got
+            if self.on_progress is not None:
+                self.on_progress(0, sum(e["wanted"] - e["got"] for e in waiting))
+            if time.monotonic() - noted >= STILL_WAITING_LOG_S:
+                noted = time.monotonic()
+                log.warning("still waiting for a label: %d queries asked, none answered in "
+                            "%.0f s", len(waiting), noted - started)
+            time.sleep(self.poll_s)
 
     # ------------------------------------------------------------------ sync
     def label(self, pairs: Sequence[TrajectoryPair], iteration: int) -> list[Label]:
@@ -156,14 +207,16 @@ class HttpFeedbackSource:
             got += [lab for lab in self.collect() if lab.pair_key in keys]
             if self.on_progress is not None:
                 self.on_progress(len(got), total)
-            missing = [k for k in keys if k in self.waiting]
+            missing = keys & set(self.pending())
             if not missing:
                 break
             if time.monotonic() > deadline:
-                self.withdraw(missing, keep_started=False)
+                withdrawn = self.withdraw(sorted(missing), keep_started=False)
+                # what was answered before the cancel is stored: read it too
+                got += [lab for lab in self.collect() if lab.pair_key in keys]
                 log.warning("iteration %d: %d of %d labels arrived within %.0f s; going on with "
                             "them and withdrawing %d queries", iteration, len(got), total,
-                            self.timeout_s, len(missing))
+                            self.timeout_s, len(withdrawn))
                 break
             time.sleep(self.poll_s)
         self.last_round.update(received=len(got), timed_out=len(got) < total,

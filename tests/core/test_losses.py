@@ -60,9 +60,56 @@ def test_cost_loss_eq4_by_hand_with_the_yc_inversion():
 
 
 def test_cost_loss_equal_and_skip():
+    # each question is averaged over the pairs that answered it: y_c and z0 by pair 0 alone,
+    # z1 by pair 1 alone
     b = make_batch([0.5, 1.0], [0.5, 4.0], y_c=[0.5, None], z0=[1, None], z1=[None, -1])
-    expected = -((0.5 * ls(0.0) + 0.5 * ls(0.0) + ls(0.5)) + ls(-4.0)) / 2
+    expected = -((0.5 * ls(0.0) + 0.5 * ls(0.0)) + ls(0.5) + ls(-4.0))
     assert cost_loss(b, PerStepSum()).item() == pytest.approx(expected, rel=1e-12)
+
+
+def test_training_fits_the_normalisation_the_score_weights_differentiate():
+    """With answers missing, the direct term (BradleyTerryStep, and the hypergradient's direct
+    part) is the gradient of answered_mean, the loss that reward_loss + cost_loss give, and the
+    score weights are N x its derivative by each pair's log-likelihood (less each question's
+    mean): one objective for both parts of grad F."""
+    from cbrlhf_core.losses import answered_mean, cost_loglik, questions, reward_loglik
+    from cbrlhf_core.upper.estimators import reinforce_weights
+    from cbrlhf_core.upper.steps import BradleyTerryStep
+
+    class Scaled(nn.Module):  # one parameter, so the gradients can be compared as numbers
+        ensemble = 1
+
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.tensor(0.7, dtype=torch.float64))
+
+        def forward(self, obs, act):
+            return self.w * obs[..., 0]
+
+    b = make_batch([2.0, -1.0, 0.5, 3.0], [0.5, 1.0, -2.0, 1.0], y_r=[1, None, 0, None],
+                   y_c=[None, 1, 0.5, None], z0=[1, None, -1, -1], z1=[None, 1, None, None])
+    reward, cost = Scaled(), Scaled()
+    BradleyTerryStep(reward, cost, gamma=1.0).gradients(b)
+    expected_r = torch.autograd.grad(reward_loss(b, reward), reward.w)[0]
+    expected_c = torch.autograd.grad(cost_loss(b, cost), cost.w)[0]
+    assert reward.w.grad.item() == pytest.approx(expected_r.item(), rel=1e-12)
+    assert cost.w.grad.item() == pytest.approx(expected_c.item(), rel=1e-12)
+    # a mean over all rows would weigh the 2 answered y_r as 2 of 4
+    assert reward.w.grad.item() != pytest.approx(expected_r.item() / 2, rel=1e-3)
+
+    parts = {**reward_loglik(b, reward, 1.0), **cost_loglik(b, cost, 1.0)}
+    leaves = [f.detach().requires_grad_() for f, _ in questions(b, parts)]
+    pieces = {"f_r": leaves[0], "f_c": leaves[1], "j_c0": parts["j_c0"], "j_c1": parts["j_c1"]}
+    # answered_mean, with the z questions' log-likelihoods taken as leaves of their own
+    total = sum(f.sum() / m.sum() for f, (_, m) in zip(leaves, questions(b, pieces)))
+    assert total.item() == pytest.approx(answered_mean(b, parts).item(), rel=1e-12)
+    d = torch.autograd.grad(total, leaves)
+    weights = reinforce_weights(b, parts)
+    n = len(b)
+    # f_q is masked (m_q x the pair's log-likelihood): by the pair's own, m_q x d_q
+    expect = sum(n * m_q * d_q * (f_q - (f_q * m_q).sum() / m_q.sum())
+                 for d_q, f_q, (_, m_q) in zip(d, leaves, questions(b, parts)))
+    assert torch.allclose(weights, expect.detach(), rtol=1e-12)
 
 
 def test_log_likelihood_sums_eq3_and_eq4_with_discount():

@@ -246,3 +246,38 @@ def test_the_last_evaluation_can_take_more_episodes():
     cfg.eval.final_episodes = -1
     with pytest.raises(ConfigError, match="final_episodes"):
         cfg.validate()
+
+
+def test_pebble_trains_on_no_unfitted_reward_before_its_first_query():
+    """B-Pref asks its first query right after state-entropy pre-training: every actor update
+    before the first labels is a pre-training one, none on the reward model nothing fitted."""
+    cfg = preset("test")
+    cfg.env, cfg.algorithm = "Swimmer", "pebble"
+    trainer = Trainer(cfg, SyntheticOracle(seed=0))
+    first = trainer.outer_iteration(1)
+    updates_in_iteration_1 = trainer.sac.updates
+    trainer.close()
+    assert updates_in_iteration_1 > 0
+    assert first["train/unsupervised_updates"] == updates_in_iteration_1
+    assert first["labels/received"] > 0 and first["train/critic_reset"] == 1.0
+
+
+def test_replay_clips_carry_the_version_of_the_policy_that_generated_them():
+    class Recording(SyntheticOracle):
+        asked: list = []
+
+        def label(self, pairs, k):
+            self.asked.append((k, pairs))
+            return super().label(pairs, k)
+
+    cfg = preset("test")
+    cfg.env, cfg.algorithm = "Swimmer", "safe-rlhf"
+    oracle = Recording(seed=0)
+    trainer = Trainer(cfg, oracle)
+    trainer.run()
+    trainer.close()
+    for k, pairs in oracle.asked:
+        versions = {t.policy_version for p in pairs for t in (p.tau0, p.tau1)}
+        # inner loop j runs the actor of version j - 1 (version 0: before any update)
+        assert versions <= set(range(k)), (k, versions)
+    assert {t.policy_version for p in oracle.asked[-1][1] for t in (p.tau0, p.tau1)} == {0, 1, 2}

@@ -272,8 +272,20 @@ class Stack:
                  check: bool = True) -> subprocess.CompletedProcess:
         return self._compose(["-f", str(self.file), *args], timeout=timeout, check=check)
 
+    def _containers(self, service: str | None = None) -> list[str]:
+        """Container ids by compose's labels: docker itself answers in milliseconds where
+        docker-compose takes a second or two, which counts when polling a loaded machine."""
+        labels = [f"com.docker.compose.project={self.project}", "com.docker.compose.oneoff=False"]
+        if service:
+            labels.append(f"com.docker.compose.service={service}")
+        filters = [arg for label in labels for arg in ("--filter", f"label={label}")]
+        return sh("docker", "ps", "-aq", *filters, timeout=60).stdout.split()
+
     def container(self, service: str) -> str:
-        return self("ps", "-q", service).stdout.strip()
+        ids = self._containers(service)
+        if not ids:
+            raise RuntimeError(f"no container for {service} yet")
+        return ids[0]
 
     def state(self, service: str) -> dict:
         out = sh("docker", "inspect", "-f", "{{json .State}} {{.RestartCount}}",
@@ -282,9 +294,70 @@ class Stack:
         return {**yaml.safe_load(state), "RestartCount": int(restarts)}
 
     def psql(self, query: str) -> str:
-        return self("exec", "-T", "postgres", "psql", "-U", "cbrlhf", "-d", "cbrlhf", "-tA",
-                    "-c", query).stdout.strip()
+        return sh("docker", "exec", self.container("postgres"), "psql", "-U", "cbrlhf",
+                  "-d", "cbrlhf", "-tA", "-c", query, timeout=60).stdout.strip()
 
-    def logs(self) -> str:
-        out = self("logs", "--no-color", "--tail", "200", timeout=120, check=False)
+    def signs_of_progress(self) -> tuple:
+        """What changes while the stack gets on with the run: each container's state, health
+        and restarts, the rows the run has stored, and how much the trainer has said.
+        (Not the services' logs: the oracle's polling alone would keep those growing.)"""
+        ids = self._containers()
+        states = sh("docker", "inspect", "-f", "{{.Name}} {{.State.Status}} {{.RestartCount}}"
+                    " {{if .State.Health}}{{.State.Health.Status}}{{end}}", *ids,
+                    timeout=60).stdout.splitlines() if ids else []
+        try:
+            rows = self.psql("select (select count(*) from query), (select count(*) from label),"
+                             " (select count(distinct iteration) from metric)")
+        except RuntimeError:  # postgres not up, or the schema not made yet
+            rows = None
+        try:
+            out = sh("docker", "logs", self.container("trainer"), timeout=60)
+            said = len(out.stdout) + len(out.stderr)
+        except RuntimeError:
+            said = None
+        return tuple(sorted(states)), rows, said
+
+    def logs(self, *services: str, tail: int = 200) -> str:
+        out = self("logs", "--no-color", "--tail", str(tail), *services, timeout=120,
+                   check=False)
         return out.stdout + out.stderr
+
+    def what_went_wrong(self, lines: int = 8) -> str:
+        """The last lines of each service's log that say what failed, and the trainer's last
+        words: a failed wait reports the cause, not only that it ran out of time."""
+        report = []
+        for service in ("trainer", "ray-head", "ray-worker", "api", "oracle", "postgres"):
+            log = [line for line in self.logs(service, tail=2000).splitlines()
+                   if not RAY_STOP_LINE.search(line)]
+            relevant = [line for line in log if RELEVANT_LOG_LINE.search(line)]
+            if service == "trainer":
+                relevant += log[-lines:]
+            relevant = _without_repeats(relevant)[-lines:]
+            if relevant:
+                report.append(f"--- {service}\n" + "\n".join(relevant))
+        return "\n".join(report) or "(the services logged nothing that looks like a failure)"
+
+
+RELEVANT_LOG_LINE = re.compile(r"error|exception|traceback|fail|timed out|refused|overloaded"
+                               r"|fatal|killed|unhealthy|giving up|trying again|resum", re.I)
+RAY_STOP_LINE = re.compile(r"VINFO scripts\.py.*Killed")  # `ray stop` naming what it stopped
+
+
+def _without_repeats(lines: list[str]) -> list[str]:
+    """Each line once, where it last came (a restart loop says the same thing each time)."""
+    last = {line: i for i, line in enumerate(lines)}
+    return [line for i, line in enumerate(lines) if last[line] == i]
+
+
+@contextmanager
+def cpu_hog(seconds: float, processes: int = 2):
+    """`processes` busy loops beside the stack, as other work on a small machine would be.
+    Each ends by itself after `seconds` whatever becomes of the test, or with the block."""
+    spin = f"import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end:\n    pass\n"
+    hogs = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(processes)]
+    try:
+        yield hogs
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()

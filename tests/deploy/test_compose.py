@@ -6,6 +6,7 @@ containers": the same services as processes on loopback (PostgreSQL, a two-node 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -73,6 +74,10 @@ def _click_command(args: list[str]):
     return cmd, [a.split("=")[0] for a in rest if a.startswith("--")]
 
 
+# the shell's own words and commands, around the ray and cbrlhf commands
+SHELL_ONLY = {"for", "done", "break", "exit", "[", "echo", "sleep"}
+
+
 def test_every_service_runs_a_real_command(env_file):
     out = compose("--profile", "gpu", "config", env_file=env_file)
     spec = yaml.safe_load(out.stdout)
@@ -82,22 +87,115 @@ def test_every_service_runs_a_real_command(env_file):
         if not command:
             continue
         if command[:2] == ["sh", "-c"]:
-            parts = [p.split() for p in command[2].split("&&")]
+            parts = [p.split() for p in re.split(r"&&|\|\||;", command[2])]
         else:
             parts = [command]
         for argv in parts:
-            argv = argv[1:] if argv[0] == "exec" else argv
+            while argv and argv[0] in ("exec", "do"):
+                argv = argv[1:]
+            if not argv or argv[0] in SHELL_ONLY:
+                continue
             if argv[0] == "cbrlhf":
                 cmd, options = _click_command(argv[1:])
                 known = {o for p in cmd.params for o in p.opts + p.secondary_opts}
                 assert set(options) <= known, (name, set(options) - known)
                 checked += 1
             else:
-                assert argv[0] == "ray" and argv[1] == "start", (name, argv)
+                assert argv[0] == "ray" and argv[1] in ("start", "stop"), (name, argv)
     assert checked >= 4  # db upgrade, serve, run, oracle
     assert spec["services"]["api"]["depends_on"]["postgres"]["condition"] == "service_healthy"
     gpu = spec["services"]["ray-worker-gpu"]["deploy"]["resources"]["reservations"]["devices"]
     assert gpu[0]["driver"] == "nvidia"
+
+
+FAKE_RAY = """#!/bin/sh
+echo "ray $1" >> "$CALLS"
+if [ "$1" = start ]; then
+    tries=$(cat "$CALLS.starts" 2>/dev/null || echo 0)
+    echo $((tries + 1)) > "$CALLS.starts"
+    if [ "$tries" -lt "$FAILURES" ]; then
+        echo "The current node timed out during startup ... the GCS has become overloaded" >&2
+        exit 1
+    fi
+fi
+"""
+
+
+def _run_trainer_command(env_file: Path, tmp_path: Path, failures: int):
+    """The trainer's own shell command, as its container runs it, with `ray` failing its
+    first `failures` starts; `sleep` and `cbrlhf` are stand-ins that only note their call."""
+    spec = yaml.safe_load(compose("--profile", "cpu", "config", env_file=env_file).stdout)
+    command = spec["services"]["trainer"]["command"]
+    assert command[:2] == ["sh", "-c"]
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    calls = tmp_path / f"calls-{failures}"
+    for name, script in {"ray": FAKE_RAY, "sleep": '#!/bin/sh\necho "sleep $1" >> "$CALLS"\n',
+                         "cbrlhf": '#!/bin/sh\necho "cbrlhf $1" >> "$CALLS"\n'}.items():
+        (bin_dir / name).write_text(script)
+        (bin_dir / name).chmod(0o755)
+    out = subprocess.run(["sh", "-c", command[2].replace("$$", "$")],  # as compose passes it
+                         env={"PATH": f"{bin_dir}:/usr/bin:/bin", "CALLS": str(calls),
+                              "FAILURES": str(failures)},
+                         capture_output=True, text=True, timeout=60)
+    return out, calls.read_text().splitlines()
+
+
+def test_the_trainer_retries_joining_a_busy_cluster_with_growing_waits(env_file, tmp_path):
+    out, calls = _run_trainer_command(env_file, tmp_path, failures=2)
+    assert out.returncode == 0, out.stderr
+    assert calls == ["ray start", "ray stop", "sleep 5", "ray start", "ray stop", "sleep 10",
+                     "ray start", "cbrlhf run"]
+    assert out.stderr.count("ray start failed: trying again") == 2
+
+    # never joined: it gives up with a reason and fails, for its restart policy
+    out, calls = _run_trainer_command(env_file, tmp_path, failures=99)
+    assert out.returncode != 0 and "ray start failed: giving up" in out.stderr
+    assert calls.count("ray start") == 5 and "cbrlhf run" not in calls
+    assert [c for c in calls if c.startswith("sleep")] == ["sleep 5", "sleep 10", "sleep 20",
+                                                          "sleep 40"]
+
+
+def test_a_crashed_trainer_is_restarted_into_its_run_directory(env_file):
+    spec = yaml.safe_load(compose("--profile", "cpu", "config", env_file=env_file).stdout)
+    trainer = spec["services"]["trainer"]
+    # a crash (a non-zero exit) restarts it, a finished run (exit 0) does not
+    assert trainer["restart"].startswith("on-failure"), trainer["restart"]
+    # the same run directory each time, on the volume the Ray nodes write checkpoints to
+    assert "--out /runs/compose" in trainer["command"][2]
+    for name in ("trainer", "ray-head", "ray-worker"):
+        assert "runs:/runs:rw" in spec["services"][name]["volumes"], name
+
+
+def test_joining_a_busy_cluster_is_retried_with_growing_waits(monkeypatch, caplog):
+    from services import pipeline
+
+    tries = []
+
+    def init(address, **kwargs):
+        tries.append(address)
+        if len(tries) <= failures:
+            raise ConnectionError("the GCS has become overloaded")
+
+    waits = []
+    monkeypatch.setattr(pipeline.ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(pipeline.ray, "init", init)
+    monkeypatch.setattr(pipeline.ray, "shutdown", lambda: None)
+    monkeypatch.setattr(pipeline.time, "sleep", waits.append)
+    failures = 2
+    assert pipeline.start_ray("ray-head:6379") is False
+    assert tries == ["ray-head:6379"] * 3 and waits == list(pipeline.JOIN_RETRY_IN_S[:2])
+    assert "the GCS has become overloaded" in caplog.text
+
+    # every try failed: the last error, not a silent local cluster
+    tries.clear()
+    waits.clear()
+    failures = 99
+    with pytest.raises(ConnectionError, match="overloaded"):
+        pipeline.start_ray("ray-head:6379")
+    assert len(tries) == len(pipeline.JOIN_RETRY_IN_S) + 1
+    assert waits == list(pipeline.JOIN_RETRY_IN_S)
+    assert sorted(waits) == waits and waits[-1] > waits[0]
 
 
 def test_dockerfile_lints_clean():

@@ -119,3 +119,50 @@ def test_a_trainer_on_async_feedback_never_waits_for_a_slow_annotator(server):
     done = [q for q in rows if q["status"] == "complete"]
     assert len(done) == history[-1]["labels/used"]
     assert {q["status"] for q in rows} <= {"complete", "cancelled"}  # nothing left waiting
+
+
+def test_a_label_stored_between_collect_and_withdraw_is_read_not_lost(server):
+    admin, exp, trainer = clients(server, "race")
+    source = HttpFeedbackSource(trainer, exp, labels_per_query=2)
+    source.submit(random_pairs(1, 1, np.random.default_rng(3)), 1)
+    assert source.collect() == []
+    person = LabelingClient(server, admin.create_account("quick", "annotator", [exp])["token"])
+    answer(person, person.next_query(exp)["query"]["query_id"])  # 1 of 2, after the collect
+    # the service sees the answer the source has not read yet: the query has been started
+    assert source.withdraw(["1-0"]) == [] and source.pending() == ["1-0"]
+    assert [lab.annotator for lab in source.collect()] == ["quick"]
+    assert admin.queries(exp)[0]["status"] == "pending"
+
+
+def test_withdrawing_everything_reads_what_came_before_and_counts_only_cancelled(server):
+    admin, exp, trainer = clients(server, "final")
+    source = HttpFeedbackSource(trainer, exp, labels_per_query=2)
+    source.submit(random_pairs(3, 4, np.random.default_rng(4)), 4)
+    assert source.collect() == []
+    a = LabelingClient(server, admin.create_account("a-final", "annotator", [exp])["token"])
+    b = LabelingClient(server, admin.create_account("b-final", "annotator", [exp])["token"])
+    ids = {q["pair_key"]: q["id"] for q in admin.queries(exp)}
+    for who, key in ((a, "4-0"), (a, "4-1"), (b, "4-1")):  # 4-0 half answered, 4-1 complete
+        answer(who, ids[key])
+    # the complete query is not withdrawn; the half answered one is, and its answer, stored
+    # before the cancel, is still read, like the complete one's
+    assert sorted(source.withdraw(source.pending(), keep_started=False)) == ["4-0", "4-2"]
+    got = source.collect()
+    assert sorted((lab.pair_key, lab.annotator) for lab in got) == [
+        ("4-0", "a-final"), ("4-1", "a-final"), ("4-1", "b-final")]
+    assert source.pending() == [] and source.collect() == []
+    statuses = {q["pair_key"]: (q["status"], q["labels_done"]) for q in admin.queries(exp)}
+    assert statuses == {"4-0": ("cancelled", 1), "4-1": ("complete", 2), "4-2": ("cancelled", 0)}
+
+
+def test_a_repeated_withdrawal_gets_the_same_answer(server):
+    _, exp, trainer = clients(server, "again")
+    source = HttpFeedbackSource(trainer, exp)
+    source.submit(random_pairs(2, 1, np.random.default_rng(5)), 1)
+    saved = source.state_dict()
+    assert sorted(source.withdraw(source.pending())) == ["1-0", "1-1"]
+    # a trainer that died after that cancel repeats it from its checkpoint
+    again = HttpFeedbackSource(trainer, exp)
+    again.load_state_dict(saved)
+    assert sorted(again.withdraw(again.pending())) == ["1-0", "1-1"]
+    assert again.pending() == [] and again.collect() == []

@@ -29,9 +29,10 @@ def list_queries(session: SessionDep, _: Insider, experiment: IdQuery,
 @router.post("/cancel", response_model=schemas.Cancelled)
 def cancel_queries(body: schemas.QueryCancel, session: SessionDep, _: Trainer):
     """Withdraw pending queries (a trainer that stopped waiting for them); with
-    `keep_leased`, not those someone is labelling now."""
-    ids = query_queue.cancel_queries(session, body.query_ids, body.keep_leased)
-    return schemas.Cancelled(status=f"cancelled {len(ids)} query(ies)", cancelled=ids)
+    `keep_leased`, not those someone is labelling now; with `keep_started`, not those with an
+    answer in either. Answered with every one of them that is withdrawn, now or before."""
+    ids = query_queue.cancel_queries(session, body.query_ids, body.keep_leased, body.keep_started)
+    return schemas.Cancelled(status=f"{len(ids)} query(ies) withdrawn", cancelled=ids)
 
 
 @router.get("/next", response_model=schemas.NextQuery)
