@@ -95,6 +95,26 @@ class LagrangeConfig:
     blind to costs incurred after the first ~1/(1-gamma) steps and lagging every cost relabel)."""
     window_steps: int = 2000
     """Recent env steps read by the "clips-*" estimators."""
+    kind: str = "dual-ascent"
+    """How lambda follows the constraint (cbrlhf_core/lower/dual.py): "dual-ascent" is
+    Algorithm 1's projected step; "pid" the PID Lagrangian of Stooke et al. (2020)."""
+    margin: float = 0.0
+    """Train against J_c <= -margin (per-step cost units) instead of J_c <= 0: a buffer from
+    the boundary, where a hinge cost is tiny but still counts as a violation."""
+    pid_kp: float = 1.0
+    """PID: lambda per unit of (smoothed) per-step cost above the threshold."""
+    pid_ki: float = 0.05
+    """PID: the integral's step per unit of cost (dual ascent's omega)."""
+    pid_kd: float = 1.0
+    """PID: lambda per unit rise of the smoothed cost between two dual steps."""
+    pid_smoothing: float = 0.9
+    """PID: the exponential average of J_c_hat the P and D terms read (0 = none)."""
+    terminate_on_violation: bool = False
+    """End a training episode at its first violating step, on the algorithm's own cost
+    signal: the simulator's cost for the ground-truth bound, the learned cost's sign (once
+    fitted) for the others; algorithms without a constraint never terminate."""
+    termination_penalty: float = 0.0
+    """With terminate_on_violation: subtracted from the reward of the terminating step."""
 
 
 @dataclass
@@ -399,6 +419,14 @@ class ExperimentConfig:
             raise ConfigError("upper.indirect_ratio_max must be positive (inf for no bound)")
         if self.lagrange.lambda_max <= 0:
             raise ConfigError("lagrange.lambda_max must be positive")
+        if self.lagrange.kind not in DUAL_KINDS:
+            raise ConfigError(f"lagrange.kind must be one of {', '.join(DUAL_KINDS)}, "
+                              f"got {self.lagrange.kind!r}")
+        if not 0 <= self.lagrange.pid_smoothing < 1:
+            raise ConfigError("lagrange.pid_smoothing must be in [0, 1)")
+        for name in ("margin", "pid_kp", "pid_ki", "pid_kd", "termination_penalty"):
+            if getattr(self.lagrange, name) < 0:
+                raise ConfigError(f"lagrange.{name} must be >= 0")
         return self
 
 
@@ -411,6 +439,8 @@ SCORE_ESTIMATORS = ("lambda-only", "mc", "successor", "rollout")
 SUCCESSOR_HEADS = ("full", "next", "dueling")
 """What the successor critic's network learns (cbrlhf_core.upper.successor)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
+DUAL_KINDS = ("dual-ascent", "pid")
+"""How lambda follows the constraint (cbrlhf_core.lower.dual)."""
 PRESETS = ("paper", "medium", "demo", "test")
 
 

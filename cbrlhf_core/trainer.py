@@ -261,6 +261,14 @@ class Trainer:
             return 1.0  # the critic's J_c is not a clip's: the dual step takes it as it is
         return sum(self.cfg.sac.gamma**h for h in range(self.cfg.feedback.clip_length))
 
+    def _ends_for_violation(self, cost: float) -> bool:
+        """`lagrange.terminate_on_violation`: whether this step ends its episode, on the
+        algorithm's own cost signal (`cost`: the simulator's for the ground-truth bound, the
+        learned model's, once a label has fitted it, for the others)."""
+        if not (self.cfg.lagrange.terminate_on_violation and self.spec.lagrangian):
+            return False
+        return cost > 0 and (self.spec.ground_truth or self.labels is not None)
+
     @property
     def _reward_unfitted(self) -> bool:
         """`feedback.wait_first_label` and no label yet: the policy must not train on the
@@ -281,7 +289,7 @@ class Trainer:
         obs, _ = self.env.reset(seed=int(np.random.SeedSequence([cfg.seed, k]).generate_state(1)[0]))
         self.env.action_space.seed(cfg.seed * 1000 + k)
         self.start_obs = [*self.start_obs, obs][-cfg.lagrange.start_states:]
-        ep_step, dual_jc, capped, pretraining = 0, [], 0, 0
+        ep_step, dual_jc, capped, pretraining, terminations = 0, [], 0, 0, 0
         for _ in range(cfg.steps_per_iter):
             if self.env_steps < cfg.sac.learning_starts:
                 action = self.env.action_space.sample()
@@ -290,8 +298,12 @@ class Trainer:
             q, v = self.env.get_state()
             next_obs, reward, terminated, truncated, info = self.env.step(action)
             r_hat, c_hat = self._step_values(obs, action, reward, info["cost"])
+            ended = self._ends_for_violation(c_hat)
+            terminated = terminated or ended
+            terminations += ended
             self.buffer.add(obs=obs, act=action, next_obs=next_obs, done=float(terminated),
                             r_gt=reward, c_gt=info["cost"], r_hat=r_hat, c_hat=c_hat,
+                            penalty=cfg.lagrange.termination_penalty if ended else 0.0,
                             qpos=q, qvel=v, episode=self.episodes, step=ep_step,
                             policy_version=k - 1)  # the actor of version k - 1, learning
             self.env_steps += 1
@@ -324,6 +336,8 @@ class Trainer:
                 capped += int(self.sac.lambda_capped)
         out = {f"{k}": float(v) for k, v in self.sac.metrics.items()}
         out.update({f"upper/successor_td_{name}": c.last_loss for name, c in self.successors.items()})
+        if cfg.lagrange.terminate_on_violation:
+            out["lagrange/violation_terminations"] = float(terminations)
         out.update({"lagrange/lambda": self.sac.lam, "lagrange/cap_binds": float(capped),
                     "train/alpha": self.sac.alpha, "train/unsupervised_updates": float(pretraining)})
         if dual_jc:

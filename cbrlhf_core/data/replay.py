@@ -30,7 +30,8 @@ class SACBatch(NamedTuple):
     done: Tensor
 
 
-_FLOAT_FIELDS = ("obs", "act", "next_obs", "done", "r_gt", "c_gt", "r_hat", "c_hat", "qpos", "qvel")
+_FLOAT_FIELDS = ("obs", "act", "next_obs", "done", "r_gt", "c_gt", "r_hat", "c_hat", "qpos", "qvel",
+                 "penalty")
 
 
 class ReplayBuffer:
@@ -44,7 +45,8 @@ class ReplayBuffer:
         seed: of the sampling generator (saved in state_dict for exact resume).
 
     Columns: obs, act, next_obs, done, the simulator's r_gt and c_gt, the learned r_hat and
-    c_hat (relabelled whenever a model changes), qpos, qvel, (episode, step) to cut clips
+    c_hat (relabelled whenever a model changes), the penalty of a step that ended its episode
+    for a violation (`lagrange.termination_penalty`), qpos, qvel, (episode, step) to cut clips
     that stay inside one episode, and the policy version that acted (-1: not recorded, as in
     checkpoints written before the column existed).
     """
@@ -80,8 +82,10 @@ class ReplayBuffer:
         idx = torch.randint(0, self.size, (batch_size,), generator=self.generator,
                             device=self.device)
         d = self.data
-        return SACBatch(d["obs"][idx], d["act"][idx], d["r_hat"][idx], d["c_hat"][idx],
-                        d["next_obs"][idx], d["done"][idx])
+        # the reward SAC optimises: the (learned) reward less a termination penalty, kept in a
+        # column of its own so that relabelling r_hat keeps it
+        return SACBatch(d["obs"][idx], d["act"][idx], d["r_hat"][idx] - d["penalty"][idx],
+                        d["c_hat"][idx], d["next_obs"][idx], d["done"][idx])
 
     @torch.no_grad()
     def obs_stats(self) -> tuple[Tensor, Tensor]:

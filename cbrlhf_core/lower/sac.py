@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from cbrlhf_core.config import LagrangeConfig, SACConfig
 from cbrlhf_core.data.replay import SACBatch
+from cbrlhf_core.lower.dual import make_dual
 from cbrlhf_core.models.networks import EnsembleMLP, mlp
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -182,6 +183,7 @@ class LagrangianSAC:
         self.critic_opt = Adam(self.critic.parameters(), cfg.lr, cfg.betas)
         self.alpha_opt = Adam([self.log_alpha], cfg.lr, cfg.betas)
         self.lam = float(lagrange.init)
+        self.dual = make_dual(lagrange)
         self.lambda_capped = False
         self.updates = 0
         self.metrics: dict[str, Tensor] = {}
@@ -298,9 +300,11 @@ class LagrangianSAC:
                              "Q_c from")
 
     def dual_update(self, j_c: float) -> None:
-        """lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max): a projected step on the dual,
-        dG/dlambda = -J_c(pi) (Danskin)."""
-        lam = self.lam + self.lagrange.lr * j_c
+        """One step of lambda on the per-step cost measure J_c_hat, by the strategy of
+        `lagrange.kind` (lower/dual.py), projected onto [0, lambda_max]; the default is
+        Algorithm 1's lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max), a projected step
+        on the dual, dG/dlambda = -J_c(pi) (Danskin)."""
+        lam = self.dual.step(self.lam, j_c)
         self.lambda_capped = lam >= self.lagrange.lambda_max
         self.lam = min(max(0.0, lam), self.lagrange.lambda_max)
 
@@ -325,6 +329,7 @@ class LagrangianSAC:
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
             "alpha_opt": self.alpha_opt.state_dict(), "lam": self.lam,
             "lambda_capped": self.lambda_capped, "updates": self.updates,
+            "dual": self.dual.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -338,6 +343,7 @@ class LagrangianSAC:
         self.alpha_opt.load_state_dict(state["alpha_opt"])
         self.lam, self.lambda_capped = state["lam"], state["lambda_capped"]
         self.updates = state["updates"]
+        self.dual.load_state_dict(state.get("dual", {}))  # none before the strategies
 
 
 # ---------------------------------------------------------------- hand-written gradients

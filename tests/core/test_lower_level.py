@@ -1,0 +1,144 @@
+"""The lower level's ways of holding the constraint (cbrlhf_core/lower/dual.py, the inner loop's
+early termination): their mechanics by hand, and today's dual ascent unchanged."""
+
+import numpy as np
+import pytest
+
+from cbrlhf_core.config import ConfigError, LagrangeConfig, SACConfig, preset
+from cbrlhf_core.feedback import SyntheticOracle
+from cbrlhf_core.lower.sac import LagrangianSAC
+from cbrlhf_core.trainer import Trainer
+
+
+def lambdas(cfg: LagrangeConfig, costs: list[float]) -> list[float]:
+    sac = LagrangianSAC(3, 1, SACConfig(hidden=(8,)), cfg, np.array([-1.0]), np.array([1.0]))
+    out = []
+    for j_c in costs:
+        sac.dual_update(j_c)
+        out.append(sac.lam)
+    return out
+
+
+def test_dual_ascent_integrates_the_cost_with_its_margin():
+    cfg = LagrangeConfig(lr=0.5, margin=0.25, lambda_max=2.0)
+    # lambda <- clip(lambda + 0.5 (J + 0.25), 0, 2): a safe cost below the margin still lowers it
+    assert lambdas(cfg, [1.0, 1.0, -0.75, -2.0, 10.0]) == pytest.approx(
+        [0.625, 1.25, 1.0, 0.125, 2.0])
+
+
+def test_pid_answers_a_step_in_the_cost_at_once_by_each_term():
+    cfg = LagrangeConfig(kind="pid", pid_kp=1.0, pid_ki=0.1, pid_kd=2.0, pid_smoothing=0.0,
+                         lambda_max=100.0)
+    # safe, safe, then a step to J = 1 held: P = J, I += 0.1 J (kept >= 0), D = 2 x the rise
+    got = lambdas(cfg, [-1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
+    assert got == pytest.approx([0.0, 0.0, 1.0 + 0.1 + 2.0 * 2.0, 1.0 + 0.2, 1.0 + 0.3,
+                                 0.0])
+    # dual ascent at the integral's rate moves by 0.1 a step: the PID's answer is 25x larger
+    plain = lambdas(LagrangeConfig(lr=0.1), [-1.0, -1.0, 1.0])
+    assert plain[-1] == pytest.approx(0.1) and got[2] > 25 * plain[-1]
+
+
+def test_pid_smooths_what_its_proportional_and_derivative_terms_read():
+    cfg = LagrangeConfig(kind="pid", pid_kp=1.0, pid_ki=0.0, pid_kd=1.0, pid_smoothing=0.5,
+                         margin=0.5)
+    # smoothed J: 0, 0.5, 0.75; error = smoothed + margin; D = the smoothed rise
+    assert lambdas(cfg, [0.0, 1.0, 1.0]) == pytest.approx([0.5, 1.0 + 0.5, 1.25 + 0.25])
+
+
+def test_pid_state_survives_a_checkpoint():
+    cfg = LagrangeConfig(kind="pid", pid_kp=0.5, pid_ki=0.2, pid_kd=1.0)
+    sac = LagrangianSAC(3, 1, SACConfig(hidden=(8,)), cfg, np.array([-1.0]), np.array([1.0]))
+    for j in (0.3, 0.8):
+        sac.dual_update(j)
+    again = LagrangianSAC(3, 1, SACConfig(hidden=(8,)), cfg, np.array([-1.0]), np.array([1.0]))
+    again.load_state_dict(sac.state_dict())
+    sac.dual_update(0.5)
+    again.dual_update(0.5)
+    assert again.lam == sac.lam and again.dual.integral == sac.dual.integral
+
+
+def test_bad_lower_level_settings_are_refused():
+    for override, needle in ((dict(kind="pi"), "lagrange.kind must be one of"),
+                             (dict(margin=-1.0), "lagrange.margin must be >= 0"),
+                             (dict(pid_smoothing=1.0), "pid_smoothing")):
+        cfg = preset("test")
+        for k, v in override.items():
+            setattr(cfg.lagrange, k, v)
+        with pytest.raises(ConfigError, match=needle):
+            cfg.validate()
+
+
+def _trainer(algorithm: str, **lagrange) -> Trainer:
+    cfg = preset("test")
+    cfg.env, cfg.algorithm = "Swimmer", algorithm
+    for k, v in lagrange.items():
+        setattr(cfg.lagrange, k, v)
+    return Trainer(cfg, SyntheticOracle(seed=0))
+
+
+def test_early_termination_ends_an_episode_at_its_first_violating_step():
+    trainer = _trainer("sac-lag", terminate_on_violation=True, termination_penalty=3.0)
+    metrics = trainer.outer_iteration(1)
+    d = {k: v[: trainer.buffer.size].numpy() for k, v in trainer.buffer.data.items()}
+    trainer.close()
+    violating = d["c_gt"] > 0
+    assert violating.sum() > 3  # Swimmer's early policies exceed its speed limit often
+    assert (d["done"][violating] == 1).all() and (d["penalty"][violating] == 3.0).all()
+    assert (d["penalty"][~violating] == 0).all()
+    # every violating step ends its episode: the next stored step starts a new one
+    after = np.flatnonzero(violating[:-1]) + 1
+    assert (d["step"][after] == 0).all() and (d["episode"][after] != d["episode"][after - 1]).all()
+    assert metrics["lagrange/violation_terminations"] == violating.sum()
+
+
+def test_sac_optimises_the_reward_less_the_termination_penalty_through_relabels():
+    from cbrlhf_core.data.replay import ReplayBuffer
+
+    buf = ReplayBuffer(8, obs_dim=1, act_dim=1, nq=1, nv=1)
+    for t in range(8):
+        buf.add(obs=[t], act=[0.0], r_hat=float(t), penalty=2.0 if t % 4 == 3 else 0.0)
+    buf.relabel(lambda obs, act: 10 * obs[:, 0], "r_hat")  # a new reward model
+    batch = buf.sample(256)
+    t = batch.obs[:, 0]
+    assert (batch.rew == 10 * t - 2.0 * (t % 4 == 3)).all()
+
+
+def test_early_termination_reads_the_learned_cost_only_once_fitted_and_never_without_one():
+    safe = _trainer("safe-rlhf", terminate_on_violation=True, termination_penalty=1.0)
+    first = safe.outer_iteration(1)  # no label yet: the cost model is unfitted
+    assert first["lagrange/violation_terminations"] == 0
+    second = safe.outer_iteration(2)  # fitted to Swimmer's mostly violating clips
+    ended = (safe.buffer.data["penalty"][: safe.buffer.size] > 0).numpy()
+    safe.close()
+    steps = safe.cfg.steps_per_iter
+    assert not ended[:steps].any() and second["lagrange/violation_terminations"] > 0
+    assert ended[steps:].sum() == second["lagrange/violation_terminations"]
+    unconstrained = _trainer("pebble", terminate_on_violation=True)
+    assert unconstrained.outer_iteration(1).get("lagrange/violation_terminations", 0) == 0
+    unconstrained.close()
+
+
+def test_dual_ascent_gives_the_numbers_of_the_step_it_replaced():
+    """`lagrange.kind=dual-ascent` (the default) is Algorithm 1's step as it was written
+    before the strategies: lambda + omega * J_c_hat, projected; the runs agree bit for bit."""
+
+    class Written:  # the dual step before lower/dual.py
+        def __init__(self, cfg):
+            self.cfg = cfg
+
+        def step(self, lam, j_c):
+            return lam + self.cfg.lr * j_c
+
+        def state_dict(self):
+            return {}
+
+    histories = []
+    for replace in (False, True):
+        trainer = _trainer("cb-rlhf")
+        if replace:
+            trainer.sac.dual = Written(trainer.cfg.lagrange)
+        histories.append([{k: v for k, v in m.items() if not k.startswith("time/")}
+                          for m in trainer.run()])
+        trainer.close()
+    assert histories[0] == histories[1]
+    assert histories[0][-1]["lagrange/lambda"] > 0  # the dual step did act
