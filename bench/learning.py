@@ -181,7 +181,12 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
               "mean action; runs made after it was added also log the sampled policy as "
               "`eval_sampled/*`): GT reward return, GT cost return and the share of evaluation "
               "episodes that violate (GT cost > 0).", "",
-              f"Machine: {machine.describe()['cpu']}. Overrides: {overrides or 'none'}.", ""]
+              f"Machine: {machine.describe()['cpu']}. Overrides: {overrides or 'none'}.", "",
+              "One run again: `cbrlhf train --preset medium --env ENV --algo ALGO --seed SEED "
+              "--set torch_threads=1" + "".join(f" --set {o}" for o in overrides) + "` (the "
+              "command each run here was; `cbrlhf run` with the same flags gives the same "
+              "numbers). It repeats a run bit for bit on the code and the kind of processor it "
+              "ran on; another processor's BLAS kernels round differently.", ""]
     for env in envs:
         bound = cells.get((env, "sac-lag")) or []
         bound_reward = float(np.mean([r["reward"] for r in bound])) if bound else None

@@ -44,6 +44,7 @@ from services.sweep import (  # noqa: E402
     mean_std,
     run_history,
     sweep_commits,
+    sweep_processors,
     sweep_wall_seconds,
 )
 
@@ -184,6 +185,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     runs_done = sum(len(c.seeds) for c in cells.values())
     runs_total = len(sweep.configs())
     env_steps = env_steps_done(sweep, out)
+    ran_on = (", ".join(sweep_processors(out))
+              or f"{cpu_model()} (this report's; the runs' was not recorded)")
     lines = [f"# Table 1: `{config}`", ""]
     if runs_done < runs_total:
         lines += [f"**Incomplete: {runs_done} of {runs_total} runs have finished.** Cells show "
@@ -206,7 +209,16 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"- preset `{sweep.options.preset}`, overrides {sweep.options.overrides}; "
         f"{len(sweep.seeds)} seeds ({', '.join(map(str, sweep.seeds))}). Every "
         "hyperparameter is the preset's, the same for every algorithm but its own switches, "
-        "fixed before these seeds ran; tuning used seed 100 only.", "",
+        "fixed before these seeds ran; tuning used seed 100 only.",
+        "- one cell again: `cbrlhf train --preset " + sweep.options.preset
+        + "".join(f" --set {o}" for o in sweep.options.overrides)
+        + " --env ENV --algo ALGO --seed SEED` (`cbrlhf run` with the same flags, or a one-run "
+        "sweep, gives the same numbers). It repeats a cell bit for bit on the code and the "
+        "kind of processor it ran on: another processor's BLAS kernels round differently, and "
+        "a run departs from its first iteration on (a `sac-lag` cell run on an AMD EPYC with "
+        "the same code differs from iteration 1). Before 1b0e147, `train` drew its in-process "
+        "rollout's actor from the training generator and differed from `run` and the sweep.",
+        "",
         "## Time", "",
         (f"- wall time of the sweep: {seconds / 3600:.2f} h over all its sessions "
          f"({sweep.concurrency} runs at a time), {runs_done} runs: "
@@ -214,7 +226,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
          f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
          if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
         *run_times(finals, out, columns),
-        f"- machine: {cpu_model()}, {os.cpu_count()} CPUs; the runs ran at commit "
+        f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",
         "## Final return / violation rate", "",

@@ -210,12 +210,39 @@ def code_commit() -> str:
 
 
 def log_session(out_dir: Path, event: str) -> None:
-    """One line of sessions.log; a start names the commit of the code that runs, if known."""
+    """One line of sessions.log; a start names the commit of the code that runs, if known,
+    and last the processor (its kind decides how the BLAS kernels round)."""
     line = f"{event} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {time.time():.0f}"
     if event == "start" and (commit := code_commit()):
         line += f" commit {commit}"
+    if event == "start":
+        line += f" cpu {processor()}"
     with open(out_dir / SESSIONS, "a") as f:
         f.write(line + "\n")
+
+
+def processor() -> str:
+    """The processor's model name (/proc/cpuinfo; what platform knows elsewhere)."""
+    import platform
+
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def sweep_processors(out_dir: Path) -> list[str]:
+    """The processors the sweep's sessions ran on, as sessions.log names them."""
+    path = out_dir / SESSIONS
+    found: list[str] = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        if line.startswith("start") and " cpu " in line:
+            cpu = line.split(" cpu ", 1)[1].strip()
+            if cpu not in found:
+                found.append(cpu)
+    return found
 
 
 def sweep_commits(out_dir: Path) -> list[str]:

@@ -1,0 +1,220 @@
+"""The lower level that holds the constraint: the ground-truth bound `sac-lag` on the `medium`
+preset, on every task, with each of the levers of cbrlhf_core/lower/ (lagrange.*) alone and
+combined, against today's dual ascent.
+
+    python bench/lower_level.py --tune [--variants dual-ascent pid ...] [--jobs 2]
+    python bench/lower_level.py --report-only --tune
+
+`--tune` runs the levers on the tuning seeds (100, 101, 102): the default is chosen from
+these, before any reported seed runs. Each run is `cbrlhf train` into
+OUT/<variant>/<env>-sac-lag-s<seed>; an interrupted benchmark started again resumes each
+unfinished run from its checkpoint (`--resume`) and skips finished ones. The metrics of
+finished runs are kept in the repository (the checkpoints are not).
+
+The report (docs/results/lower-level-tuning.md) is made from the run directories alone: per
+variant and task the final violation rate (deterministic and sampled policy), GT cost return,
+GT reward return and the run's wall time, mean ± std over seeds, every run listed, and lambda
+over training as a plot. A task is held when the deterministic violation rate is <= 0.2 and
+the reward is >= 70 % of the `sac-lag` mean of docs/results/table1-medium.md. The last line is
+`lower_level_tune_best_held=<n>/4 (<variant>)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import machine  # bench/machine.py, beside this script
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PRESET = "medium"
+ENVS = ("Walker2d", "HalfCheetah", "Hopper", "Swimmer")
+TUNING_SEEDS = (100, 101, 102)
+COMMON = ["eval.final_episodes=100"]  # as Table 1 at the medium budget evaluates
+# today's sac-lag mean GT reward per task (docs/results/table1-medium.md) and the targets
+TABLE1_REWARD = {"Walker2d": 437, "HalfCheetah": 3551, "Hopper": 646, "Swimmer": 31}
+VIOLATION_HELD, REWARD_SHARE = 0.2, 0.7
+# Each lever alone, then combinations; a variant is its overrides of the lagrange settings.
+VARIANTS: dict[str, list[str]] = {
+    "dual-ascent": [],
+    "early-termination": ["lagrange.terminate_on_violation=true"],
+    "early-termination-penalty": ["lagrange.terminate_on_violation=true",
+                                  "lagrange.termination_penalty=10"],
+    "pid": ["lagrange.kind=pid"],
+    "margin": ["lagrange.margin=0.05"],
+    "dual-every-step": ["lagrange.every=1", "lagrange.lr=0.0005"],
+    "lambda-init": ["lagrange.init=1"],
+}
+
+
+def run_path(out: Path, variant: str, env: str, seed: int) -> Path:
+    return out / variant / f"{env}-sac-lag-s{seed}"
+
+
+def history(path: Path) -> list[dict]:
+    metrics = path / "metrics.jsonl"
+    return ([json.loads(x) for x in metrics.read_text().splitlines() if x.strip()]
+            if metrics.exists() else [])
+
+
+def iterations() -> int:
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import build_config
+
+    return build_config(PRESET, "Swimmer", "sac-lag", 0).iterations
+
+
+def one_run(out: Path, variant: str, env: str, seed: int) -> str:
+    path = run_path(out, variant, env, seed)
+    done = history(path)
+    if done and done[-1]["iteration"] >= iterations():
+        return f"{variant}/{path.name}: finished before"
+    if done and not (path / "checkpoint.pt").exists():  # a partial run without its checkpoint
+        (path / "metrics.jsonl").unlink()  # (e.g. a fresh clone) starts over
+    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", "sac-lag",
+           "--preset", PRESET, "--seed", str(seed), "--out", str(path), "--quiet"]
+    for item in COMMON + VARIANTS[variant]:
+        cmd += ["--set", item]
+    if (path / "checkpoint.pt").exists():
+        cmd.append("--resume")
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / "train.log", "a") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
+    return f"{variant}/{path.name}: {'finished' if rc == 0 else f'failed (exit {rc})'}"
+
+
+def finished(out: Path, variant: str, env: str, seed: int) -> list[dict]:
+    h = history(run_path(out, variant, env, seed))
+    return h if h and h[-1]["iteration"] >= iterations() else []
+
+
+def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:
+    """Mean and sample std over seeds of the final evaluation and the wall time."""
+    keys = {"violation": "eval/violation_rate", "violation_sampled": "eval_sampled/violation_rate",
+            "cost": "eval/cost_return", "reward": "eval/reward_return"}
+    out = {}
+    for name, key in keys.items():
+        values = np.array([r[-1][key] for r in runs], float)
+        out[name] = (values.mean(), values.std(ddof=1) if len(values) > 1 else 0.0)
+    wall = np.array([sum(m["time/iteration_s"] for m in r) for r in runs], float)
+    out["wall_s"] = (float(np.median(wall)), 0.0)
+    return out
+
+
+def held(env: str, c: dict) -> bool:
+    return (c["violation"][0] <= VIOLATION_HELD
+            and c["reward"][0] >= REWARD_SHARE * TABLE1_REWARD[env])
+
+
+def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(ENVS), figsize=(4 * len(ENVS), 6), squeeze=False)
+    for j, env in enumerate(ENVS):
+        for variant in variants:
+            runs = [r for s in seeds if (r := finished(out, variant, env, s))]
+            if not runs:
+                continue
+            steps = [m["env_steps"] for m in runs[0]]
+            lam = np.mean([[m["lagrange/lambda"] for m in r] for r in runs], 0)
+            axes[0][j].plot(steps, lam, marker="o", ms=3, label=variant)
+            evals = [[m for m in r if "eval/violation_rate" in m] for r in runs]
+            axes[1][j].plot([m["env_steps"] for m in evals[0]],
+                            np.mean([[m["eval/violation_rate"] for m in e] for e in evals], 0),
+                            marker="o", ms=3, label=variant)
+        axes[0][j].set_title(f"{env}: lambda", fontsize=10)
+        axes[1][j].set_title(f"{env}: violation rate (deterministic)", fontsize=10)
+        axes[1][j].set_ylim(-0.05, 1.05)
+        for ax in axes[:, j]:
+            ax.set_xlabel("env steps")
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) -> str:
+    lines = ["# The lower level that holds the constraint: tuning", "",
+             f"Made by `python bench/lower_level.py --tune --report-only` from the run "
+             f"directories in `{out.relative_to(ROOT)}`; every finished run is listed. "
+             f"`sac-lag` (the ground-truth reward and cost) on the `{PRESET}` preset "
+             f"(60,000 env steps), tuning seeds {', '.join(map(str, seeds))}, final evaluation "
+             "over 100 episodes. A task is held when the deterministic violation rate is <= "
+             f"{VIOLATION_HELD} and the GT reward >= {REWARD_SHARE:.0%} of today's `sac-lag` "
+             "mean (docs/results/table1-medium.md). Each variant's settings:", ""]
+    lines += [f"- **{v}**: {', '.join(f'`{o}`' for o in VARIANTS[v]) or 'the defaults'}"
+              for v in variants]
+    info = machine.describe()
+    lines += ["", f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}.", "",
+              "| variant | task | seeds | violation (det.) | violation (sampled) | GT cost | "
+              "GT reward | median wall (s) | held |", "| --- |" + " --- |" * 8]
+    best, best_held = None, -1
+    for variant in variants:
+        count = 0
+        for env in ENVS:
+            runs = [r for s in seeds if (r := finished(out, variant, env, s))]
+            if not runs:
+                lines.append(f"| {variant} | {env} | 0 | - | - | - | - | - | - |")
+                continue
+            c = cell(runs)
+            ok = held(env, c) and len(runs) == len(seeds)
+            count += ok
+            lines.append(
+                f"| {variant} | {env} | {len(runs)} | {c['violation'][0]:.2f} ± "
+                f"{c['violation'][1]:.2f} | {c['violation_sampled'][0]:.2f} ± "
+                f"{c['violation_sampled'][1]:.2f} | {c['cost'][0]:.1f} ± {c['cost'][1]:.1f} | "
+                f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | {c['wall_s'][0]:.0f} | "
+                f"{'yes' if ok else 'no'} |")
+        if count > best_held:
+            best, best_held = variant, count
+    plot = doc.with_suffix(".png")
+    plot_lambda(out, variants, seeds, plot)
+    lines += ["", f"![lambda and the violation rate over training]({plot.name})", "",
+              "## Every run", "", "| variant | run | violation | GT cost | GT reward | wall (s) |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for variant in variants:
+        for env in ENVS:
+            for seed in seeds:
+                if r := finished(out, variant, env, seed):
+                    m = r[-1]
+                    lines.append(f"| {variant} | {env} s{seed} | {m['eval/violation_rate']:.2f} "
+                                 f"| {m['eval/cost_return']:.2f} | {m['eval/reward_return']:.0f} "
+                                 f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
+    doc.write_text("\n".join(lines) + "\n")
+    return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tune", action="store_true", help="The tuning seeds 100-102.")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=list(ENVS))
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/lower-level-tuning")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args()
+    if not args.tune:
+        parser.error("the reported seeds run once the default is chosen from the tuning "
+                     "runs: pass --tune")
+    seeds = TUNING_SEEDS
+    if not args.report_only:
+        jobs = [(v, e, s) for v in args.variants for s in seeds for e in args.envs]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            for line in pool.map(lambda j: one_run(args.out, *j), jobs):
+                print(line, flush=True)
+    print(report(args.out, args.variants, seeds, ROOT / "docs/results/lower-level-tuning.md"))
+
+
+if __name__ == "__main__":
+    main()
