@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning lint clean
+.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level-tune lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -68,6 +68,11 @@ bench-sac-learning: install
 # (~1.5 h on 2 cores; resumes); writes docs/results/learning-medium.md
 bench-learning: install
 	$(PY) bench/learning.py
+
+# The lower level's levers on sac-lag at the medium preset, tuning seeds 100-102 (hours on 2
+# cores; resumes); writes docs/results/lower-level-tuning.md
+bench-lower-level-tune: install
+	$(PY) bench/lower_level.py --tune
 
 # Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
 bench-table1: install
