@@ -209,7 +209,8 @@ def main() -> None:
                      "runs: pass --tune")
     seeds = TUNING_SEEDS
     if not args.report_only:
-        jobs = [(v, e, s) for v in args.variants for s in seeds for e in args.envs]
+        # seed by seed: every variant on the first seed is a screen of its own
+        jobs = [(v, e, s) for s in seeds for v in args.variants for e in args.envs]
         with ThreadPoolExecutor(args.jobs) as pool:
             for line in pool.map(lambda j: one_run(args.out, *j), jobs):
                 print(line, flush=True)
