@@ -210,8 +210,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"{len(sweep.seeds)} seeds ({', '.join(map(str, sweep.seeds))}). Every "
         "hyperparameter is the preset's, the same for every algorithm but its own switches, "
         "fixed before these seeds ran; tuning used seed 100 only.",
-        "- one cell again: `cbrlhf train --preset " + sweep.options.preset
-        + "".join(f" --set {o}" for o in sweep.options.overrides)
+        "- one cell again: `cbrlhf train " + " ".join(sweep.options.to_args())
         + " --env ENV --algo ALGO --seed SEED` (`cbrlhf run` with the same flags, or a one-run "
         "sweep, gives the same numbers). It repeats a cell bit for bit on the code and the "
         "kind of processor it ran on: another processor's BLAS kernels round differently, and "
