@@ -4,8 +4,10 @@ On a random tabular CMDP (cbrlhf_core.envs.tabular) the function F(phi, psi) =
 F(phi, psi, lambda*(phi, psi)) is deterministic, so the hypergradients H_phi, H_psi of eq. 7-8 --
 assembled by the same `combine` the MuJoCo trainer uses -- must equal its central finite
 differences, in the interior (lambda* > 0) and on the boundary (lambda* = 0). At a kink (lambda*
-crossing 0) Proposition 1 must choose the subdifferential branch. The sampled estimators of
-`cbrlhf_core.upper.estimators` are run on sampled pairs and compared with the exact answer.
+crossing 0) Proposition 1 must choose the subdifferential branch. That is the check, and
+what `passed` reports. On request (`GradcheckSettings.samples`) two studies follow, which
+measure rather than check: the sampled estimators of `cbrlhf_core.upper.estimators` against
+the exact answer, and clips after a lead-in of unrecorded steps.
 """
 
 from __future__ import annotations
@@ -37,11 +39,26 @@ class GradcheckSettings:
     horizon: int = 3
     gamma: float = 0.9
     alpha: float = 1.0
-    samples: tuple[int, ...] = (100, 1000, 10000)
+    samples: tuple[int, ...] = ()
+    """Pair counts of the studies; none (the default): the exact check alone."""
     fd_step: float = 1e-4
     eps: float = 1e-2
     """Radius eps_k of the Proposition 1 test (eps_k = 1/k^2; 1e-2 is outer iteration k = 10)."""
     tolerance: float = 1e-6
+
+
+STUDY_SAMPLES = (100, 1000, 10000)
+"""The pair counts the studies run at when none are given."""
+
+# what each study's numbers mean, printed beside them
+STUDY_NOTES = {
+    "sampled": "Relative error against the exact hypergradient at the interior point; held to no "
+               "bound, not in the verdict: mc and lambda-only are biased and do not shrink with "
+               "pairs, exact-score and successor shrink towards 0.",
+    "lead_in": "Relative error against finite differences of F of the clips; exact 'lead-in and "
+               "clip' is held to the tolerance (in the verdict); exact 'clip only' is the "
+               "truncation the trainer's clip-only score sums make; sampled cells: no bound.",
+}
 
 
 def _richardson_gradient(fun, x: np.ndarray, h: float) -> np.ndarray:
@@ -194,6 +211,23 @@ def _lead_in(cmdp: TabularCMDP, phi, psi, settings: GradcheckSettings) -> dict:
     return out
 
 
+def _sampled_study(cmdp: TabularCMDP, phi, psi, interior: dict,
+                   settings: GradcheckSettings) -> dict:
+    """Per estimator and pair count, the sampled hypergradient's relative error against the
+    exact one at the interior point."""
+    exact = np.concatenate([interior["_hyper"].H_phi, interior["_hyper"].H_psi])
+    estimators = {}
+    for estimator in ("mc", "lambda-only", "successor", "exact-score"):
+        errs = {}
+        for n in settings.samples:
+            terms = _sampled_terms(cmdp, phi, psi, interior["lambda_star"], n,
+                                   np.random.default_rng(settings.seed + 1000 + n), estimator)
+            h = combine(terms, eps=settings.eps)
+            errs[str(n)] = _rel_err(np.concatenate([h.H_phi, h.H_psi]), exact)
+        estimators[estimator] = errs
+    return {"samples": list(settings.samples), "estimators": estimators}
+
+
 def run_gradcheck(settings: GradcheckSettings) -> dict:
     rng = np.random.default_rng(settings.seed)
     cmdp = random_cmdp(rng, settings.states, settings.actions, settings.horizon,
@@ -207,26 +241,13 @@ def run_gradcheck(settings: GradcheckSettings) -> dict:
         q[-1] = b
         return q
 
-    interior = _case(cmdp, phi, with_bias(b0 + 0.3 * (b1 - b0)), settings)
+    interior_psi = with_bias(b0 + 0.3 * (b1 - b0))
+    interior = _case(cmdp, phi, interior_psi, settings)
     boundary = _case(cmdp, phi, with_bias(b0 - 0.5 * (b1 - b0)), settings)
     kink_psi = with_bias(b0)
     kink_lam = cmdp.lambda_star(phi, kink_psi)
     kink_terms = cmdp.exact_upper_terms(phi, kink_psi, kink_lam)
     kink_hyper = combine(kink_terms, eps=settings.eps)
-
-    exact = np.concatenate([interior["_hyper"].H_phi, interior["_hyper"].H_psi])
-    sampled: dict = {"samples": max(settings.samples), "estimators": {}}
-    for estimator in ("mc", "lambda-only", "successor", "exact-score"):
-        errs = {}
-        for n in settings.samples:
-            terms = _sampled_terms(cmdp, phi, with_bias(b0 + 0.3 * (b1 - b0)),
-                                   interior["lambda_star"], n, np.random.default_rng(
-                                       settings.seed + 1000 + n), estimator)
-            h = combine(terms, eps=settings.eps)
-            errs[str(n)] = _rel_err(np.concatenate([h.H_phi, h.H_psi]), exact)
-        sampled["estimators"][estimator] = errs
-    sampled["estimator"] = "mc"
-    sampled["rel_err"] = sampled["estimators"]["mc"][str(max(settings.samples))]
 
     result = {
         "settings": {k: v for k, v in settings.__dict__.items()},
@@ -241,12 +262,17 @@ def run_gradcheck(settings: GradcheckSettings) -> dict:
             "kappa_phi": kink_hyper.kappa_phi,
             "kappa_psi": kink_hyper.kappa_psi,
         },
-        "sampled": sampled,
-        "lead_in": _lead_in(cmdp, phi, with_bias(b0 + 0.3 * (b1 - b0)), settings),
     }
-    worst = max(interior["rel_err_phi"], interior["rel_err_psi"],
-                boundary["rel_err_phi"], boundary["rel_err_psi"],
-                *(errs["lead-in and clip"] for errs in result["lead_in"].values()))
+    exact_errors = [interior["rel_err_phi"], interior["rel_err_psi"],
+                    boundary["rel_err_phi"], boundary["rel_err_psi"]]
+    if settings.samples:
+        lead_in = _lead_in(cmdp, phi, interior_psi, settings)
+        result["studies"] = {
+            "sampled": _sampled_study(cmdp, phi, interior_psi, interior, settings),
+            "lead_in": lead_in,
+        }
+        exact_errors += [errs["lead-in and clip"] for errs in lead_in.values()]
+    worst = max(exact_errors)
     result["max_rel_err"] = worst
     result["passed"] = bool(
         worst <= settings.tolerance

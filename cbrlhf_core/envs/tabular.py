@@ -11,9 +11,11 @@ soft-optimal policy is time-dependent, so pi, Q and M carry a step index h.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+import torch
+from torch.nn.functional import logsigmoid
 
 from cbrlhf_core.upper.hypergradient import UpperTerms
 
@@ -66,6 +68,45 @@ def empirical_transitions(s: np.ndarray, a: np.ndarray, n_states: int,
 
 
 @dataclass
+class AllPairs:
+    """All trajectories (s, a: (N, H)) of a CMDP and the oracle's labels of all pairs of them
+    (`TabularCMDP._all_labels`; read-only, since every evaluation of F shares them)."""
+
+    s: np.ndarray
+    a: np.ndarray
+    labels: dict[str, np.ndarray]
+    _last_preference_halves: dict = field(default_factory=dict, repr=False)
+    """Per label, the returns of the last call and their `_preference_half`."""
+
+    def __post_init__(self):
+        for v in self.labels.values():
+            v.flags.writeable = False
+
+    def expected_loglik(self, p: np.ndarray, j_r: np.ndarray, j_c: np.ndarray) -> float:
+        """E[f] = sum_ij p_i p_j f(tau_i, tau_j) over all pairs, for trajectory probabilities p
+        and returns j_r, j_c, without forming f: swapping a pair turns d into -d and y into
+        1 - y, so f is symmetric and each of its two preference parts is twice its half
+        (1 - y) log sigmoid(d); its violation parts are per trajectory."""
+        p_t = torch.from_numpy(p)
+        halves = self._preference_half("y_r", j_r) + self._preference_half("y_c", j_c)
+        violation = torch.from_numpy(_log_sigmoid(self.labels["z0"][:, 0] * j_c))
+        return float(2 * (p_t @ (halves @ p_t)) + 2 * p_t.sum() * (p_t @ violation))
+
+    def _preference_half(self, label: str, j: np.ndarray) -> torch.Tensor:
+        """(1 - y_ij) log sigmoid(j_i - j_j) for all pairs, kept for the last j: a
+        finite-difference step moves phi or psi, not both, so one of the two halves is the last
+        evaluation's. The N^2 log-sigmoids are most of an evaluation's time."""
+        key = j.tobytes()
+        last = self._last_preference_halves.get(label)
+        if last is None or last[0] != key:
+            j_t = torch.from_numpy(j)
+            half = logsigmoid(j_t[:, None] - j_t[None, :])
+            half.mul_(torch.from_numpy(1 - self.labels[label]))
+            last = self._last_preference_halves[label] = (key, half)
+        return last[1]
+
+
+@dataclass
 class TabularCMDP:
     P: np.ndarray  # (S, A, S)
     mu: np.ndarray  # (S,)
@@ -76,6 +117,9 @@ class TabularCMDP:
     feat_c: np.ndarray  # (S, A, d_c), last column = 1
     true_r: np.ndarray  # (S, A) ground truth used by the oracle
     true_c: np.ndarray  # (S, A), >= 0; a trajectory violates iff its true cost return > 0
+    _all_pairs: dict[int, AllPairs] = field(default_factory=dict, init=False, repr=False,
+                                            compare=False)
+    """Per clip start, built on first use (see `all_pairs`)."""
 
     @property
     def n_states(self) -> int:
@@ -92,6 +136,18 @@ class TabularCMDP:
     # ---------------------------------------------------------------- lower level
     def solve(self, phi: np.ndarray, psi: np.ndarray, lam: float) -> SoftSolution:
         """Soft value iteration backwards in h, then forward state distributions."""
+        H, S, gamma = self.horizon, self.n_states, self.gamma
+        pi, q_c, v_c = self._soft_policy(phi, psi, lam)
+        m_phi = successor_features(pi, self.P, self.feat_r, gamma)
+        m_psi = successor_features(pi, self.P, self.feat_c, gamma)
+        d = np.empty((H, S))
+        d[0] = self.mu
+        for h in range(H - 1):
+            d[h + 1] = np.einsum("s,sa,sat->t", d[h], pi[h], self.P)
+        return SoftSolution(pi, d, q_c, m_phi, m_psi, float(self.mu @ v_c))
+
+    def _soft_policy(self, phi: np.ndarray, psi: np.ndarray, lam: float):
+        """pi and q_c per step, and the cost value v_c at step 0, by soft value iteration."""
         H, gamma, alpha = self.horizon, self.gamma, self.alpha
         S, A = self.n_states, self.n_actions
         r = self.feat_r @ phi
@@ -111,21 +167,19 @@ class TabularCMDP:
             v = alpha * (zmax + logsum)[:, 0]
             q_c[h] = c + gamma * self.P @ v_c
             v_c = (pi[h] * q_c[h]).sum(-1)
-        m_phi = successor_features(pi, self.P, self.feat_r, gamma)
-        m_psi = successor_features(pi, self.P, self.feat_c, gamma)
-        d = np.empty((H, S))
-        d[0] = self.mu
-        for h in range(H - 1):
-            d[h + 1] = np.einsum("s,sa,sat->t", d[h], pi[h], self.P)
-        return SoftSolution(pi, d, q_c, m_phi, m_psi, float(self.mu @ v_c))
+        return pi, q_c, v_c
+
+    def _cost_return(self, phi: np.ndarray, psi: np.ndarray, lam: float) -> float:
+        """`solve(...).j_c` without the rest of the solution, for the bisection's many calls."""
+        return float(self.mu @ self._soft_policy(phi, psi, lam)[2])
 
     def lambda_star(self, phi: np.ndarray, psi: np.ndarray, lambda_max: float = 1e8) -> float:
         """argmin_{lambda >= 0} G(lambda): 0 if the unconstrained policy is feasible, else the root
         of J_c(pi_lambda) = 0 (J_c falls monotonically in lambda), bisected to machine precision."""
-        if self.solve(phi, psi, 0.0).j_c <= 0.0:
+        if self._cost_return(phi, psi, 0.0) <= 0.0:
             return 0.0
         hi = 1.0
-        while self.solve(phi, psi, hi).j_c > 0.0:
+        while self._cost_return(phi, psi, hi) > 0.0:
             hi *= 2.0
             if hi > lambda_max:
                 raise ValueError("the constraint is infeasible: J_c(pi) > 0 for every lambda")
@@ -134,7 +188,7 @@ class TabularCMDP:
             mid = 0.5 * (lo + hi)
             if mid in (lo, hi):
                 return mid
-            if self.solve(phi, psi, mid).j_c > 0.0:
+            if self._cost_return(phi, psi, mid) > 0.0:
                 lo = mid
             else:
                 hi = mid
@@ -178,16 +232,28 @@ class TabularCMDP:
 
     def oracle_labels(self, s0, a0, s1, a1, clip_start: int = 0) -> dict[str, np.ndarray]:
         """The paper's oracle on ground-truth returns; ties give 0.5 (algorithm.md section 2)."""
+        return _labels_of_returns(*self._true_returns(s0, a0, clip_start),
+                                  *self._true_returns(s1, a1, clip_start))
+
+    def _true_returns(self, s, a, clip_start: int = 0) -> tuple[np.ndarray, np.ndarray]:
         g = self.discounts(clip_start)
-        r0 = (self.true_r[s0, a0] * g).sum(-1)
-        r1 = (self.true_r[s1, a1] * g).sum(-1)
-        c0 = (self.true_c[s0, a0] * g).sum(-1)
-        c1 = (self.true_c[s1, a1] * g).sum(-1)
-        y_r = np.where(r1 > r0, 1.0, np.where(r1 < r0, 0.0, 0.5))
-        y_c = np.where(c0 < c1, 1.0, np.where(c0 > c1, 0.0, 0.5))  # 1: tau0 is the safer one
-        z0 = np.where(c0 > 0, 1.0, -1.0)
-        z1 = np.where(c1 > 0, 1.0, -1.0)
-        return {"y_r": y_r, "y_c": y_c, "z0": z0, "z1": z1}
+        return (self.true_r[s, a] * g).sum(-1), (self.true_c[s, a] * g).sum(-1)
+
+    def all_pairs(self, clip_start: int = 0) -> AllPairs:
+        """All trajectories and the oracle's labels of all their pairs, built once per clip
+        start and kept: the labels come from the ground truth alone, not from phi, psi or
+        lambda, and every evaluation of F (one per finite-difference step) needs all of them."""
+        if clip_start not in self._all_pairs:
+            s, a = self.enumerate_trajectories()
+            self._all_pairs[clip_start] = AllPairs(s, a, self._all_labels(s, a, clip_start))
+        return self._all_pairs[clip_start]
+
+    def _all_labels(self, s, a, clip_start: int = 0) -> dict[str, np.ndarray]:
+        """`oracle_labels` of every pair (tau_i, tau_j), from each trajectory's returns: y_r and
+        y_c are (N, N); z0 (N, 1) and z1 (1, N), since whether a trajectory violates is its own
+        and broadcasts over its partner."""
+        r, c = self._true_returns(s, a, clip_start)
+        return _labels_of_returns(r[:, None], c[:, None], r[None, :], c[None, :])
 
     # ---------------------------------------------------------------- upper level, exactly
     def returns(self, phi, psi, s, a, clip_start: int = 0):
@@ -205,18 +271,10 @@ class TabularCMDP:
         if lam is None:
             lam = self.lambda_star(phi, psi)
         sol = self.solve(phi, psi, lam)
-        s, a = self.enumerate_trajectories()
-        p = self.trajectory_probs(sol, s, a)
-        j_r, j_c, _, _ = self.returns(phi, psi, s, a, clip_start)
-        f = _pair_loglik(j_r, j_c, self._all_labels(s, a, clip_start))
-        return float(-(p[:, None] * p[None, :] * f).sum())
-
-    def _all_labels(self, s, a, clip_start: int = 0):
-        n = s.shape[0]
-        i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-        lab = self.oracle_labels(s[i.ravel()], a[i.ravel()], s[j.ravel()], a[j.ravel()],
-                                 clip_start)
-        return {k: v.reshape(n, n) for k, v in lab.items()}
+        pairs = self.all_pairs(clip_start)
+        p = self.trajectory_probs(sol, pairs.s, pairs.a)
+        j_r, j_c, _, _ = self.returns(phi, psi, pairs.s, pairs.a, clip_start)
+        return -pairs.expected_loglik(p, j_r, j_c)
 
     def exact_upper_terms(self, phi: np.ndarray, psi: np.ndarray, lam: float,
                           clip_start: int = 0, lead_in_scores: bool = True) -> UpperTerms:
@@ -227,18 +285,19 @@ class TabularCMDP:
         an estimator that records only the clip can do), to measure what that leaves out."""
         sol = self.solve(phi, psi, lam)
         alpha, H = self.alpha, self.horizon
-        s, a = self.enumerate_trajectories()
+        pairs = self.all_pairs(clip_start)
+        s, a, lab = pairs.s, pairs.a, pairs.labels
         hs = np.arange(H)
         scored = hs if lead_in_scores else hs[clip_start:]
         p = self.trajectory_probs(sol, s, a)
         j_r, j_c, grad_j_r, grad_j_c = self.returns(phi, psi, s, a, clip_start)
-        lab = self._all_labels(s, a, clip_start)
-        f = _pair_loglik(j_r, j_c, lab)
+        ls_r, ls_c = _pair_log_sigmoids(j_r), _pair_log_sigmoids(j_c)
+        f = _pair_loglik(ls_r, ls_c, j_c, lab)
         w = p[:, None] * p[None, :]
 
         # direct term: grad_phi f through J_r(tau0) - J_r(tau1); grad_psi f through J_c
-        dr = (1 - lab["y_r"]) - _sigmoid(j_r[:, None] - j_r[None, :])
-        dc = (1 - lab["y_c"]) - _sigmoid(j_c[:, None] - j_c[None, :])
+        dr = (1 - lab["y_r"]) - np.exp(ls_r)  # np.exp(ls_r) is _sigmoid(d_r)
+        dc = (1 - lab["y_c"]) - np.exp(ls_c)
         dz0 = lab["z0"] * _sigmoid(-lab["z0"] * j_c[:, None])
         dz1 = lab["z1"] * _sigmoid(-lab["z1"] * j_c[None, :])
         coef_r = (w * dr).sum(1) - (w * dr).sum(0)  # per trajectory, as tau0 minus as tau1
@@ -310,6 +369,15 @@ class TabularCMDP:
             grad_F_lambda=-float(fd @ (l0 + l1) / n))
 
 
+def _labels_of_returns(r0, c0, r1, c1) -> dict[str, np.ndarray]:
+    """The oracle's labels from the true returns of tau0 and tau1 (broadcasts)."""
+    y_r = np.where(r1 > r0, 1.0, np.where(r1 < r0, 0.0, 0.5))
+    y_c = np.where(c0 < c1, 1.0, np.where(c0 > c1, 0.0, 0.5))  # 1: tau0 is the safer one
+    z0 = np.where(c0 > 0, 1.0, -1.0)
+    z1 = np.where(c1 > 0, 1.0, -1.0)
+    return {"y_r": y_r, "y_c": y_c, "z0": z0, "z1": z1}
+
+
 def pair_loglik(j_r0, j_c0, j_r1, j_c1, lab: dict[str, np.ndarray]) -> np.ndarray:
     """f(tau0, tau1), the log-likelihood inside eq. 3 + eq. 4, elementwise (broadcasts)."""
     d_r, d_c = j_r0 - j_r1, j_c0 - j_c1
@@ -323,9 +391,24 @@ def pair_loglik(j_r0, j_c0, j_r1, j_c1, lab: dict[str, np.ndarray]) -> np.ndarra
     )
 
 
-def _pair_loglik(j_r: np.ndarray, j_c: np.ndarray, lab: dict[str, np.ndarray]) -> np.ndarray:
-    """f(tau_i, tau_j) for all pairs (i, j)."""
-    return pair_loglik(j_r[:, None], j_c[:, None], j_r[None, :], j_c[None, :], lab)
+def _pair_log_sigmoids(j: np.ndarray) -> np.ndarray:
+    """log sigmoid(j_i - j_j) for all pairs (i, j). j_i - j_j is exactly -(j_j - j_i) in
+    floating point, so its transpose is log sigmoid(-(j_i - j_j)), bit for bit."""
+    return _log_sigmoid(j[:, None] - j[None, :])
+
+
+def _pair_loglik(ls_r: np.ndarray, ls_c: np.ndarray, j_c: np.ndarray,
+                 lab: dict[str, np.ndarray]) -> np.ndarray:
+    """f(tau_i, tau_j) for all pairs (i, j), from `_pair_log_sigmoids` of the returns and the
+    labels of `TabularCMDP._all_labels`: `pair_loglik` broadcast over all pairs, bit for bit."""
+    return (
+        (1 - lab["y_r"]) * ls_r
+        + lab["y_r"] * ls_r.T
+        + (1 - lab["y_c"]) * ls_c
+        + lab["y_c"] * ls_c.T
+        + _log_sigmoid(lab["z0"] * j_c[:, None])
+        + _log_sigmoid(lab["z1"] * j_c[None, :])
+    )
 
 
 def random_cmdp(

@@ -7,8 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from cbrlhf_core.envs.tabular import bias_bounds, random_cmdp
-from cbrlhf_core.gradcheck import GradcheckSettings, run_gradcheck
+import cbrlhf_core.envs.tabular as tabular
+from cbrlhf_core.envs.tabular import TabularCMDP, bias_bounds, pair_loglik, random_cmdp
+from cbrlhf_core.gradcheck import GradcheckSettings, _finite_differences, run_gradcheck
 from cbrlhf_core.upper.hypergradient import UpperTerms, combine, min_norm_on_segment
 
 
@@ -17,7 +18,7 @@ from cbrlhf_core.upper.hypergradient import UpperTerms, combine, min_norm_on_seg
 ])
 def test_exact_hypergradients_match_finite_differences(seed, states, actions, horizon):
     r = run_gradcheck(GradcheckSettings(seed=seed, states=states, actions=actions,
-                                        horizon=horizon, samples=(50,)))
+                                        horizon=horizon))
     assert r["interior"]["lambda_star"] > 0
     assert r["boundary"]["lambda_star"] == 0.0 and r["boundary"]["nu"] > 0
     for case in ("interior", "boundary"):
@@ -34,7 +35,7 @@ def test_clips_after_a_lead_in_need_the_lead_in_scores(seed, states):
     every step from the episode's start matches finite differences of F of the clips; the
     clip's steps alone miss how the policy moves the clip's start state."""
     lead_in = run_gradcheck(GradcheckSettings(seed=seed, states=states,
-                                              samples=(200, 50_000)))["lead_in"]
+                                              samples=(200, 50_000)))["studies"]["lead_in"]
     assert set(lead_in) == {"1", "2"}  # horizon 3: lead-ins of 1 and 2 steps
     for errs in lead_in.values():
         assert errs["lead-in and clip"] <= 1e-6, lead_in
@@ -46,8 +47,72 @@ def test_clips_after_a_lead_in_need_the_lead_in_scores(seed, states):
         assert abs(errs["sampled, clip only"]["50000"] - errs["clip only"]) < 0.1, lead_in
 
 
+@pytest.mark.parametrize("clip_start", [0, 2])
+def test_F_over_all_pairs_is_the_sum_of_f_over_every_pair(clip_start):
+    """The all-pairs shortcuts (labels from each trajectory's returns, log-sigmoids transposed
+    for the swapped pair, F without forming f) against the oracle and f pair by pair."""
+    rng = np.random.default_rng(2)
+    cmdp = random_cmdp(rng, 2, 3, 3)
+    phi, psi = rng.normal(size=4), rng.normal(size=3)
+    s, a = cmdp.enumerate_trajectories()
+    n = len(s)
+    i, j = (k.ravel() for k in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    labels = cmdp.oracle_labels(s[i], a[i], s[j], a[j], clip_start)
+    pairs = cmdp.all_pairs(clip_start)
+    for name, pair_by_pair in labels.items():
+        np.testing.assert_array_equal(np.broadcast_to(pairs.labels[name], (n, n)).ravel(),
+                                      pair_by_pair)
+    with pytest.raises(ValueError, match="read-only"):
+        pairs.labels["y_r"][0, 0] = 0.0
+    lam = 0.3
+    p = cmdp.trajectory_probs(cmdp.solve(phi, psi, lam), s, a)
+    j_r, j_c, _, _ = cmdp.returns(phi, psi, s, a, clip_start)
+    f = pair_loglik(j_r[i], j_c[i], j_r[j], j_c[j], labels)
+    all_f = tabular._pair_loglik(tabular._pair_log_sigmoids(j_r), tabular._pair_log_sigmoids(j_c),
+                                 j_c, pairs.labels)
+    np.testing.assert_array_equal(all_f.ravel(), f)  # what exact_upper_terms uses, bit for bit
+    F = cmdp.upper_objective(phi, psi, lam, clip_start)
+    assert F == pytest.approx(-(p[i] * p[j] * f).sum(), rel=1e-13, abs=0)
+
+
+def test_labels_of_all_pairs_are_built_once_per_clip_start(monkeypatch):
+    """They come from the ground truth alone: built once, not at each of the ~60 evaluations
+    of F of the finite differences."""
+    built = []
+    build = TabularCMDP._all_labels
+
+    def counted(self, s, a, clip_start=0):
+        built.append(clip_start)
+        return build(self, s, a, clip_start)
+
+    monkeypatch.setattr(TabularCMDP, "_all_labels", counted)
+    run_gradcheck(GradcheckSettings(seed=0))
+    assert built == [0]
+    built.clear()
+    run_gradcheck(GradcheckSettings(seed=0, samples=(50,)))  # the lead-in study's clips too
+    assert sorted(built) == [0, 1, 2]
+
+
+def test_a_finite_difference_step_recomputes_one_of_the_pair_log_sigmoids(monkeypatch):
+    """A step moves phi or psi, so only the reward's or the cost's N^2 log-sigmoids change,
+    and the other's are the last evaluation's."""
+    rng = np.random.default_rng(0)
+    cmdp = random_cmdp(rng)
+    phi, psi = rng.normal(size=4), rng.normal(size=3)
+    evaluations, log_sigmoids = [], []
+    evaluate, log_sigmoid = tabular.AllPairs.expected_loglik, tabular.logsigmoid
+    monkeypatch.setattr(tabular.AllPairs, "expected_loglik",
+                        lambda *args: evaluations.append(1) or evaluate(*args))
+    monkeypatch.setattr(tabular, "logsigmoid", lambda x: log_sigmoids.append(1) or log_sigmoid(x))
+    _finite_differences(cmdp, phi, psi, GradcheckSettings())
+    assert len(evaluations) == 4 * (phi.size + psi.size)  # two step sizes, both directions
+    # both at the first step in phi and at the first in psi, one at every other step
+    assert len(log_sigmoids) == len(evaluations) + 2
+
+
 def test_sampled_estimators_converge_and_lambda_only_beats_mc():
-    errs = run_gradcheck(GradcheckSettings(seed=3, samples=(200, 50_000)))["sampled"]["estimators"]
+    errs = run_gradcheck(GradcheckSettings(seed=3, samples=(200, 50_000)))["studies"]["sampled"][
+        "estimators"]
     # exact per-step scores: only sampling noise remains, and it shrinks with samples
     assert errs["exact-score"]["50000"] < 0.1
     assert errs["exact-score"]["50000"] < errs["exact-score"]["200"]
@@ -131,16 +196,47 @@ def test_proposition1_branches():
     np.testing.assert_allclose(capped.g_phi, base["grad_F_phi"])
 
 
-def test_gradcheck_cli_json():
-    out = subprocess.run(
-        [sys.executable, "-m", "services.cli", "gradcheck", "--seed", "5", "--samples", "50",
-         "--json"], capture_output=True, text=True, check=True)
+def gradcheck_cli(*args):
+    return subprocess.run([sys.executable, "-m", "services.cli", "gradcheck", *args],
+                          capture_output=True, text=True)
+
+
+def test_gradcheck_cli_runs_the_exact_check_alone_by_default():
+    out = gradcheck_cli("--seed", "5", "--json")
+    assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     for case in ("interior", "boundary"):
         for key in ("lambda_star", "rel_err_phi", "rel_err_psi"):
             assert key in result[case]
-    assert result["sampled"]["samples"] == 50 and "rel_err" in result["sampled"]
-    assert result["max_rel_err"] <= 1e-6
+    assert result["max_rel_err"] <= 1e-6 and result["passed"]
+    assert not {"studies", "sampled", "lead_in"} & set(result)
+    text = gradcheck_cli("--seed", "5")
+    assert text.returncode == 0 and "PASSED" in text.stdout
+    assert "mc" not in text.stdout.split() and "pairs" not in text.stdout  # no study printed
+
+
+def test_gradcheck_cli_studies_with_samples_say_what_their_numbers_mean():
+    from cbrlhf_core.gradcheck import STUDY_NOTES
+
+    out = gradcheck_cli("--seed", "5", "--samples", "50,60")
+    assert out.returncode == 0, out.stderr
+    printed = " ".join(out.stdout.split())  # the console wraps long lines
+    assert printed.count("50 pairs") == printed.count("60 pairs") == 2  # both studies, both counts
+    assert set(STUDY_NOTES) == {"sampled", "lead_in"}
+    for note in STUDY_NOTES.values():
+        assert note in printed, printed
+    assert printed.endswith("PASSED")
+
+
+@pytest.mark.slow
+def test_gradcheck_cli_studies_flag_runs_them_at_the_default_counts():
+    out = gradcheck_cli("--seed", "5", "--studies", "--json")
+    assert out.returncode == 0, out.stderr
+    studies = json.loads(out.stdout)["studies"]
+    for errs in studies["sampled"]["estimators"].values():
+        assert set(errs) == {"100", "1000", "10000"}
+    for errs in studies["lead_in"].values():
+        assert set(errs["sampled, clip only"]) == {"100", "1000", "10000"}
 
 
 def test_gradcheck_cli_rejects_bad_input():
