@@ -1,11 +1,14 @@
 """One config and seed through every path: `cbrlhf train`, `cbrlhf run` (the embedded default)
-and a one-run `cbrlhf sweep` must log the same numbers, bit for bit.
+and a one-run `cbrlhf sweep` must log the same numbers, bit for bit; and a run directory that
+holds a run is refused by both commands unless `--resume`, which refuses flags that would make
+it another run.
 
     python tests/repro_paths.py [--preset test] [--env Swimmer] [--algo cb-rlhf] [--seed 0]
 
 prints, for each path, the iterations it logged and the metrics where it differs from `train`
-(timings and the HTTP source's own round metrics aside), and exits non-zero on a difference.
-tests/test_repro_paths.py runs it."""
+(timings and the HTTP source's own round metrics aside), then what each command answers when
+pointed at `train`'s finished run, and exits non-zero on a difference or an answer that is not
+a refusal. tests/test_repro_paths.py runs it."""
 
 from __future__ import annotations
 
@@ -69,6 +72,24 @@ def run_paths(root: Path, preset: str, env: str, algo: str, seed: int) -> dict[s
     return results
 
 
+def refusals(run_dir: Path, preset: str, env: str, algo: str, seed: int) -> dict[str, str]:
+    """What `train` and `run` say when pointed at the finished run in `run_dir`: once without
+    --resume, once with --resume and another algorithm and task. Each must refuse (exit 2)
+    with its reason; the value is that reason, or what went wrong."""
+    other_env = "Hopper" if env != "Hopper" else "Swimmer"
+    other_algo = "pebble" if algo != "pebble" else "cb-rlhf"
+    out = {}
+    for command in ("train", "run"):
+        for name, flags in (("again", ["--preset", preset, "--seed", str(seed)]),
+                            ("resume as another run", ["--algo", other_algo, "--env", other_env,
+                                                       "--resume"])):
+            answer = cbrlhf(command, *flags, "--out", str(run_dir))
+            reason = " ".join(answer.stderr.split())
+            out[f"{command} {name}"] = (reason if answer.returncode == 2 and "error:" in reason
+                                        else f"NOT REFUSED (exit {answer.returncode})")
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="test")
@@ -78,7 +99,11 @@ def main() -> int:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         results = run_paths(Path(tmp), args.preset, args.env, args.algo, args.seed)
+        answers = refusals(Path(tmp) / "train", args.preset, args.env, args.algo, args.seed)
     failed = False
+    for case, reason in answers.items():
+        print(f"{case}: {reason}")
+        failed |= reason.startswith("NOT REFUSED")
     for name in ("run", "sweep"):
         diff = differences(results["train"], results[name])
         keys = len(results["train"][0]) if results["train"] else 0

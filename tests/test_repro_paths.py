@@ -3,7 +3,7 @@
 
 import pytest
 
-from tests.repro_paths import differences, run_paths
+from tests.repro_paths import differences, refusals, run_paths
 
 
 @pytest.mark.slow
@@ -14,6 +14,10 @@ def test_train_run_and_sweep_log_identical_metrics(tmp_path):
     assert any(k.startswith("upper/") for k in results["train"][-1])  # the bi-level step ran
     for path in ("run", "sweep"):
         assert differences(results["train"], results[path]) == [], path
+    answers = refusals(tmp_path / "train", "test", "Swimmer", "cb-rlhf", seed=0)
+    for command in ("train", "run"):
+        assert "already holds a run; pass --resume" in answers[f"{command} again"]
+        assert "algorithm 'cb-rlhf' (asked 'pebble')" in answers[f"{command} resume as another run"]
 
 
 def test_differences_names_what_differs():
