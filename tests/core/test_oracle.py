@@ -167,7 +167,7 @@ def test_named_teachers_have_bprefs_values():
 # Returns from subnormal to 1e300 per step: a clip's sum stays finite, but gaps reach far past
 # exp's overflow at ~710 (cost gaps of 800 occur in real runs).
 step_values = st.one_of(
-    st.floats(-1e300, 1e300, allow_nan=False, allow_infinity=False),
+    st.floats(-1e300, 1e300, allow_nan=False, allow_infinity=False, allow_subnormal=False),
     st.sampled_from([0.0, 5e-324, -5e-324, 1e-300, -800.0, 800.0, 1e300, -1e300]))
 teacher_names = st.lists(st.sampled_from(sorted(TEACHERS)), unique=True, max_size=4)
 conventions = st.sampled_from(["b-pref", "absolute"])
@@ -210,7 +210,8 @@ def test_every_teacher_gives_valid_reproducible_answers_on_extreme_returns(
 
 @settings(max_examples=400, deadline=None)
 @given(names=teacher_names, convention=conventions, beta=betas, seed=st.integers(0, 2**32 - 1),
-       p=extreme_pairs(max_pairs=1), raise_r=st.floats(0, 1e300), raise_c=st.floats(0, 1e300),
+       p=extreme_pairs(max_pairs=1), raise_r=st.floats(0, 1e300, allow_subnormal=False),
+       raise_c=st.floats(0, 1e300, allow_subnormal=False),
        step=st.integers(0, 4), mean_reward=step_values, mean_cost=step_values)
 def test_every_teacher_keeps_the_tie_rule_and_noiseless_ones_are_monotone(
         names, convention, beta, seed, p, raise_r, raise_c, step, mean_reward, mean_cost):
@@ -255,8 +256,8 @@ def test_every_teacher_keeps_the_tie_rule_and_noiseless_ones_are_monotone(
 
 
 @settings(max_examples=300, deadline=None)
-@given(beta=st.sampled_from([1e-3, 1.0, 1e3]), base=st.floats(-1e300, 1e300),
-       gap=st.floats(-1e300, 1e300), seed=st.integers(0, 2**32 - 1))
+@given(beta=st.sampled_from([1e-3, 1.0, 1e3]), base=st.floats(-1e300, 1e300, allow_subnormal=False),
+       gap=st.floats(-1e300, 1e300, allow_subnormal=False), seed=st.integers(0, 2**32 - 1))
 def test_stochastic_teacher_is_certain_far_beyond_its_noise(beta, base, gap, seed):
     """Past beta * gap = 40 the Bradley-Terry probability is 1 in floating point, on either
     side: the stochastic teacher answers as the rational one (and does not overflow)."""

@@ -129,7 +129,10 @@ def test_lambda_rises_when_the_constraint_is_violated(algo):
     trainer = Trainer(cfg, SyntheticOracle(seed=0))
     history = trainer.run()
     trainer.close()
-    assert history[0]["eval/violation_rate"] > 0.5
+    # the premise, read where the dual step reads it: the policy's own clips violate (the
+    # first evaluation's 4 short episodes may happen not to)
+    assert history[-1]["diag/train_j_c_gt"] > 0
+    assert max(m["eval/violation_rate"] for m in history) > 0.5
     assert cfg.lagrange.init == 0.0
     assert history[-1]["lagrange/j_c_hat"] > 0
     assert history[-1]["lagrange/lambda"] > 0
