@@ -5,18 +5,17 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
 
 def cpu_model() -> str:
-    """The processor's model name (/proc/cpuinfo on Linux; what platform knows elsewhere)."""
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
+    """The processor's model name (one rule with the sweep's sessions.log)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from services.sweep import processor
+
+    return processor()
 
 
 def describe() -> dict:
