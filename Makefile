@@ -30,7 +30,9 @@ test-fast: install
 compose-test: install system
 	$(PY) -m pytest -q -m docker
 
-demo: install system
+# the demo needs only the rendering libraries of the system packages
+demo: install
+	scripts/system-packages.sh render
 	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
 

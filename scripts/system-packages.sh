@@ -6,8 +6,15 @@
 #   docker.io, docker-compose  build the image and run docker-compose.yml in containers
 #   debootstrap         stand-in base images from Debian packages where no registry is reachable
 # Packages already present are left alone; without apt, say what to install and go on.
+# `scripts/system-packages.sh render` installs only the rendering libraries (what `make demo`
+# needs: its rollout workers render clips off-screen).
 set -euo pipefail
-PACKAGES=(postgresql libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 chromium docker.io docker-compose debootstrap)
+RENDER=(libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
+if [ "${1:-all}" = render ]; then
+    PACKAGES=("${RENDER[@]}")
+else
+    PACKAGES=(postgresql "${RENDER[@]}" chromium docker.io docker-compose debootstrap)
+fi
 missing=()
 for p in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
