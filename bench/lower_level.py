@@ -200,6 +200,8 @@ def main() -> None:
     parser.add_argument("--tune", action="store_true", help="The tuning seeds 100-102.")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=list(ENVS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=None,
+                        help="A subset of the tuning seeds (a screen on one seed first).")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/lower-level-tuning")
     parser.add_argument("--report-only", action="store_true")
@@ -208,9 +210,12 @@ def main() -> None:
         parser.error("the reported seeds run once the default is chosen from the tuning "
                      "runs: pass --tune")
     seeds = TUNING_SEEDS
+    if args.seeds and not set(args.seeds) <= set(seeds):
+        parser.error(f"--seeds: the tuning seeds are {', '.join(map(str, seeds))}")
     if not args.report_only:
         # seed by seed: every variant on the first seed is a screen of its own
-        jobs = [(v, e, s) for s in seeds for v in args.variants for e in args.envs]
+        jobs = [(v, e, s) for s in (args.seeds or seeds) for v in args.variants
+                for e in args.envs]
         with ThreadPoolExecutor(args.jobs) as pool:
             for line in pool.map(lambda j: one_run(args.out, *j), jobs):
                 print(line, flush=True)

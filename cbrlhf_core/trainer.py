@@ -192,7 +192,12 @@ class Trainer:
                 cost_model=self.cost_model, sac=self.sac, cfg=cfg.upper, gamma=cfg.sac.gamma,
                 score_estimator=est, j_c_hat=self._j_c_hat,
                 reward_fit=cfg.reward_model.ensemble_fit, cost_fit=cfg.cost_model.ensemble_fit,
-                score_sums=score_sums)
+                score_sums=score_sums,
+                # lambda* differentiated for the constraint the dual step drives (D1)
+                constraint_windows=(
+                    (lambda: self.buffer.worst_windows(
+                        cfg.lagrange.window_steps, cfg.feedback.clip_length, cfg.sac.gamma))
+                    if cfg.lagrange.estimator == "clips-worst" else None))
 
     # ------------------------------------------------------------------ helpers
     def _upper_optimizer(self, model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:

@@ -21,6 +21,18 @@ from cbrlhf_core.data.trajectory import Trajectory
 from cbrlhf_core.losses import window_sums
 
 
+class ConstraintWindows(NamedTuple):
+    """The clip-length windows a "clips-worst" J_c_hat is measured on: the worst window of each
+    recent episode-run, padded to one length. J_c_hat = sum_r weight_r sum_h gamma^h c(obs, act)
+    mask / sum_r weight_r, so its gradient in the cost model's parameters is that of the
+    constraint the dual step drives (the max's subgradient: the worst window's)."""
+
+    obs: Tensor  # (runs, length, obs_dim)
+    act: Tensor  # (runs, length, act_dim)
+    mask: Tensor  # (runs, length): 1 on a window's steps, 0 on the padding
+    weight: Tensor  # (runs,): the run's length, as in recent_clip_costs
+
+
 class SACBatch(NamedTuple):
     obs: Tensor
     act: Tensor
@@ -133,6 +145,34 @@ class ReplayBuffer:
             mean.append(sums.mean())
         runs = torch.tensor(edges, dtype=values.dtype, device=self.device)
         return torch.stack(worst), torch.stack(mean), runs[1:] - runs[:-1]
+
+    def worst_windows(self, steps: int, length: int, gamma: float,
+                      column: str = "c_hat") -> ConstraintWindows | None:
+        """The worst `length`-step window by `column` of each episode-run in the last `steps`
+        transitions (the windows behind recent_clip_costs' `worst`), with their steps, to
+        differentiate J_c_hat in the cost model. None when the buffer is empty."""
+        n = min(steps, self.size)
+        if n == 0:
+            return None
+        idx = (torch.arange(self.pos - n, self.pos, device=self.device) % self.capacity)
+        values = self.data[column][idx]
+        episode, step = self.data["episode"][idx], self.data["step"][idx]
+        breaks = torch.nonzero((episode[1:] != episode[:-1]) | (step[1:] != step[:-1] + 1))
+        edges = [0, *(breaks.squeeze(-1) + 1).tolist(), n]
+        starts, sizes = [], []
+        for a, b in zip(edges[:-1], edges[1:]):
+            start = int(window_sums(values[a:b], length, gamma).argmax())
+            starts.append(a + start)
+            sizes.append(min(length, b - a))
+        width = max(sizes)
+        offsets = torch.arange(width, device=self.device)
+        pos = torch.tensor(starts, device=self.device)[:, None] + offsets  # (runs, width)
+        sizes_t = torch.tensor(sizes, device=self.device)
+        mask = (offsets[None, :] < sizes_t[:, None]).to(values.dtype)
+        rows = idx[pos.clamp(max=n - 1)]
+        lengths = torch.tensor([b - a for a, b in zip(edges[:-1], edges[1:])],
+                               dtype=values.dtype, device=self.device)
+        return ConstraintWindows(self.data["obs"][rows], self.data["act"][rows], mask, lengths)
 
     def segments(self, n: int, length: int, rng: np.random.Generator,
                  env: str) -> list[Trajectory]:

@@ -31,6 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from cbrlhf_core.config import SCORE_ESTIMATORS
+from cbrlhf_core.data.replay import ConstraintWindows
 from cbrlhf_core.losses import PairBatch, answered_mean, discounts, log_likelihood, per_step, questions
 from cbrlhf_core.upper.hypergradient import UpperTerms
 
@@ -81,6 +82,14 @@ def reinforce_weights(batch: PairBatch, parts: dict[str, Tensor]) -> Tensor:
     return weight.detach()
 
 
+def constraint_value(windows: ConstraintWindows, cost_model: nn.Module, gamma: float) -> Tensor:
+    """J_c_hat on `windows`, as a function of the cost model: the weighted mean over runs of
+    each worst window's discounted cost sum (the dual step's "clips-worst" measure)."""
+    g = discounts(windows.mask.shape[1], gamma, windows.mask)
+    sums = (per_step(cost_model, windows.obs, windows.act, windows.mask) * g).sum(-1)
+    return (sums * windows.weight).sum() / windows.weight.sum()
+
+
 def _successor_weights(T: int, gamma: float, like: Tensor) -> Tensor:
     """w_t = sum_{h<=t} gamma^(t-h): how often step t's reward gradient enters sum_h M(s_h,a_h)."""
     t = torch.arange(T, dtype=like.dtype, device=like.device)
@@ -100,13 +109,18 @@ def estimate_upper_terms(
     j_c: float,
     score_estimator: str = "mc",
     direct: PairBatch | None = None,
+    constraint: ConstraintWindows | None = None,
 ) -> tuple[UpperTerms, dict[str, float]]:
     """Estimate grad F (eq. 5 through pi, appendix A.4) and the second derivatives of G.
 
     `onpolicy` are pairs drawn from the current policy with their labels and cost-critic values;
     `direct` (optional) are labelled pairs for the direct term grad_phi f only (e.g. a minibatch of
     all labels so far); without it the direct term uses `onpolicy`. `j_c` is the lower level's
-    estimate of J_c(pi), used for nu on the boundary. Returns the terms and scalar diagnostics.
+    estimate of J_c(pi), used for nu on the boundary. `constraint` (optional) are the windows
+    that J_c is measured on (ReplayBuffer.worst_windows, the "clips-worst" dual step's); the
+    direct derivative of J_c in psi is then theirs, so that lambda* is differentiated for the
+    constraint lambda solves; without it J_c is the mean over the fresh clips. Returns the
+    terms and scalar diagnostics.
     """
     if score_estimator not in SCORE_ESTIMATORS:
         raise ValueError(f"score_estimator must be one of {SCORE_ESTIMATORS}, got {score_estimator!r}")
@@ -168,7 +182,9 @@ def estimate_upper_terms(
         u = g * torch.cumsum(adv, dim=-1)
         c = per_step(cost_model, obs, act, steps)
         lower = ((per_step(reward_model, obs, act, steps) * u).sum(-1).mean()
-                 + (c * g).sum(-1).mean() - lam / alpha * (c * u).sum(-1).mean())
+                 + (constraint_value(constraint, cost_model, gamma) if constraint is not None
+                    else (c * g).sum(-1).mean())
+                 - lam / alpha * (c * u).sum(-1).mean())
         cross = flat_grad(lower, params, retain_graph=False)
         cross_phi = -cross[:n_r] / alpha  # d2G/dphi dlambda = -(1/alpha) Cov(M_phi, Q_c)
         cross_psi = -cross[n_r:]  # d2G/dpsi dlambda = -grad_psi J_c

@@ -23,9 +23,24 @@ import torch
 from torch import Tensor, nn
 
 from cbrlhf_core.config import UpperConfig
-from cbrlhf_core.losses import PairBatch, answered_mean, cost_loglik, log_likelihood, reward_loglik
+from cbrlhf_core.data.replay import ConstraintWindows
+from cbrlhf_core.losses import (
+    PairBatch,
+    answered_mean,
+    cost_loglik,
+    discounts,
+    log_likelihood,
+    per_step,
+    reward_loglik,
+)
 from cbrlhf_core.lower.sac import LagrangianSAC
-from cbrlhf_core.upper.estimators import assign_flat_grad, estimate_upper_terms, loss_stats
+from cbrlhf_core.upper.estimators import (
+    assign_flat_grad,
+    constraint_value,
+    estimate_upper_terms,
+    flat_grad,
+    loss_stats,
+)
 from cbrlhf_core.upper.hypergradient import SUBDIFFERENTIAL, combine
 
 
@@ -98,9 +113,13 @@ class HypergradientStep:
 
     def __init__(self, reward_model: nn.Module, cost_model: nn.Module | None,
                  sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
-                 j_c_hat, score_sums: ScoreSums | None = None):
+                 j_c_hat, score_sums: ScoreSums | None = None,
+                 constraint_windows: Callable[[], ConstraintWindows | None] | None = None):
         self.reward_model, self.cost_model, self.sac = reward_model, cost_model, sac
         self.score_sums = score_sums
+        # () -> the windows the dual step measures J_c on ("clips-worst"), so that lambda* is
+        # differentiated for the constraint lambda solves; None: J_c of the fresh clips
+        self.constraint_windows = constraint_windows
         self.cfg, self.gamma, self.score_estimator = cfg, gamma, score_estimator
         self.j_c_hat = j_c_hat  # () -> float: the dual step's measure of J_c(pi)
         # the hypergradient is of the ensemble mean (the model the policy optimises), so an
@@ -115,6 +134,7 @@ class HypergradientStep:
         self.counts = {"phi": 0, "psi": 0, "clipped": 0}
         self.fresh = fresh if len(fresh) > 0 else None
         self.j_c = 0.0
+        self.constraint, self.constraint_stats = None, {}
         if self.fresh is not None and self.cost_model is not None:
             samples = self.cfg.action_samples
             adv0, var0 = self.sac.cost_advantage(fresh.obs0, fresh.act0, samples)
@@ -123,6 +143,9 @@ class HypergradientStep:
                 fresh, adv_c0=adv0 * fresh.step0, adv_c1=adv1 * fresh.step1,
                 var_qc0=var0 * fresh.step0, var_qc1=var1 * fresh.step1)
             self.j_c = self.j_c_hat()  # nu = -J_c(pi) on the boundary
+            if self.constraint_windows is not None:
+                self.constraint = self.constraint_windows()
+                self.constraint_stats = self._constraint_difference(self.fresh)
         self.score_norms = {}
         if self.fresh is not None and self.score_sums is not None:
             sums = self.score_sums(fresh, iteration)
@@ -138,7 +161,7 @@ class HypergradientStep:
         terms, stats = estimate_upper_terms(
             self.fresh, self.reward_model, self.cost_model, alpha=self.sac.alpha,
             lam=self.sac.lam, gamma=self.gamma, j_c=self.j_c,
-            score_estimator=self.score_estimator, direct=direct)
+            score_estimator=self.score_estimator, direct=direct, constraint=self.constraint)
         if self.cost_model is None:  # no constraint, no lambda*: H = grad F through pi
             assign_flat_grad(self.params_r, terms.grad_F_phi)
             self.last = {"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm())}
@@ -164,9 +187,29 @@ class HypergradientStep:
                           "upper/curvature_floored": float(hyper.curvature_floored)})
         return stats
 
+    def _constraint_difference(self, fresh: PairBatch) -> dict[str, float]:
+        """How far grad_psi J_c of the windows lambda solves for (the worst per episode) is from
+        that of the fresh clips' mean, which the derivative used before: their cosine and norm
+        ratio (docs/algorithm.md, D1)."""
+        if self.constraint is None:
+            return {}
+        obs = torch.cat([fresh.obs0, fresh.obs1])
+        act = torch.cat([fresh.act0, fresh.act1])
+        mask = None if fresh.step0 is None else torch.cat([fresh.step0, fresh.step1])
+        g = discounts(obs.shape[1], self.gamma, obs)
+        mean = (per_step(self.cost_model, obs, act, mask) * g).sum(-1).mean()
+        g_mean = flat_grad(mean, self.params_c, retain_graph=False)
+        g_worst = flat_grad(constraint_value(self.constraint, self.cost_model, self.gamma),
+                            self.params_c, retain_graph=False)
+        norms = g_mean.norm() * g_worst.norm()
+        return {"upper/j_c_grad_cos_worst_mean":
+                float(g_mean @ g_worst / norms) if norms > 0 else 0.0,
+                "upper/j_c_grad_norm_ratio_worst_mean":
+                float(g_worst.norm() / g_mean.norm()) if g_mean.norm() > 0 else 0.0}
+
     def summary(self, steps: int) -> dict[str, float]:
         """Norms and branch data of the last step; the Proposition 1 branch shares."""
-        out = {**self.last, **self.score_norms}
+        out = {**self.last, **self.score_norms, **self.constraint_stats}
         if self.fresh is not None and self.cost_model is not None:
             out["upper/subdifferential_phi"] = self.counts["phi"] / steps
             out["upper/subdifferential_psi"] = self.counts["psi"] / steps
@@ -177,10 +220,12 @@ class HypergradientStep:
 def make_upper_step(kind: str, *, reward_model: nn.Module, cost_model: nn.Module | None,
                     sac: LagrangianSAC, cfg: UpperConfig, gamma: float, score_estimator: str,
                     j_c_hat, reward_fit: str = "members", cost_fit: str = "members",
-                    score_sums: ScoreSums | None = None) -> BradleyTerryStep | HypergradientStep:
+                    score_sums: ScoreSums | None = None,
+                    constraint_windows: Callable[[], ConstraintWindows | None] | None = None,
+                    ) -> BradleyTerryStep | HypergradientStep:
     if kind == "bradley-terry":
         return BradleyTerryStep(reward_model, cost_model, gamma, reward_fit, cost_fit)
     if kind == "hypergradient":
         return HypergradientStep(reward_model, cost_model, sac, cfg, gamma, score_estimator,
-                                 j_c_hat, score_sums)
+                                 j_c_hat, score_sums, constraint_windows)
     raise ValueError(f"unknown upper-level step {kind!r}")
