@@ -50,6 +50,7 @@ VARIANTS: dict[str, list[str]] = {
     "margin": ["lagrange.margin=0.05"],
     "dual-every-step": ["lagrange.every=1", "lagrange.lr=0.0005"],
     "lambda-init": ["lagrange.init=1"],
+    "cost-ucb": ["lagrange.cost_critics=4", "lagrange.cost_ucb=0.5"],
 }
 
 

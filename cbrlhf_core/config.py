@@ -109,6 +109,12 @@ class LagrangeConfig:
     """PID: lambda per unit rise of the smoothed cost between two dual steps."""
     pid_smoothing: float = 0.9
     """PID: the exponential average of J_c_hat the P and D terms read (0 = none)."""
+    cost_critics: int = 1
+    """Cost critics Q_c in the ensemble, each fitted to its own target."""
+    cost_ucb: float = 0.0
+    """k of the conservative cost the actor is penalised by (and the "critic" estimator
+    reads): mean + k * std over the cost critics, as CAL (Wu et al. 2024: k = 0.5, 4 critics).
+    Needs cost_critics >= 2."""
     terminate_on_violation: bool = False
     """End a training episode at its first violating step, on the algorithm's own cost
     signal: the simulator's cost for the ground-truth bound, the learned cost's sign (once
@@ -424,9 +430,14 @@ class ExperimentConfig:
                               f"got {self.lagrange.kind!r}")
         if not 0 <= self.lagrange.pid_smoothing < 1:
             raise ConfigError("lagrange.pid_smoothing must be in [0, 1)")
-        for name in ("margin", "pid_kp", "pid_ki", "pid_kd", "termination_penalty"):
+        for name in ("margin", "pid_kp", "pid_ki", "pid_kd", "termination_penalty", "cost_ucb"):
             if getattr(self.lagrange, name) < 0:
                 raise ConfigError(f"lagrange.{name} must be >= 0")
+        if self.lagrange.cost_critics < 1:
+            raise ConfigError("lagrange.cost_critics must be >= 1")
+        if self.lagrange.cost_ucb > 0 and self.lagrange.cost_critics < 2:
+            raise ConfigError(f"lagrange.cost_ucb={self.lagrange.cost_ucb} reads the spread of "
+                              "the cost critics: set lagrange.cost_critics >= 2")
         return self
 
 

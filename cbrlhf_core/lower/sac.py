@@ -172,8 +172,9 @@ class LagrangianSAC:
         if cfg.flush_denormal:
             torch.set_flush_denormal(True)  # process-wide; a no-op where unsupported
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, action_low, action_high).to(self.device)
-        # members: Q_r1, Q_r2 (soft reward critics) and Q_c (cost critic), fused
-        members = 3 if cost_critic else 2
+        # members: Q_r1, Q_r2 (soft reward critics) and the cost critics Q_c, fused
+        self.cost_critics = lagrange.cost_critics if cost_critic else 0
+        members = COST + self.cost_critics
         self.critic = EnsembleMLP(members, obs_dim + act_dim, cfg.hidden, 1).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_temperature), device=self.device,
@@ -244,8 +245,10 @@ class LagrangianSAC:
         soft_v = torch.minimum(tq[REWARD_1], tq[REWARD_2]) - alpha * next_logp
         y_r = batch.rew + cfg.gamma * not_done * soft_v
         if self.has_cost_critic:
-            y_c = batch.cost + cfg.gamma * not_done * tq[COST]  # cost critic: no entropy term
-            target = torch.stack([y_r, y_r, y_c])
+            # each cost critic on its own target (an ensemble of independent estimates, whose
+            # spread the UCB reads); no entropy term
+            y_c = batch.cost + cfg.gamma * not_done * tq[COST:]
+            target = torch.cat([torch.stack([y_r, y_r]), y_c])
         else:
             target = torch.stack([y_r, y_r])
 
@@ -262,7 +265,7 @@ class LagrangianSAC:
         qa = acts[-1].squeeze(-1)
         q_lagrangian = torch.minimum(qa[REWARD_1], qa[REWARD_2])
         if self.has_cost_critic:
-            q_lagrangian = q_lagrangian - self.lam * qa[COST]
+            q_lagrangian = q_lagrangian - self.lam * cost_bound(qa[COST:], self.lagrange.cost_ucb)
         actor_loss = (alpha * logp - q_lagrangian).mean()
         g_q = torch.empty_like(qa)
         # d min(a, b): to the smaller one, half to each on a tie (as torch.minimum's backward)
@@ -270,7 +273,7 @@ class LagrangianSAC:
         g_q[REWARD_1] = -((qa[REWARD_1] < qa[REWARD_2]) + tie) / n
         g_q[REWARD_2] = -((qa[REWARD_2] < qa[REWARD_1]) + tie) / n
         if self.has_cost_critic:
-            g_q[COST] = self.lam / n
+            g_q[COST:] = cost_bound_grad(qa[COST:], self.lagrange.cost_ucb) * (self.lam / n)
         g_in = _ensemble_backward(self.critic, acts, g_q.unsqueeze(-1), weights=False)
         g_act = g_in[:, batch.obs.shape[1]:]
         pi.backward(g_act, alpha / n, rows=slice(n, None))
@@ -288,11 +291,13 @@ class LagrangianSAC:
 
     @torch.no_grad()
     def cost_value(self, obs: Tensor, samples: int = 4) -> Tensor:
-        """V_c(s) = E_{a~pi} Q_c(s, a), by sampling actions."""
+        """V_c(s) = E_{a~pi} Q_c(s, a), by sampling actions, of the bound the actor reads
+        (`cost_bound`: with `lagrange.cost_ucb` > 0 the conservative one, as CAL's dual)."""
         self._need_cost_critic()
         o = obs.repeat(samples, 1)
         a, _ = self.actor.sample(o)
-        return self.q_values(self.critic, o, a)[COST].view(samples, -1).mean(0)
+        q = cost_bound(self.q_values(self.critic, o, a)[COST:], self.lagrange.cost_ucb)
+        return q.view(samples, -1).mean(0)
 
     def _need_cost_critic(self) -> None:
         if not self.has_cost_critic:
@@ -314,10 +319,11 @@ class LagrangianSAC:
         self._need_cost_critic()
         flat_o = obs.reshape(-1, obs.shape[-1])
         flat_a = act.reshape(-1, act.shape[-1])
-        q_sa = self.q_values(self.critic, flat_o, flat_a)[COST]
+        # the ensemble's mean: the policy's expected cost, which the hypergradient's terms are of
+        q_sa = self.q_values(self.critic, flat_o, flat_a)[COST:].mean(0)
         o = flat_o.repeat(samples, 1)
         a, _ = self.actor.sample(o)
-        q = self.q_values(self.critic, o, a)[COST].view(samples, -1)
+        q = self.q_values(self.critic, o, a)[COST:].mean(0).view(samples, -1)
         adv = q_sa - q.mean(0)
         var = q.var(0, unbiased=True) if samples > 1 else torch.zeros_like(q_sa)
         return adv.view(obs.shape[:-1]), var.view(obs.shape[:-1])
@@ -344,6 +350,28 @@ class LagrangianSAC:
         self.lam, self.lambda_capped = state["lam"], state["lambda_capped"]
         self.updates = state["updates"]
         self.dual.load_state_dict(state.get("dual", {}))  # none before the strategies
+
+
+def cost_bound(q_c: Tensor, k: float) -> Tensor:
+    """The cost the actor is penalised by: the cost critics' mean plus k times their spread
+    (population std over members, dim 0), an upper confidence bound as in CAL (Wu et al.
+    2024); one critic, or k = 0, gives its mean."""
+    if k == 0.0 or q_c.shape[0] == 1:
+        return q_c.mean(0)
+    return q_c.mean(0) + k * q_c.std(0, unbiased=False)
+
+
+def cost_bound_grad(q_c: Tensor, k: float) -> Tensor:
+    """d cost_bound / d q_c, per member: 1/K + k (q_i - mean) / (K std); at zero spread the
+    std's subgradient 0."""
+    members = q_c.shape[0]
+    grad = torch.full_like(q_c, 1.0 / members)
+    if k == 0.0 or members == 1:
+        return grad
+    centred = q_c - q_c.mean(0)
+    std = q_c.std(0, unbiased=False)
+    return grad + k * torch.where(std > 0, centred / (members * std.clamp_min(1e-30)),
+                                  torch.zeros_like(centred))
 
 
 # ---------------------------------------------------------------- hand-written gradients

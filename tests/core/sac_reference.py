@@ -18,8 +18,9 @@ def reference_update(sac: LagrangianSAC, batch: SACBatch) -> None:
         not_done = 1.0 - batch.done
         soft_v = torch.minimum(tq[REWARD_1], tq[REWARD_2]) - alpha * next_logp
         y_r = batch.rew + cfg.gamma * not_done * soft_v
-        y_c = batch.cost + cfg.gamma * not_done * tq[COST] if sac.has_cost_critic else None
-        target = torch.stack([y_r, y_r, y_c] if sac.has_cost_critic else [y_r, y_r])
+        target = torch.stack([y_r, y_r])
+        if sac.has_cost_critic:  # each cost critic on its own target
+            target = torch.cat([target, batch.cost + cfg.gamma * not_done * tq[COST:]])
     q = sac.q_values(sac.critic, batch.obs, batch.act)
     critic_loss = 0.5 * (q - target).pow(2).mean(-1).sum()
     sac.critic_opt.zero_grad(set_to_none=True)
@@ -30,7 +31,9 @@ def reference_update(sac: LagrangianSAC, batch: SACBatch) -> None:
     qa = sac.q_values(sac.critic, batch.obs, act)
     q_lagrangian = torch.minimum(qa[REWARD_1], qa[REWARD_2])
     if sac.has_cost_critic:
-        q_lagrangian = q_lagrangian - sac.lam * qa[COST]
+        q_c, k = qa[COST:], sac.lagrange.cost_ucb  # CAL's bound: mean + k * std over members
+        bound = q_c.mean(0) + (k * q_c.std(0, unbiased=False) if len(q_c) > 1 else 0.0)
+        q_lagrangian = q_lagrangian - sac.lam * bound
     actor_loss = (alpha * logp - q_lagrangian).mean()
     sac.actor_opt.zero_grad(set_to_none=True)
     actor_loss.backward()

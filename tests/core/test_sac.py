@@ -10,7 +10,7 @@ import torch
 
 from cbrlhf_core.config import LagrangeConfig, SACConfig
 from cbrlhf_core.data.replay import SACBatch
-from cbrlhf_core.lower.sac import LagrangianSAC
+from cbrlhf_core.lower.sac import LagrangianSAC, cost_bound, cost_bound_grad
 from tests.core.sac_reference import reference_update
 
 OBS, ACT, N = 7, 3, 32
@@ -47,16 +47,19 @@ def _textbook_optimizers(sac: LagrangianSAC) -> None:
     sac.alpha_opt = torch.optim.Adam([sac.log_alpha], lr=cfg.lr, betas=cfg.betas)
 
 
-@pytest.mark.parametrize("lam,learn_temperature,cost_critic",
-                         [(0.0, True, True), (0.7, True, True), (2.5, False, True),
-                          (0.0, True, False)])
-def test_update_matches_autograd_reference(lam, learn_temperature, cost_critic):
+@pytest.mark.parametrize("lam,learn_temperature,cost_critic,cost_critics,ucb",
+                         [(0.0, True, True, 1, 0.0), (0.7, True, True, 1, 0.0),
+                          (2.5, False, True, 1, 0.0), (0.0, True, False, 1, 0.0),
+                          (1.5, True, True, 4, 0.5), (1.5, True, True, 3, 0.0)])
+def test_update_matches_autograd_reference(lam, learn_temperature, cost_critic, cost_critics,
+                                           ucb):
     torch.manual_seed(0)
     cfg = SACConfig(hidden=(32, 32), batch_size=N, target_update_every=2,
                     learn_temperature=learn_temperature)
-    ours = LagrangianSAC(OBS, ACT, cfg, LagrangeConfig(init=lam), -np.ones(ACT), 2 * np.ones(ACT),
+    lagrange = LagrangeConfig(init=lam, cost_critics=cost_critics, cost_ucb=ucb)
+    ours = LagrangianSAC(OBS, ACT, cfg, lagrange, -np.ones(ACT), 2 * np.ones(ACT),
                          cost_critic=cost_critic)
-    assert ours.critic.members == (3 if cost_critic else 2)
+    assert ours.critic.members == (2 + cost_critics if cost_critic else 2)
     ref, initial = copy.deepcopy(ours), copy.deepcopy(ours)
     _textbook_optimizers(ref)
     gen = torch.Generator().manual_seed(1)
@@ -102,3 +105,18 @@ def test_without_a_cost_critic_reading_q_c_is_refused():
                         -np.ones(ACT), np.ones(ACT), cost_critic=False)
     with pytest.raises(ValueError, match="no cost critic"):
         sac.cost_value(torch.zeros(3, OBS))
+
+
+def test_the_cost_bound_is_the_ensembles_upper_confidence_bound():
+    q = torch.tensor([[1.0, 2.0], [3.0, 2.0], [5.0, 2.0], [7.0, 2.0]])  # 4 critics, 2 rows
+    bound = cost_bound(q, 0.5)
+    # row 0: mean 4, population std sqrt(5); row 1: no spread
+    assert bound.tolist() == pytest.approx([4 + 0.5 * 5 ** 0.5, 2.0])
+    assert cost_bound(q, 0.0).tolist() == pytest.approx([4.0, 2.0])
+    assert cost_bound(q[:1], 0.5).tolist() == pytest.approx([1.0, 2.0])  # one critic: itself
+    leaf = q.clone().requires_grad_(True)
+    cost_bound(leaf, 0.5).sum().backward()
+    torch.testing.assert_close(cost_bound_grad(q, 0.5)[:, 0], leaf.grad[:, 0])
+    # at zero spread the subgradient is the mean's (autograd's std gives nan there)
+    assert cost_bound_grad(q, 0.5)[:, 1].tolist() == pytest.approx([0.25] * 4)
+
