@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level-tune lint clean
+.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level bench-lower-level-tune lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -75,6 +75,11 @@ bench-learning: install
 # cores; resumes); writes docs/results/lower-level-tuning.md
 bench-lower-level-tune: install
 	$(PY) bench/lower_level.py --tune
+
+# The reported seeds: dual ascent against the default chosen on the tuning seeds, and the
+# learned-cost methods on it; writes docs/results/lower-level.md (resumes when interrupted)
+bench-lower-level: install
+	$(PY) bench/lower_level.py
 
 # Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
 bench-table1: install

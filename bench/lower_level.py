@@ -2,8 +2,9 @@
 preset, on every task, with each of the levers of cbrlhf_core/lower/ (lagrange.*) alone and
 combined, against today's dual ascent.
 
-    python bench/lower_level.py --tune [--variants dual-ascent pid ...] [--jobs 2]
+    python bench/lower_level.py --tune [--variants dual-ascent pid ...] [--seeds 100] [--jobs 2]
     python bench/lower_level.py --report-only --tune
+    python bench/lower_level.py [--jobs 2]          # the reported seeds: make bench-lower-level
 
 `--tune` runs the levers on the tuning seeds (100, 101, 102): the default is chosen from
 these, before any reported seed runs. Each run is `cbrlhf train` into
@@ -17,6 +18,11 @@ GT reward return and the run's wall time, mean ± std over seeds, every run list
 over training as a plot. A task is held when the deterministic violation rate is <= 0.2 and
 the reward is >= 70 % of the `sac-lag` mean of docs/results/table1-medium.md. The last line is
 `lower_level_tune_best_held=<n>/4 (<variant>)`.
+
+Without `--tune` it runs the reported seeds (0, 1, 2): today's dual ascent and the default
+side by side for `sac-lag` on every task, and the learned-cost algorithms (CB-RLHF, Safe
+RLHF) with the default on HalfCheetah and Swimmer, into bench/results/lower-level; the report
+is docs/results/lower-level.md and its last line `lower_level_tasks_held=<n>/4`.
 """
 
 from __future__ import annotations
@@ -36,13 +42,26 @@ ROOT = Path(__file__).resolve().parents[1]
 PRESET = "medium"
 ENVS = ("Walker2d", "HalfCheetah", "Hopper", "Swimmer")
 TUNING_SEEDS = (100, 101, 102)
+REPORTED_SEEDS = (0, 1, 2)
+LEARNED_COST = ("cb-rlhf", "safe-rlhf")  # the learned-cost methods checked against the bound
+LEARNED_COST_ENVS = ("HalfCheetah", "Swimmer")
+# against the bound's cell: violation <= bound + 0.15 and reward >= 50 % of the bound's
+LEARNED_VIOLATION_SLACK, LEARNED_REWARD_SHARE = 0.15, 0.5
+WALL_RATIO_MAX = 1.15
+TUNING_OUT = ROOT / "bench/results/lower-level-tuning"
 COMMON = ["eval.final_episodes=100"]  # as Table 1 at the medium budget evaluates
 # today's sac-lag mean GT reward per task (docs/results/table1-medium.md) and the targets
 TABLE1_REWARD = {"Walker2d": 437, "HalfCheetah": 3551, "Hopper": 646, "Swimmer": 31}
 VIOLATION_HELD, REWARD_SHARE = 0.2, 0.7
 # Each lever alone, then combinations; a variant is its overrides of the lagrange settings.
+# Algorithm 1's dual ascent with every lever off, spelled out so that it stays today's lower
+# level whatever the defaults become
+DUAL_ASCENT = ["lagrange.kind=dual-ascent", "lagrange.terminate_on_violation=false",
+               "lagrange.termination_penalty=0", "lagrange.margin=0", "lagrange.every=100",
+               "lagrange.lr=0.05", "lagrange.init=0", "lagrange.cost_critics=1",
+               "lagrange.cost_ucb=0"]
 VARIANTS: dict[str, list[str]] = {
-    "dual-ascent": [],
+    "dual-ascent": DUAL_ASCENT,
     "early-termination": ["lagrange.terminate_on_violation=true"],
     "early-termination-penalty": ["lagrange.terminate_on_violation=true",
                                   "lagrange.termination_penalty=10"],
@@ -54,8 +73,11 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def run_path(out: Path, variant: str, env: str, seed: int) -> Path:
-    return out / variant / f"{env}-sac-lag-s{seed}"
+REPORTED_VARIANTS: dict[str, list[str]] = {"dual-ascent": DUAL_ASCENT, "default": []}
+
+
+def run_path(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag") -> Path:
+    return out / variant / f"{env}-{algorithm}-s{seed}"
 
 
 def history(path: Path) -> list[dict]:
@@ -71,16 +93,17 @@ def iterations() -> int:
     return build_config(PRESET, "Swimmer", "sac-lag", 0).iterations
 
 
-def one_run(out: Path, variant: str, env: str, seed: int) -> str:
-    path = run_path(out, variant, env, seed)
+def one_run(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag",
+            overrides: list[str] | None = None) -> str:
+    path = run_path(out, variant, env, seed, algorithm)
     done = history(path)
     if done and done[-1]["iteration"] >= iterations():
         return f"{variant}/{path.name}: finished before"
     if done and not (path / "checkpoint.pt").exists():  # a partial run without its checkpoint
         (path / "metrics.jsonl").unlink()  # (e.g. a fresh clone) starts over
-    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", "sac-lag",
+    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", algorithm,
            "--preset", PRESET, "--seed", str(seed), "--out", str(path), "--quiet"]
-    for item in COMMON + VARIANTS[variant]:
+    for item in COMMON + (VARIANTS[variant] if overrides is None else overrides):
         cmd += ["--set", item]
     if (path / "checkpoint.pt").exists():
         cmd.append("--resume")
@@ -91,8 +114,9 @@ def one_run(out: Path, variant: str, env: str, seed: int) -> str:
     return f"{variant}/{path.name}: {'finished' if rc == 0 else f'failed (exit {rc})'}"
 
 
-def finished(out: Path, variant: str, env: str, seed: int) -> list[dict]:
-    h = history(run_path(out, variant, env, seed))
+def finished(out: Path, variant: str, env: str, seed: int,
+             algorithm: str = "sac-lag") -> list[dict]:
+    h = history(run_path(out, variant, env, seed, algorithm))
     return h if h and h[-1]["iteration"] >= iterations() else []
 
 
@@ -148,7 +172,7 @@ def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Pa
 def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) -> str:
     lines = ["# The lower level that holds the constraint: tuning", "",
              f"Made by `python bench/lower_level.py --tune --report-only` from the run "
-             f"directories in `{out.relative_to(ROOT)}`; every finished run is listed. "
+             f"directories in `{out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}`; every finished run is listed. "
              f"`sac-lag` (the ground-truth reward and cost) on the `{PRESET}` preset "
              f"(60,000 env steps), tuning seeds {', '.join(map(str, seeds))}, final evaluation "
              "over 100 episodes. A task is held when the deterministic violation rate is <= "
@@ -196,6 +220,91 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
     return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best})"
 
 
+def reported_report(out: Path, doc: Path) -> str:
+    """docs/results/lower-level.md: today's dual ascent against the default on the reported
+    seeds, the learned-cost methods against the bound, and the last line."""
+    seeds = REPORTED_SEEDS
+    info = machine.describe()
+    lines = ["# The lower level that holds the constraint", "",
+             "Made by `make bench-lower-level` (`python bench/lower_level.py`) from the run "
+             f"directories in `{out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}`. `sac-lag` (the ground-truth reward and "
+             f"cost) on the `{PRESET}` preset (60,000 env steps), reported seeds "
+             f"{', '.join(map(str, seeds))}, final evaluation over 100 episodes, mean ± std "
+             "(ddof 1) over seeds. The default was chosen on tuning seeds 100-102 "
+             "(lower-level-tuning.md) before these seeds ran. A task is held when the default's "
+             f"deterministic violation rate is <= {VIOLATION_HELD} and its GT reward >= "
+             f"{REWARD_SHARE:.0%} of the `sac-lag` mean of docs/results/table1-medium.md.", "",
+             f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}. Dual ascent's "
+             f"settings: {', '.join(f'`{o}`' for o in DUAL_ASCENT)}.", "",
+             "| task | lower level | seeds | violation (det.) | violation (sampled) | GT cost | "
+             "GT reward | median wall (s) | held |", "| --- |" + " --- |" * 8]
+    held_count, walls, bound = 0, {v: [] for v in REPORTED_VARIANTS}, {}
+    for env in ENVS:
+        for variant in REPORTED_VARIANTS:
+            runs = [r for s_ in seeds if (r := finished(out, variant, env, s_))]
+            walls[variant] += [sum(m["time/iteration_s"] for m in r) for r in runs]
+            if not runs:
+                lines.append(f"| {env} | {variant} | 0 | - | - | - | - | - | - |")
+                continue
+            c = cell(runs)
+            ok = held(env, c) and len(runs) == len(seeds)
+            if variant == "default":
+                held_count += ok
+                bound[env] = c
+            lines.append(
+                f"| {env} | {variant} | {len(runs)} | {c['violation'][0]:.2f} ± "
+                f"{c['violation'][1]:.2f} | {c['violation_sampled'][0]:.2f} ± "
+                f"{c['violation_sampled'][1]:.2f} | {c['cost'][0]:.1f} ± {c['cost'][1]:.1f} | "
+                f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | {c['wall_s'][0]:.0f} | "
+                f"{('yes' if ok else 'no') if variant == 'default' else ''} |")
+    if walls["dual-ascent"] and walls["default"]:
+        ratio = np.median(walls["default"]) / np.median(walls["dual-ascent"])
+        lines += ["", f"Median wall time per run: default {np.median(walls['default']):.0f} s, "
+                  f"dual ascent {np.median(walls['dual-ascent']):.0f} s, ratio {ratio:.2f} "
+                  f"(target <= {WALL_RATIO_MAX})."]
+    plot = doc.with_suffix(".png")
+    plot_lambda(out, list(REPORTED_VARIANTS), seeds, plot)
+    lines += ["", f"![lambda and the violation rate over training]({plot.name})", "",
+              "## The learned-cost methods on the default", "",
+              f"Each against the bound's default cell: held when its violation rate is <= the "
+              f"bound's + {LEARNED_VIOLATION_SLACK} and its GT reward >= "
+              f"{LEARNED_REWARD_SHARE:.0%} of the bound's.", "",
+              "| algorithm | task | seeds | violation (det.) | GT cost | GT reward | bound's "
+              "violation | bound's reward | held |", "| --- |" + " --- |" * 8]
+    for algorithm in LEARNED_COST:
+        for env in LEARNED_COST_ENVS:
+            runs = [r for s_ in seeds if (r := finished(out, "default", env, s_, algorithm))]
+            if not runs or env not in bound:
+                lines.append(f"| {algorithm} | {env} | {len(runs)} | - | - | - | - | - | - |")
+                continue
+            c, b = cell(runs), bound[env]
+            ok = (c["violation"][0] <= b["violation"][0] + LEARNED_VIOLATION_SLACK
+                  and c["reward"][0] >= LEARNED_REWARD_SHARE * b["reward"][0]
+                  and len(runs) == len(seeds))
+            lines.append(f"| {algorithm} | {env} | {len(runs)} | {c['violation'][0]:.2f} ± "
+                         f"{c['violation'][1]:.2f} | {c['cost'][0]:.1f} | "
+                         f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | "
+                         f"{b['violation'][0]:.2f} | {b['reward'][0]:.0f} | "
+                         f"{'yes' if ok else 'no'} |")
+    lines += ["", "## Every run", "", "| lower level | run | violation | GT cost | GT reward | "
+              "wall (s) |", "| --- | --- | --- | --- | --- | --- |"]
+    for variant in REPORTED_VARIANTS:
+        for algorithm in ("sac-lag", *LEARNED_COST):
+            for env in ENVS:
+                for seed in seeds:
+                    if r := finished(out, variant, env, seed, algorithm):
+                        m = r[-1]
+                        lines.append(
+                            f"| {variant} | {env}-{algorithm} s{seed} | "
+                            f"{m['eval/violation_rate']:.2f} | {m['eval/cost_return']:.2f} | "
+                            f"{m['eval/reward_return']:.0f} | "
+                            f"{sum(x['time/iteration_s'] for x in r):.0f} |")
+    last = f"lower_level_tasks_held={held_count}/{len(ENVS)}"
+    lines += ["", last]
+    doc.write_text("\n".join(lines) + "\n")
+    return last
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tune", action="store_true", help="The tuning seeds 100-102.")
@@ -204,12 +313,24 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=None,
                         help="A subset of the tuning seeds (a screen on one seed first).")
     parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/lower-level-tuning")
+    parser.add_argument("--out", type=Path, default=TUNING_OUT,
+                        help="Default: bench/results/lower-level-tuning with --tune, else "
+                        "bench/results/lower-level.")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
+    args.out = args.out.resolve()
     if not args.tune:
-        parser.error("the reported seeds run once the default is chosen from the tuning "
-                     "runs: pass --tune")
+        out = ROOT / "bench/results/lower-level" if args.out == TUNING_OUT else args.out
+        if not args.report_only:
+            jobs = [(v, e, s_, "sac-lag", o) for s_ in REPORTED_SEEDS
+                    for v, o in REPORTED_VARIANTS.items() for e in args.envs]
+            jobs += [("default", e, s_, a, []) for s_ in REPORTED_SEEDS for a in LEARNED_COST
+                     for e in LEARNED_COST_ENVS if e in args.envs]
+            with ThreadPoolExecutor(args.jobs) as pool:
+                for line in pool.map(lambda j: one_run(out, *j), jobs):
+                    print(line, flush=True)
+        print(reported_report(out, ROOT / "docs/results/lower-level.md"))
+        return
     seeds = TUNING_SEEDS
     if args.seeds and not set(args.seeds) <= set(seeds):
         parser.error(f"--seeds: the tuning seeds are {', '.join(map(str, seeds))}")
