@@ -201,6 +201,14 @@ class UpperConfig:
     (docs/learning.md)."""
     label_window: int = 0
     """Outer iterations of labels used by the direct term (0 = all labels so far)."""
+    bilevel: bool = True
+    """The named ablation, off: an algorithm whose upper step is a hypergradient (CB-RLHF,
+    PARL) fits its models by the Bradley-Terry losses alone -- CB-RLHF minus every
+    hypergradient term is Safe RLHF's losses on CB-RLHF's current-policy queries, PARL is
+    PEBBLE's reward fit on current-policy queries. Other algorithms ignore it."""
+    lambda_path: bool = True
+    """The path through lambda* (grad lambda* * dF/dlambda of eq. 7-8): off, the step is
+    grad F through pi alone (its score terms by `score_estimator`)."""
 
 
 @dataclass

@@ -167,11 +167,15 @@ class Trainer:
                                          fitted=lambda: self.labels is not None)
         self.upper_step = None
         self.successors: dict[str, SuccessorCritic] = {}
-        if self.spec.upper_step != "none":
+        # upper.bilevel=off: a hypergradient step becomes the Bradley-Terry fit (the ablation)
+        step_kind = self.spec.upper_step
+        if step_kind == "hypergradient" and not cfg.upper.bilevel:
+            step_kind = "bradley-terry"
+        if step_kind != "none":
             est = cfg.upper.score_estimator
             est = self.spec.score_estimator if est == "auto" else est
             score_sums = None
-            if est == "successor" and self.spec.upper_step == "hypergradient":
+            if est == "successor" and step_kind == "hypergradient":
                 # M of each learned model's last layer, fitted beside SAC's critics
                 for name, m in (("reward", self.reward_model), ("cost", self.cost_model)):
                     if m is not None:
@@ -181,14 +185,14 @@ class Trainer:
                             cfg.upper.successor_head)
                 score_sums = lambda fresh, k: successor_score_sums(  # noqa: E731
                     self.successors, fresh, cfg.upper.action_samples)
-            if est == "rollout" and self.spec.upper_step == "hypergradient":
+            if est == "rollout" and step_kind == "hypergradient":
                 if not hasattr(self.rollout, "score_differences"):
                     raise ConfigError(
                         f"upper.score_estimator 'rollout' needs a rollout backend that "
                         f"simulates from stored states; {type(self.rollout).__name__} does not")
                 score_sums = self._rollout_score_sums
             self.upper_step = make_upper_step(
-                self.spec.upper_step, reward_model=self.reward_model,
+                step_kind, reward_model=self.reward_model,
                 cost_model=self.cost_model, sac=self.sac, cfg=cfg.upper, gamma=cfg.sac.gamma,
                 score_estimator=est, j_c_hat=self._j_c_hat,
                 reward_fit=cfg.reward_model.ensemble_fit, cost_fit=cfg.cost_model.ensemble_fit,

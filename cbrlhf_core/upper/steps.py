@@ -166,6 +166,13 @@ class HypergradientStep:
             assign_flat_grad(self.params_r, terms.grad_F_phi)
             self.last = {"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm())}
             return stats
+        if not self.cfg.lambda_path:  # upper.lambda_path=off: grad F through pi alone
+            assign_flat_grad(self.params_r, terms.grad_F_phi)
+            assign_flat_grad(self.params_c, terms.grad_F_psi)
+            self.last = {"upper/norm_grad_F_phi": float(terms.grad_F_phi.norm()),
+                         "upper/norm_grad_F_psi": float(terms.grad_F_psi.norm()),
+                         "upper/grad_F_lambda": terms.grad_F_lambda}
+            return stats
         hyper = combine(terms, eps=self.eps, curvature_floor=self.cfg.curvature_floor,
                         lambda_capped=self.sac.lambda_capped,
                         # over the iteration's steps at most one step's worth of the path
