@@ -145,7 +145,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                 group, placement_group_bundle_index=0,
                 placement_group_capture_child_tasks=True)).remote(
             to_dict(cfg), url, trainer_token, exp["id"], str(out_dir.resolve()), pipeline,
-            resume)
+            resume, clips_first=target.human)
         done = actor.run.remote()
         while True:
             ready, _ = ray.wait([done], timeout=0.5)

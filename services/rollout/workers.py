@@ -64,6 +64,16 @@ def _split(items: Sequence, parts: int) -> list[list]:
     return [list(items[bounds[i]:bounds[i + 1]]) for i in range(parts)]
 
 
+class RenderJob:
+    """Clips rendering on the workers (services.trainer.feedback.ClipJob)."""
+
+    def __init__(self, calls: list[ray.ObjectRef]):
+        self.calls = calls
+
+    def result(self) -> list[bytes]:
+        return [clip for part in ray.get(self.calls) for clip in part]
+
+
 class RolloutPool:
     """A pool of rollout workers; callable as the core trainer's rollout function."""
 
@@ -111,10 +121,14 @@ class RolloutPool:
                  for w, c in zip(self.workers, chunks) if c]
         return np.concatenate(ray.get(calls))
 
-    def render_clips(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
+    def render_clips_async(self, trajectories: Sequence[Trajectory]) -> RenderJob:
+        """Start rendering the clips on the workers; returns at once. A worker renders after
+        the calls it already has and before later ones (Ray runs an actor's calls in order)."""
         chunks = _split(list(trajectories), len(self.workers))
-        calls = [w.render.remote(c) for w, c in zip(self.workers, chunks) if c]
-        return [clip for part in ray.get(calls) for clip in part]
+        return RenderJob([w.render.remote(c) for w, c in zip(self.workers, chunks) if c])
+
+    def render_clips(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
+        return self.render_clips_async(trajectories).result()
 
     def shutdown(self) -> None:
         for w in self.workers:

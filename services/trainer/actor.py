@@ -28,7 +28,7 @@ log = logging.getLogger("cbrlhf.trainer")
 @ray.remote(max_concurrency=2)  # run() on one thread, progress() answered on the other
 class TrainerActor:
     def __init__(self, cfg: dict, api: str, token: str, experiment_id: int, out_dir: str,
-                 pipeline: PipelineOptions, resume: bool = False):
+                 pipeline: PipelineOptions, resume: bool = False, clips_first: bool = True):
         from cbrlhf_core.trainer import Trainer
         from services.rollout.workers import RolloutPool
 
@@ -45,7 +45,9 @@ class TrainerActor:
         self.source = HttpFeedbackSource(
             self.client, experiment_id, timeout_s=pipeline.label_timeout_s,
             labels_per_query=pipeline.labels_per_query,
-            render_clips=self.pool.render_clips if pipeline.clips else None,
+            render_clips=self.pool.render_clips_async if pipeline.clips else None,
+            # people see a query only with its clips; the synthetic oracle needs none
+            clips_first=clips_first,
             on_progress=self._on_labels)
         checkpoint = self.out_dir / "checkpoint.pt"
         restarted = ray.get_runtime_context().was_current_actor_reconstructed
@@ -87,6 +89,7 @@ class TrainerActor:
         self.client.update_experiment(self.experiment_id, status="running")
         try:
             history = self.trainer.run()
+            self.source.finish_clips()  # the last iteration's clips, rendered meanwhile
         except Exception as exc:
             self.client.update_experiment(self.experiment_id, status="failed",
                                           error=f"{type(exc).__name__}: {exc}"[:4000])

@@ -7,19 +7,46 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
 
 from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
 from cbrlhf_core.feedback import Label
 from services.labeling.client import LabelingClient
 
 log = logging.getLogger("cbrlhf.trainer")
-RenderClips = Callable[[Sequence[Trajectory]], list[bytes]]
 STILL_WAITING_LOG_S = 60.0
+
+
+class ClipJob(Protocol):
+    """Clips being rendered (on the rollout workers): `result()` waits for them, in order."""
+
+    def result(self) -> list[bytes]: ...
+
+
+RenderClips = Callable[[Sequence[Trajectory]], ClipJob]
+"""Starts rendering the trajectories' clips and returns at once (RolloutPool.render_clips_async)."""
+
+
+@dataclass
+class _ClipUpload:
+    """Clips of registered trajectories that are rendering or still to render."""
+
+    ids: list[int]
+    trajectories: list[Trajectory]
+    job: ClipJob | None = None  # None: not started (restored from a checkpoint)
+    waited_s: float = field(default=0.0)
 
 
 class HttpFeedbackSource:
     """Registers the pairs' trajectories (and their MP4 clips, if `render_clips` is given) and
     one query per pair, and reads labels after its cursor.
+
+    Clips: with `clips_first` (people label) a query is published only once its clips are
+    uploaded. Without it (the synthetic oracle, which reads the ground truth) the queries go
+    out as soon as the pairs are registered, and the clips render on the workers while the
+    trainer goes on; they are uploaded at the next `submit` or at `finish_clips()`, and the
+    trajectories still without a clip are in `state_dict`, so a restart renders them too.
 
     Sync (`label`): waits until every query has the labels it wants or `timeout_s` passes;
     then the unanswered queries are withdrawn and the iteration goes on with what arrived.
@@ -36,7 +63,7 @@ class HttpFeedbackSource:
 
     def __init__(self, client: LabelingClient, experiment_id: int, *, timeout_s: float = 600.0,
                  poll_s: float = 0.5, labels_per_query: int | None = None,
-                 render_clips: RenderClips | None = None,
+                 render_clips: RenderClips | None = None, clips_first: bool = True,
                  on_progress: Callable[[int, int], None] | None = None):
         self.client = client
         self.experiment_id = experiment_id
@@ -44,6 +71,8 @@ class HttpFeedbackSource:
         self.poll_s = poll_s
         self.labels_per_query = labels_per_query
         self.render_clips = render_clips
+        self.clips_first = clips_first
+        self.rendering: list[_ClipUpload] = []
         self.on_progress = on_progress
         self.cursor = 0
         self.waiting: dict[str, dict] = {}
@@ -58,13 +87,17 @@ class HttpFeedbackSource:
 
     def state_dict(self) -> dict:
         return {"cursor": self.cursor, "waiting": {k: dict(v) for k, v in self.waiting.items()},
-                "claimed": list(self.claimed)}
+                "claimed": list(self.claimed),
+                "unrendered": [{"ids": u.ids, "trajectories": u.trajectories}
+                               for u in self.rendering]}
 
     def load_state_dict(self, state: dict) -> None:
         self.cursor = int(state.get("cursor", 0))
         self.waiting = {k: dict(v) for k, v in state.get("waiting", {}).items()}
         self.claimed = list(state.get("claimed", []))
         self.unasked = {}
+        self.rendering = [_ClipUpload(list(u["ids"]), list(u["trajectories"]))
+                          for u in state.get("unrendered", [])]
 
     def _register(self, tau: Trajectory, key: str, iteration: int) -> dict:
         return self.client.register_trajectory(
@@ -73,17 +106,33 @@ class HttpFeedbackSource:
             reward_return=float(tau.rewards.sum()), cost_return=float(tau.costs.sum()),
             rewards=[float(x) for x in tau.rewards], costs=[float(x) for x in tau.costs])
 
-    def _upload_clips(self, records: list[dict], trajectories: list[Trajectory]) -> None:
-        """Render (in parallel, on the rollout workers) and upload the clips still missing:
-        a resumed iteration re-renders nothing that the service already holds."""
+    def _start_clips(self, records: list[dict], trajectories: list[Trajectory]) -> None:
+        """Start rendering (in parallel, on the rollout workers) the clips still missing: a
+        resumed iteration re-renders nothing that the service already holds. With
+        `clips_first` wait for them and upload them now."""
         todo = [(rec, tau) for rec, tau in zip(records, trajectories) if not rec["has_clip"]]
         if self.render_clips is None or not todo:
             return
-        t = time.monotonic()
-        clips = self.render_clips([tau for _, tau in todo])
-        self.last_round["render_s"] = time.monotonic() - t
-        for (rec, _), clip in zip(todo, clips):
-            self.client.upload_clip(rec["id"], clip, name=f"{rec['id']}.mp4")
+        upload = _ClipUpload([rec["id"] for rec, _ in todo], [tau for _, tau in todo])
+        upload.job = self.render_clips(upload.trajectories)
+        self.rendering.append(upload)
+        if self.clips_first:
+            self.finish_clips()
+
+    def finish_clips(self) -> None:
+        """Wait for the clips still rendering and upload them; the time waited is the
+        trainer's share of the rendering (`time/feedback_render_s`)."""
+        while self.rendering:
+            upload = self.rendering[0]
+            if upload.job is None and self.render_clips is not None:
+                upload.job = self.render_clips(upload.trajectories)
+            t = time.monotonic()
+            clips = upload.job.result() if upload.job is not None else []
+            self.last_round["render_s"] = (self.last_round.get("render_s", 0.0)
+                                           + time.monotonic() - t)
+            for traj_id, clip in zip(upload.ids, clips):
+                self.client.upload_clip(traj_id, clip, name=f"{traj_id}.mp4")
+            self.rendering.pop(0)
 
     def round_metrics(self) -> dict[str, float]:
         """What the last iteration's feedback stage measured (the trainer logs it), once."""
@@ -100,13 +149,14 @@ class HttpFeedbackSource:
         """Register the pairs' trajectories, clips and queries; wait for nothing."""
         if not pairs:
             return
-        started = time.monotonic()
         self.last_round = {}
+        self.finish_clips()  # the last iteration's, rendered while the trainer went on
+        started = time.monotonic()
         trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
         keys = [f"{p.pair_key}/{side}" for p in pairs for side in (0, 1)]
         records = [self._register(tau, key, iteration) for tau, key in zip(trajectories, keys)]
         t_register = time.monotonic()
-        self._upload_clips(records, trajectories)
+        self._start_clips(records, trajectories)
         t_clips = time.monotonic()
         queries = []
         for i, p in enumerate(pairs):
