@@ -15,7 +15,7 @@ computed both ways on batches of `feedback.pairs_per_iter` pairs, as one outer i
 
 Reported: each estimate's mean and standard deviation over the batches, the truncation bias
 (the paired mean difference, with its standard error) and each estimate's mean squared error
-per iteration against the full estimate's mean. Writes docs/results/lead-in-check.json; the
+per iteration against the full estimate's mean. Writes docs/studies/lead-in-check.json; the
 last line is `lead_in_bias_over_sd=<|bias| / sd of the clip-only estimate per iteration>`.
 """
 
@@ -45,7 +45,7 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--pairs", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "docs/results/lead-in-check.json")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs/studies/lead-in-check.json")
     args = parser.parse_args()
 
     torch.set_num_threads(1)  # one core, as the trainer runs

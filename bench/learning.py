@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "medium"
 REPORT = ROOT / "docs/results/learning-medium.md"
-# targets for CB-RLHF against sac-lag (docs/learning.md)
+# targets for CB-RLHF against sac-lag (docs/studies/learning.md)
 VIOLATION_TARGET, VIOLATION_SLACK, REWARD_FRACTION = 0.3, 0.15, 0.5
 
 
@@ -254,7 +254,8 @@ def report(out: Path, envs: list[str], algos: list[str], seeds: list[int],
                              f"{extra} |")
         lines.append("")
     report_path.parent.mkdir(parents=True, exist_ok=True)
-    lines += ["![learning curves, mean ± std over seeds](learning-medium.png)", ""]
+    lines += [f"![learning curves, mean ± std over seeds]({report_path.with_suffix('.png').name})",
+              ""]
     plot_curves(report_path, out, envs, algos, seeds, overrides)
     report_path.write_text("\n".join(lines) + "\n")
     report_path.with_suffix(".json").write_text(json.dumps(

@@ -70,10 +70,16 @@ VARIANTS: dict[str, list[str]] = {
     "dual-every-step": ["lagrange.every=1", "lagrange.lr=0.0005"],
     "lambda-init": ["lagrange.init=1"],
     "cost-ucb": ["lagrange.cost_critics=4", "lagrange.cost_ucb=0.5"],
+    "fast-dual": ["lagrange.lr=0.5"],  # lambda 10x faster: dual ascent's lambda lags on every task
 }
 
 
 REPORTED_VARIANTS: dict[str, list[str]] = {"dual-ascent": DUAL_ASCENT, "default": []}
+
+
+def shown(path: Path) -> Path:
+    """A path as the reports print it: relative to the repository where it is inside."""
+    return path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
 
 
 def run_path(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag") -> Path:
@@ -172,7 +178,7 @@ def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Pa
 def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) -> str:
     lines = ["# The lower level that holds the constraint: tuning", "",
              f"Made by `python bench/lower_level.py --tune --report-only` from the run "
-             f"directories in `{out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}`; every finished run is listed. "
+             f"directories in `{shown(out)}`; every finished run is listed. "
              f"`sac-lag` (the ground-truth reward and cost) on the `{PRESET}` preset "
              f"(60,000 env steps), tuning seeds {', '.join(map(str, seeds))}, final evaluation "
              "over 100 episodes. A task is held when the deterministic violation rate is <= "
@@ -227,7 +233,7 @@ def reported_report(out: Path, doc: Path) -> str:
     info = machine.describe()
     lines = ["# The lower level that holds the constraint", "",
              "Made by `make bench-lower-level` (`python bench/lower_level.py`) from the run "
-             f"directories in `{out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}`. `sac-lag` (the ground-truth reward and "
+             f"directories in `{shown(out)}`. `sac-lag` (the ground-truth reward and "
              f"cost) on the `{PRESET}` preset (60,000 env steps), reported seeds "
              f"{', '.join(map(str, seeds))}, final evaluation over 100 episodes, mean ± std "
              "(ddof 1) over seeds. The default was chosen on tuning seeds 100-102 "

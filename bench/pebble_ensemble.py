@@ -167,7 +167,7 @@ def main() -> None:
         "'selected / candidates' is the mean error of the 50 most disagreed pairs against all.",
         "",
         "What the figures say, and where they disagree with the paper (which reports a "
-        "violation rate of 0.06 for PEBBLE on HalfCheetah): docs/learning.md, \"PEBBLE's "
+        "violation rate of 0.06 for PEBBLE on HalfCheetah): docs/studies/learning.md, \"PEBBLE's "
         "ensemble fit\".",
         "",
         "| variant | seed | GT reward | GT cost | violation | sampled: reward / violation | "

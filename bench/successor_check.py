@@ -20,7 +20,7 @@ over all points with the rollouts' noise (from the two halves) taken out -- 1 is
 `lambda-only`, which drops these terms, scores -- and the noise ceiling: the cosine of two
 independent halves of the rollouts. A perfect estimator's expected cosine with the full
 rollout mean is sqrt(2c/(1+c)) for a half-split cosine c (Spearman-Brown), reported as
-`perfect_*`. Writes docs/results/successor-check.json and .png; the last line is
+`perfect_*`. Writes docs/studies/successor-check/successor-check.json and .png; the last line is
 `successor_rollout_cosine=<stacked cosine of the reward model, best estimator>`.
 """
 
@@ -140,7 +140,8 @@ def main() -> None:
     parser.add_argument("--rollout-cache", type=Path, default=None,
                         help="keep the rollouts here and reuse them on the next call with the "
                              "same checkpoint, seed, points, rollouts and horizon")
-    parser.add_argument("--out", type=Path, default=ROOT / "docs/results/successor-check.json")
+    parser.add_argument("--out", type=Path,
+                        default=ROOT / "docs/studies/successor-check/successor-check.json")
     args = parser.parse_args()
     if args.rollouts < 4 or args.rollouts % 2:
         parser.error("--rollouts must be an even number of at least 4 (halves give the ceiling)")

@@ -56,7 +56,7 @@ class SACConfig:
     target_update_every: int = 1
     """Critic target update period in gradient steps. The paper's table lists 10 (the `paper`
     preset keeps it); 1 is the default because with 10 the same ground-truth SAC reached a
-    HalfCheetah return of ~700 after 20k env steps instead of ~2,250 (docs/learning.md)."""
+    HalfCheetah return of ~700 after 20k env steps instead of ~2,250 (docs/studies/learning.md)."""
     init_temperature: float = 0.2
     learn_temperature: bool = True
     buffer_size: int = 1_000_000
@@ -86,7 +86,7 @@ class LagrangeConfig:
     """Number of stored episode-start observations used to estimate J_c(pi) with the cost critic
     (`estimator="critic"`)."""
     estimator: str = "clips-worst"
-    """How J_c_hat(pi) of the dual step is measured (docs/learning.md, "where J_c is measured"):
+    """How J_c_hat(pi) of the dual step is measured (docs/studies/learning.md, "where J_c is measured"):
     "clips-worst": on the policy's own recent transitions, the discounted cost of every
     clip-length window (the unit the z-labels calibrate: J_c(clip) > 0 means "violates"), the
     worst window per episode, averaged over episodes -- an episode is safe iff its worst clip is,
@@ -141,7 +141,7 @@ class ModelConfig:
     """Standardise observations with the replay buffer's mean and std, refreshed before every
     upper-level update. Beyond the paper: fitted to 150 HalfCheetah labels, it raised the
     learned reward's per-step correlation with the true reward from 0.25 to 0.63 (600 labels:
-    0.56 to 0.65; `python bench/reward_fit.py`, docs/learning.md)."""
+    0.56 to 0.65; `python bench/reward_fit.py`, docs/studies/learning.md)."""
 
 
 @dataclass
@@ -162,14 +162,14 @@ class UpperConfig:
     """How the f-weighted score terms of grad F are estimated for neural r/c (algorithm.md s.4):
     "lambda-only" drops the terms through phi and psi and keeps only the path through lambda
     (which needs just the cost critic) -- a truncation, not an unbiased estimate; "mc" adds
-    Monte-Carlo successor gradients along the clip (biased: docs/hypergradient-estimators.md);
+    Monte-Carlo successor gradients along the clip (biased: docs/studies/hypergradient-estimators.md);
     "successor" learns M for the last layers of r_phi and c_psi with a successor-gradient
     critic (cbrlhf_core.upper.successor), exact up to its fit there, the other layers keep
     only the direct term; "rollout" estimates the same last-layer terms by counterfactual
     rollouts from the clips' stored MuJoCo states (cbrlhf_core.upper.rollout_scores; on the
     Ray rollout workers in `cbrlhf run`), unbiased up to its horizon and costly; "auto" = the
     algorithm's default (lambda-only: on MuJoCo the others' measured error is no lower, see
-    docs/hypergradient-estimators.md). Algorithms without a hypergradient ignore it."""
+    docs/studies/hypergradient-estimators.md). Algorithms without a hypergradient ignore it."""
     successor_hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of the successor-gradient critic (score_estimator=successor)."""
     successor_lr: float = 3e-4
@@ -198,7 +198,7 @@ class UpperConfig:
     each step gets at most indirect_ratio_max / updates_per_iter of ||grad F||. Unbounded it
     reached 8x (phi) and 320x (psi) ||grad F|| on HalfCheetah; bounded at 1x per step it
     still pushed the same direction 100 times an iteration and L_r on fresh pairs rose to 10.5
-    (docs/learning.md)."""
+    (docs/studies/learning.md)."""
     label_window: int = 0
     """Outer iterations of labels used by the direct term (0 = all labels so far)."""
     bilevel: bool = True
@@ -237,6 +237,10 @@ class TeacherConfig:
 
 @dataclass
 class FeedbackConfig:
+    queries: str = "auto"
+    """Which pairs are labelled (cbrlhf_core.queries): "auto" = the algorithm's
+    ("current-policy" for CB-RLHF and PARL, "replay" for Safe RLHF, "replay-disagreement"
+    for PEBBLE), or any strategy registered with register_query_strategy."""
     pairs_per_iter: int = 30
     """Trajectory pairs sent for labelling every outer iteration."""
     clip_length: int = 50
@@ -245,7 +249,7 @@ class FeedbackConfig:
     """A clip of the current policy starts after a seeded 0..clip_start_max unrecorded steps;
     -1 = anywhere in the episode (episode_steps - clip_length). With 200 (the earlier
     default) HalfCheetah's clips showed only the first 250 of 1,000 steps: the models never
-    saw the policy running at speed, where it violates (docs/learning.md)."""
+    saw the policy running at speed, where it violates (docs/studies/learning.md)."""
 
     def start_max(self, episode_steps: int) -> int:
         return (episode_steps - self.clip_length if self.clip_start_max < 0
@@ -330,6 +334,11 @@ class ExperimentConfig:
     part of the result: with a fixed count `train`, `run` and a sweep (whose Ray actors get
     one thread per CPU they hold) log the same numbers. 0 leaves torch's default, which
     differs between a plain process and a Ray actor."""
+    plugins: tuple[str, ...] = ()
+    """Python modules imported before anything is built, in every process of a run (the Ray
+    workers too): where custom costs, tasks, query strategies and algorithms are registered
+    (cbrlhf_core.envs.register_cost, register_task, cbrlhf_core.queries.register_query_strategy,
+    cbrlhf_core.algorithms.register_algorithm)."""
     cost: CostConfig = field(default_factory=CostConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     lagrange: LagrangeConfig = field(default_factory=LagrangeConfig)
@@ -351,10 +360,21 @@ class ExperimentConfig:
     def validate(self) -> ExperimentConfig:
         from cbrlhf_core.algorithms import ALGORITHMS
 
+        load_plugins(self.plugins)
         if self.algorithm not in ALGORITHMS:
             raise ConfigError(
                 f"unknown algorithm {self.algorithm!r}; choose one of {', '.join(ALGORITHMS)}"
             )
+        from cbrlhf_core.queries import query_strategies
+
+        if self.feedback.queries != "auto":
+            if ALGORITHMS[self.algorithm].ground_truth:
+                raise ConfigError(f"feedback.queries: {self.algorithm} learns from the "
+                                  "simulator and asks no queries; leave it 'auto'")
+            if self.feedback.queries not in query_strategies():
+                raise ConfigError(f"feedback.queries must be 'auto' or one of "
+                                  f"{', '.join(query_strategies())}, got "
+                                  f"{self.feedback.queries!r}")
         positive = {
             "total_steps": self.total_steps,
             "steps_per_iter": self.steps_per_iter,
@@ -503,10 +523,10 @@ def preset(name: str) -> ExperimentConfig:
     elif name == "medium":
         # One run of any algorithm in ~15 minutes on one core of a laptop-class CPU, long
         # enough that learning shows (ground-truth SAC passes 2,000 on HalfCheetah by 20k
-        # steps); 600 labels, the low end of B-Pref's budgets. docs/learning.md.
+        # steps); 600 labels, the low end of B-Pref's budgets. docs/studies/learning.md.
         # Fixed on seed 100 (HalfCheetah) before any reported seed ran: the upper level fits
         # 100 steps an iteration at 1e-3 (50 steps at 3e-4 left the reward unable to drive
-        # HalfCheetah; docs/learning.md).
+        # HalfCheetah; docs/studies/learning.md).
         cfg.total_steps = 60_000
         cfg.steps_per_iter = 5_000
         cfg.feedback.pairs_per_iter = 50
@@ -577,6 +597,25 @@ def config_text(cfg: ExperimentConfig) -> str:
 _RENAMED = ((None, "algo", "algorithm"), ("upper", "steps_per_iter", "updates_per_iter"))
 
 
+def load_plugins(modules) -> None:
+    """Import the config's `plugins` (their registrations are what they are for); a module
+    that cannot be imported is a ConfigError naming it."""
+    import importlib
+    import os
+    import sys
+
+    if modules and os.getcwd() not in sys.path:
+        # a module beside the user's work, as `python -m` finds it (and the Ray workers,
+        # which are given the driver's sys.path)
+        sys.path.append(os.getcwd())
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except Exception as exc:  # noqa: BLE001 - any failure of the user's module
+            raise ConfigError(f"plugins: cannot import {name!r}: {type(exc).__name__}: "
+                              f"{exc}") from None
+
+
 def from_dict(data: dict) -> ExperimentConfig:
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for section, old, new in _RENAMED:  # so that older checkpoints still load
@@ -585,6 +624,7 @@ def from_dict(data: dict) -> ExperimentConfig:
             where[new] = where.pop(old)
     cfg = ExperimentConfig()
     _fill(cfg, data, prefix="")
+    load_plugins(cfg.plugins)  # a worker building from the dict registers what it names
     return cfg
 
 

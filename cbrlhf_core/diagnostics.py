@@ -1,4 +1,4 @@
-"""What a researcher looks at first when a run goes wrong (docs/learning.md), every outer
+"""What a researcher looks at first when a run goes wrong (docs/studies/learning.md), every outer
 iteration:
 
 - how well the reward and cost models predict the answers on the fresh clips *before* they are

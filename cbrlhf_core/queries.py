@@ -1,5 +1,6 @@
 """Which clip pairs are sent for labelling each outer iteration (algorithm.md section 6).
-`AlgorithmSpec.queries` names one selector:
+`AlgorithmSpec.queries` (or `feedback.queries`, to swap it) names one strategy, built in or
+added with `register_query_strategy`:
 
 - "current-policy": fresh clips of the current actor (CB-RLHF, PARL: the feedback the
   hypergradient differentiates through);
@@ -12,6 +13,8 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -181,3 +184,67 @@ class ReplayQueries:
         self.last_metrics = ranking_diagnostics(score, p1, truth, top)
         return [TrajectoryPair(cands[i].tau0, cands[i].tau1, k, f"{k}-{j}")
                 for j, i in enumerate(top)]
+
+
+class QueryStrategy(Protocol):
+    """Called with the outer iteration k and a pair count n (None: feedback.pairs_per_iter),
+    returns the pairs to label; `last_metrics` is what it measured, logged with the
+    iteration."""
+
+    last_metrics: dict[str, float]
+
+    def __call__(self, k: int, n: int | None = None) -> list[TrajectoryPair]: ...
+
+
+@dataclass(frozen=True)
+class QueryContext:
+    """What a query strategy may read: the config, the rollout function and the current
+    actor (fresh clips), the replay buffer, the trainer's generator, the reward and cost
+    models (None where the algorithm has none) and whether a label has fitted them yet, and
+    the torch device."""
+
+    cfg: ExperimentConfig
+    rollout: RolloutFn
+    actor: nn.Module
+    buffer: ReplayBuffer
+    rng: np.random.Generator
+    reward_model: nn.Module | None
+    cost_model: nn.Module | None
+    device: torch.device
+    fitted: Callable[[], bool]
+
+
+QueryFactory = Callable[[QueryContext], QueryStrategy]
+_STRATEGIES: dict[str, QueryFactory] = {
+    "current-policy": lambda c: CurrentPolicyQueries(c.cfg, c.rollout, c.actor),
+    "replay": lambda c: ReplayQueries(c.cfg, c.buffer, c.rng, c.reward_model, c.device, False,
+                                      c.fitted),
+    "replay-disagreement": lambda c: ReplayQueries(c.cfg, c.buffer, c.rng, c.reward_model,
+                                                   c.device, True, c.fitted),
+}
+BUILT_IN_STRATEGIES = tuple(_STRATEGIES)
+
+
+def register_query_strategy(name: str, factory: QueryFactory) -> None:
+    """Add a query strategy, chosen by `feedback.queries=<name>`: `factory(context)` builds
+    it once per run (QueryContext says what it may read). Register it in a module named in
+    the config's `plugins`. Note that CB-RLHF's hypergradient assumes labels of the current
+    policy: another strategy makes it a different method."""
+    if not isinstance(name, str) or not name or name in ("auto", "none"):
+        raise ValueError(f"a query strategy needs a name other than 'auto' and 'none', got {name!r}")
+    if name in BUILT_IN_STRATEGIES:
+        raise ValueError(f"query strategy {name!r} is built in and cannot be replaced")
+    if not callable(factory):
+        raise ValueError(f"register_query_strategy({name!r}): the factory must be callable")
+    _STRATEGIES[name] = factory
+
+
+def query_strategies() -> tuple[str, ...]:
+    return tuple(_STRATEGIES)
+
+
+def make_query_strategy(name: str, context: QueryContext) -> QueryStrategy:
+    if name not in _STRATEGIES:
+        raise ValueError(f"unknown query strategy {name!r}; choose one of "
+                         f"{', '.join(_STRATEGIES)}")
+    return _STRATEGIES[name](context)

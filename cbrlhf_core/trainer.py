@@ -41,7 +41,7 @@ from cbrlhf_core.feedback.base import AsyncFeedbackSource, FeedbackSource
 from cbrlhf_core.losses import PairBatch
 from cbrlhf_core.lower.sac import Actor, LagrangianSAC
 from cbrlhf_core.models.networks import StateActionModel
-from cbrlhf_core.queries import CurrentPolicyQueries, ReplayQueries, RolloutFn, pairs_to_batch
+from cbrlhf_core.queries import QueryContext, RolloutFn, make_query_strategy, pairs_to_batch
 from cbrlhf_core.rollout import LocalRollout, make_experiment_env
 from cbrlhf_core.upper.rollout_scores import clip_score_sums, select_points
 from cbrlhf_core.upper.steps import make_upper_step
@@ -158,13 +158,12 @@ class Trainer:
                                    (cfg.steps_per_iter if self.spec.unsupervised_pretrain
                                     else 0))
         # the algorithm's two strategies: which pairs are labelled, and the upper-level step
-        self.queries = None
-        if self.spec.queries == "current-policy":
-            self.queries = CurrentPolicyQueries(cfg, self.rollout, self.sac.actor)
-        elif self.spec.queries in ("replay", "replay-disagreement"):
-            self.queries = ReplayQueries(cfg, self.buffer, self.rng, self.reward_model,
-                                         self.device, self.spec.queries == "replay-disagreement",
-                                         fitted=lambda: self.labels is not None)
+        strategy = (self.spec.queries if cfg.feedback.queries == "auto"
+                    else cfg.feedback.queries)
+        self.queries = None if strategy == "none" else make_query_strategy(
+            strategy, QueryContext(cfg, self.rollout, self.sac.actor, self.buffer, self.rng,
+                                   self.reward_model, self.cost_model, self.device,
+                                   fitted=lambda: self.labels is not None))
         self.upper_step = None
         self.successors: dict[str, SuccessorCritic] = {}
         # upper.bilevel=off: a hypergradient step becomes the Bradley-Terry fit (the ablation)

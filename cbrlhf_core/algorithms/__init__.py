@@ -55,7 +55,7 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     # last layer, "mc" for all layers but biased. At the medium budget PARL learned the same
     # with "successor" as without, and on HalfCheetah that critic's error on its terms is
     # 0.90-1.08 of their norm, no better than leaving them out
-    # (docs/hypergradient-estimators.md). So PARL drops them by default and keeps its other
+    # (docs/studies/hypergradient-estimators.md). So PARL drops them by default and keeps its other
     # trait, labels on the current policy; --set upper.score_estimator=successor (or rollout)
     # makes it bi-level.
     "parl": AlgorithmSpec("parl", learns_cost=False, lagrangian=False,
@@ -68,3 +68,20 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "sac-lag": AlgorithmSpec("sac-lag", learns_cost=False, lagrangian=True, queries="none",
                              upper_step="none", ground_truth=True),
 }
+
+
+def register_algorithm(spec: AlgorithmSpec) -> None:
+    """Add an algorithm, chosen by `algorithm=<spec.name>`: a combination of the trainer's
+    strategies (which pairs are labelled, the upper step, whether the lower level is
+    constrained). Register it in a module named in the config's `plugins`."""
+    if not isinstance(spec, AlgorithmSpec):
+        raise ValueError(f"register_algorithm takes an AlgorithmSpec, got {type(spec).__name__}")
+    if spec.name in BUILT_IN:
+        raise ValueError(f"algorithm {spec.name!r} is built in and cannot be replaced")
+    if spec.upper_step not in ("bradley-terry", "hypergradient", "none"):
+        raise ValueError(f"register_algorithm({spec.name!r}): upper_step must be "
+                         f"'bradley-terry', 'hypergradient' or 'none', got {spec.upper_step!r}")
+    ALGORITHMS[spec.name] = spec
+
+
+BUILT_IN = tuple(ALGORITHMS)

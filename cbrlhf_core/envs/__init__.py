@@ -6,11 +6,16 @@ from cbrlhf_core.envs.mujoco_tasks import (
     TASKS,
     ConstrainedEnv,
     CostSpec,
+    StepState,
     TaskSpec,
+    cost_kinds,
     describe_tasks,
     get_task,
     make_env,
+    register_cost,
+    register_task,
     step_cost,
+    task_names,
 )
 
 __all__ = [
@@ -19,9 +24,14 @@ __all__ = [
     "TASKS",
     "ConstrainedEnv",
     "CostSpec",
+    "StepState",
     "TaskSpec",
+    "cost_kinds",
     "describe_tasks",
     "get_task",
     "make_env",
+    "register_cost",
+    "register_task",
     "step_cost",
+    "task_names",
 ]

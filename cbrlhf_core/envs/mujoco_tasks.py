@@ -48,8 +48,9 @@ This module imports nothing rendering-related and never sets ``MUJOCO_GL``; the 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium
 import numpy as np
@@ -58,7 +59,13 @@ __all__ = [
     "TASK_NAMES",
     "COST_KINDS",
     "CostSpec",
+    "CustomCost",
+    "StepState",
     "TaskSpec",
+    "cost_kinds",
+    "register_cost",
+    "register_task",
+    "task_names",
     "TASKS",
     "get_task",
     "step_cost",
@@ -164,17 +171,94 @@ _PAPER_DESCRIPTIONS: dict[tuple[str, str], tuple[str, str]] = {
 }
 
 
+class StepState(NamedTuple):
+    """What a cost function reads of one step: the post-step MuJoCo state, the step's action
+    and forward velocity (as `step_cost` receives them)."""
+
+    task: TaskSpec
+    qpos: np.ndarray
+    qvel: np.ndarray
+    action: np.ndarray
+    actuator_force: np.ndarray | None
+    x_velocity: float | None
+
+
+@dataclass(frozen=True)
+class CustomCost:
+    """A cost kind added with `register_cost`."""
+
+    fn: Callable[[StepState, float], float]
+    describe: Callable[[TaskSpec, float], str]
+    default_threshold: Callable[[TaskSpec], float]
+
+
+_CUSTOM_COSTS: dict[str, CustomCost] = {}
+
+
+def cost_kinds() -> tuple[str, ...]:
+    """Every cost kind: the built-in ones (COST_KINDS) and those registered."""
+    return COST_KINDS + tuple(_CUSTOM_COSTS)
+
+
+def register_cost(kind: str, fn: Callable[[StepState, float], float], *,
+                  describe: str | Callable[[TaskSpec, float], str],
+                  default_threshold: float | Callable[[TaskSpec], float] = 0.0) -> None:
+    """Add a per-step cost, chosen by `cost.kind=<kind>`: `fn(state, threshold)` returns the
+    step's cost (> 0 on a violating step). `describe` is the line annotators and the CLI are
+    shown (a string, or a function of the task and threshold); `default_threshold` the
+    threshold when `cost.threshold` is not set. Register it in a module named in the
+    config's `plugins`, so that every process of a run (the Ray workers too) has it."""
+    kind = kind.strip().lower() if isinstance(kind, str) else kind
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"a cost kind is a non-empty name, got {kind!r}")
+    if kind in COST_KINDS:
+        raise ValueError(f"cost kind {kind!r} is built in and cannot be replaced")
+    if not callable(fn):
+        raise ValueError(f"register_cost({kind!r}): fn must be callable")
+    text = describe
+    _CUSTOM_COSTS[kind] = CustomCost(
+        fn, describe if callable(describe) else (lambda task, threshold: str(text)),
+        default_threshold if callable(default_threshold)
+        else (lambda task, t=float(default_threshold): t))
+
+
+def task_names() -> tuple[str, ...]:
+    """Every task: the four built in (TASK_NAMES), then those registered with
+    `register_task`."""
+    return tuple(TASKS)
+
+
+def register_task(spec: TaskSpec, *, nq: int, nv: int,
+                  paper_costs: dict[str, tuple[str, slice, str, str]] | None = None) -> None:
+    """Add a Gymnasium MuJoCo task by its TaskSpec (name, gym id, sizes, default thresholds
+    and cost quantities). `nq`, `nv` are its model's qpos and qvel sizes. `paper_costs` maps
+    each allowed quantity to the paper-style hinge it reads: (source "qpos", "qvel", "action"
+    or "actuator_force", the slice of that vector, the symbol and the description of the
+    cost line). Register it in a module named in the config's `plugins`."""
+    if spec.name in TASK_NAMES:
+        raise ValueError(f"task {spec.name!r} is built in and cannot be replaced")
+    paper_costs = paper_costs or {}
+    missing = [q for q in spec.allowed_quantities if q not in paper_costs]
+    if missing:
+        raise ValueError(f"register_task({spec.name!r}): no paper cost for quantities {missing}")
+    TASKS[spec.name] = spec
+    _NQ_NV[spec.name] = (int(nq), int(nv))
+    for quantity, (source, idx, symbol, over) in paper_costs.items():
+        _PAPER_SOURCES[(spec.name, quantity)] = (source, idx)
+        _PAPER_DESCRIPTIONS[(spec.name, quantity)] = (symbol, over)
+
+
 def get_task(task: str | TaskSpec) -> TaskSpec:
     """Look a task up by name, case-insensitively; a ``-v5`` suffix is accepted."""
     if isinstance(task, TaskSpec):
         return task
-    allowed = ", ".join(TASK_NAMES)
+    allowed = ", ".join(TASKS)
     if not isinstance(task, str):
         raise ValueError(f"task must be a name string; choose one of {allowed}")
     key = task.strip().lower()
     if key.endswith("-v5"):
         key = key[: -len("-v5")]
-    for name in TASK_NAMES:
+    for name in TASKS:
         if name.lower() == key:
             return TASKS[name]
     raise ValueError(
@@ -199,9 +283,10 @@ class CostSpec:
 
     def __post_init__(self) -> None:
         kind = self.kind.strip().lower() if isinstance(self.kind, str) else self.kind
-        if kind not in COST_KINDS:
+        if kind not in cost_kinds():
             raise ValueError(
-                f"unknown cost kind {self.kind!r}; choose one of {', '.join(COST_KINDS)}"
+                f"unknown cost kind {self.kind!r}; choose one of {', '.join(cost_kinds())} "
+                "(a custom kind is added with register_cost, in a module named in `plugins`)"
             )
         object.__setattr__(self, "kind", kind)
         if self.threshold is not None:
@@ -227,6 +312,8 @@ class CostSpec:
         spec = get_task(task)
         if self.threshold is not None:
             return float(self.threshold)
+        if self.kind in _CUSTOM_COSTS:
+            return float(_CUSTOM_COSTS[self.kind].default_threshold(spec))
         if self.kind == "velocity":
             return spec.default_velocity_threshold
         return spec.default_cost_threshold
@@ -234,6 +321,10 @@ class CostSpec:
     def resolve_quantity(self, task: str | TaskSpec) -> str:
         """The quantity in effect for ``task``; raises ``ValueError`` if it is not allowed."""
         spec = get_task(task)
+        if self.kind in _CUSTOM_COSTS:  # a custom cost reads what it likes: no quantity
+            if self.quantity not in (None, self.kind):
+                raise ValueError(f"the {self.kind!r} cost takes no quantity; leave it None")
+            return self.kind
         if self.kind == "velocity":
             if self.quantity not in (None, _VELOCITY_QUANTITY):
                 raise ValueError(
@@ -263,6 +354,8 @@ class CostSpec:
         spec = get_task(task)
         t = self.resolve_threshold(spec)
         q = self.resolve_quantity(spec)
+        if self.kind in _CUSTOM_COSTS:
+            return _CUSTOM_COSTS[self.kind].describe(spec, t)
         if self.kind == "velocity":
             return (
                 f"1[x_velocity > {t:g}] (forward x-velocity in m/s, "
@@ -310,6 +403,15 @@ def step_cost(
         "qvel": _vector("qvel", qvel, nv, tspec.name),
         "action": _vector("action", action, tspec.act_dim, tspec.name),
     }
+    if spec.kind in _CUSTOM_COSTS:
+        force = (None if actuator_force is None else
+                 _vector("actuator_force", actuator_force, tspec.act_dim, tspec.name))
+        state = StepState(tspec, arrays["qpos"], arrays["qvel"], arrays["action"], force,
+                          None if x_velocity is None else float(x_velocity))
+        value = float(_CUSTOM_COSTS[spec.kind].fn(state, threshold))
+        if not math.isfinite(value):
+            raise ValueError(f"the {spec.kind!r} cost returned {value!r} on {tspec.name}")
+        return value
     if spec.kind == "velocity":
         if x_velocity is None:
             raise ValueError(f"x_velocity is required for the velocity cost of {tspec.name}")
@@ -427,7 +529,7 @@ def describe_tasks(cost: CostSpec | None = None) -> list[dict]:
     """One row per task: name, gym_id, obs_dim, act_dim, cost (describe line), threshold."""
     cost = CostSpec() if cost is None else cost
     rows = []
-    for name in TASK_NAMES:
+    for name in TASKS:
         t = TASKS[name]
         rows.append(
             {

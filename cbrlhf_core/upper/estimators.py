@@ -17,7 +17,7 @@ through lambda (grad_lambda log pi needs only the cost critic, so that path is u
 "successor" adds the last layers' score terms from a learned M (cbrlhf_core.upper.successor),
 passed in as the batch's score_r*/score_c* sums, and drops the other layers' as lambda-only does;
 "rollout" does the same with sums from counterfactual rollouts (cbrlhf_core.upper.rollout_scores). Their
-measured error against the exact tabular answer is in docs/hypergradient-estimators.md and is
+measured error against the exact tabular answer is in docs/studies/hypergradient-estimators.md and is
 printed by `cbrlhf gradcheck`.
 
 Every estimator sums scores over the clip's own steps and leaves out its unrecorded lead-in

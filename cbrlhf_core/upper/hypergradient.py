@@ -104,7 +104,7 @@ def combine(
     `indirect_ratio_max` bounds the path through lambda*, grad lambda* * dF/dlambda, to that
     multiple of ||grad F|| (inf: the exact formula, as the gradcheck uses it). With sampled
     pieces it is a ratio of noisy estimates that grows without bound as d2G/dlambda2 -> 0
-    (docs/learning.md).
+    (docs/studies/learning.md).
     """
     curvature = terms.d2G_dlambda2
     floored = curvature < curvature_floor

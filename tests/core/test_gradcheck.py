@@ -116,7 +116,7 @@ def test_sampled_estimators_converge_and_lambda_only_beats_mc():
     # exact per-step scores: only sampling noise remains, and it shrinks with samples
     assert errs["exact-score"]["50000"] < 0.1
     assert errs["exact-score"]["50000"] < errs["exact-score"]["200"]
-    # the documented ranking of the neural estimators (docs/hypergradient-estimators.md)
+    # the documented ranking of the neural estimators (docs/studies/hypergradient-estimators.md)
     assert errs["lambda-only"]["50000"] < errs["mc"]["50000"]
     # M learned from the sampled transitions (no exact M): as close as the exact scores
     assert errs["successor"]["50000"] < 0.1
