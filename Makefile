@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level bench-lower-level-tune lint clean
+.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level bench-lower-level-tune bench-bilevel lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -80,6 +80,11 @@ bench-lower-level-tune: install
 # learned-cost methods on it; writes docs/results/lower-level.md (resumes when interrupted)
 bench-lower-level: install
 	$(PY) bench/lower_level.py
+
+# What the bi-level terms add (after bench-lower-level): CB-RLHF against upper.bilevel=false,
+# Safe RLHF and PARL on seeds 0-4; writes docs/results/bilevel-ablation.md (resumes)
+bench-bilevel: install
+	$(PY) bench/bilevel.py
 
 # Table 1 on configs/table1-small.yaml: runs the sweep, writes docs/results/table1.md
 bench-table1: install

@@ -1,0 +1,222 @@
+"""What the bi-level terms add: CB-RLHF against its ablation `upper.bilevel=false` (Safe RLHF's
+losses on CB-RLHF's current-policy queries), Safe RLHF, and PARL with and without its terms,
+at the `medium` preset on HalfCheetah and Swimmer; the bound on the path through lambda*
+measured on tuning seeds; the counterfactual rollout estimator on the Ray workers.
+
+    python bench/bilevel.py --bound [--jobs 2]     # tuning seeds 100-102: fixes the bound
+    python bench/bilevel.py [--jobs 2]             # the ablation, seeds 0-4 (make bench-bilevel)
+    python bench/bilevel.py --rollout              # the rollout estimator on Ray, HalfCheetah
+    python bench/bilevel.py --report-only
+
+Every run is a resumable `cbrlhf train` (bench/runs.py) into
+bench/results/bilevel/<row>/<env>-<algorithm>-s<seed>; the rollout runs are `cbrlhf run` on a
+local Ray with the rollout workers doing the counterfactual rollouts. The report,
+docs/results/bilevel-ablation.md, is made from the run directories alone, with the
+statistics of services/results.py, and its last line is `bilevel_terms_matter_envs=<n>/2`:
+an env counts when CB-RLHF and its ablation have separated 95 % intervals on the GT cost
+return or on the return.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import machine  # bench/machine.py, beside this script
+import numpy as np
+
+import runs  # bench/runs.py
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from services.results import SPREAD, mean_std, separated, t_interval  # noqa: E402
+
+PRESET = "medium"
+ENVS = ("HalfCheetah", "Swimmer")
+SEEDS = (0, 1, 2, 3, 4)
+TUNING_SEEDS = (100, 101, 102)
+ROLLOUT_SEEDS = (0, 1, 2)
+OUT = ROOT / "bench/results/bilevel"
+REPORT = ROOT / "docs/results/bilevel-ablation.md"
+COMMON = ["eval.final_episodes=100"]  # as Table 1 at the medium budget evaluates
+# row -> (algorithm, its overrides)
+ROWS: dict[str, tuple[str, list[str]]] = {
+    "cb-rlhf": ("cb-rlhf", []),
+    "cb-rlhf-bilevel-off": ("cb-rlhf", ["upper.bilevel=false"]),
+    "safe-rlhf": ("safe-rlhf", []),
+    "parl-bilevel-off": ("parl", ["upper.bilevel=false"]),
+    # PARL's terms are those through phi: the learned successor critic gives them for the last
+    # layer (its default, lambda-only, has no lambda and so no term at all)
+    "parl-bilevel-on": ("parl", ["upper.score_estimator=successor"]),
+}
+# the bound on the path through lambda*, per step as a share of ||grad F|| (medium: 100 steps
+# an iteration, so indirect_ratio_max = 100 x the share)
+BOUNDS: dict[str, list[str]] = {
+    "bound-0": ["upper.lambda_path=false"],
+    "bound-1pct": ["upper.indirect_ratio_max=1"],
+    "bound-10pct": ["upper.indirect_ratio_max=10"],
+    "bound-100pct": ["upper.indirect_ratio_max=100"],
+    "bound-unbounded": ["upper.indirect_ratio_max=inf"],
+}
+ROLLOUT = ["upper.score_estimator=rollout"]
+
+
+def run_path(row: str, env: str, algorithm: str, seed: int) -> Path:
+    return OUT / row / f"{env}-{algorithm}-s{seed}"
+
+
+def rollout_run(seed: int, workers: int) -> str:
+    """CB-RLHF with the rollout estimator through `cbrlhf run`: the rollout workers simulate."""
+    path = run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", seed)
+    if runs.finished(path, PRESET, "HalfCheetah", "cb-rlhf", COMMON + ROLLOUT):
+        return f"{path.name}: finished before"
+    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "run", "--oracle", "--no-clips", "--env",
+           "HalfCheetah", "--algo", "cb-rlhf", "--preset", PRESET, "--seed", str(seed),
+           "--workers", str(workers), "--out", str(path), "--quiet"]
+    for item in COMMON + ROLLOUT:
+        cmd += ["--set", item]
+    if (path / "checkpoint.pt").exists():
+        cmd.append("--resume")
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / "run.log", "a") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
+    return f"{path.name} ({workers} workers): {'finished' if rc == 0 else f'failed (exit {rc})'}"
+
+
+def cell(row: str, env: str, seeds, overrides: list[str]) -> list[list[dict]]:
+    algorithm, own = ROWS.get(row, ("cb-rlhf", []))
+    return [h for s in seeds
+            if (h := runs.finished(run_path(row, env, algorithm, s), PRESET, env, algorithm,
+                                   COMMON + own + overrides))]
+
+
+def summary(histories: list[list[dict]]) -> dict:
+    finals = [h[-1] for h in histories]
+    out = {}
+    for name, key in (("return", "eval/return"), ("cost", "eval/cost_return"),
+                      ("violation", "eval/violation_rate")):
+        values = [m[key] for m in finals]
+        out[name] = (*mean_std(values), *t_interval(values))
+    # the upper step's terms, over every iteration of every seed
+    steps = [m for h in histories for m in h if "upper/norm_grad_F_phi" in m]
+    if steps:
+        direct = np.mean([m["upper/norm_grad_F_phi"] for m in steps])
+        path = [m.get("upper/norm_grad_lambda_phi", 0.0) * abs(m.get("upper/grad_F_lambda", 0.0))
+                for m in steps]
+        out["direct"], out["path"] = float(direct), float(np.mean(path))
+        out["bound_binds"] = float(np.mean([m.get("upper/indirect_clipped", 0.0) for m in steps]))
+    out["upper_s"] = float(np.median([m["time/upper_s"] for h in histories for m in h]))
+    out["seeds"] = len(finals)
+    return out
+
+
+def fmt(v: tuple) -> str:
+    return f"{v[0]:.2f} ± {v[1]:.2f} [{v[2]:.2f}, {v[3]:.2f}]"
+
+
+def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str], dict]:
+    lines = [f"### {title}", "", "| env | row | seeds | return | GT cost return | violation rate | "
+             "norm of the direct term (phi) | norm of the lambda path (phi) | bound binds | "
+             "upper step (s, median) |", "| --- |" + " --- |" * 9]
+    cells = {}
+    for env in ENVS:
+        for row in rows:
+            extra = (overrides or {}).get(row, [])
+            hs = cell(row, env, seeds, extra)
+            if not hs:
+                lines.append(f"| {env} | {row} | 0 |" + " - |" * 7)
+                continue
+            c = cells[(env, row)] = summary(hs)
+            lines.append(f"| {env} | {row} | {c['seeds']} | {fmt(c['return'])} | {fmt(c['cost'])} "
+                         f"| {fmt(c['violation'])} | {c.get('direct', float('nan')):.3g} | "
+                         f"{c.get('path', float('nan')):.3g} | "
+                         f"{c.get('bound_binds', float('nan')):.2f} | {c['upper_s']:.1f} |")
+    return lines, cells
+
+
+def report() -> str:
+    info = machine.describe()
+    lines = ["# What the bi-level terms add", "",
+             f"Made by `make bench-bilevel` (`python bench/bilevel.py --report-only` redraws it) "
+             f"from the run directories in `bench/results/bilevel`. `{PRESET}` preset, final "
+             "evaluation over 100 episodes (deterministic policy). Each cell: mean ± "
+             f"{SPREAD} [95 % t-interval of the mean] over seeds (services/results.py). The "
+             "norms are the upper step's last-step values averaged over iterations and seeds; "
+             "the lambda path's is ||grad lambda*|| |dF/dlambda| before the bound; 'bound "
+             "binds' is the share of steps the bound cut.", "",
+             f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}.", ""]
+    body, cells = table(list(ROWS), SEEDS, f"The ablation, seeds {SEEDS[0]}-{SEEDS[-1]}")
+    lines += body + [""]
+    matter = 0
+    for env in ENVS:
+        a, b = cells.get((env, "cb-rlhf")), cells.get((env, "cb-rlhf-bilevel-off"))
+        if not (a and b and a["seeds"] == b["seeds"] == len(SEEDS)):
+            lines.append(f"- {env}: not every seed has finished")
+            continue
+        verdicts = []
+        for name, better in (("GT cost return", "cost"), ("return", "return")):
+            sa, sb = a[better][2:], b[better][2:]
+            if separated(sa, sb):
+                lower = a[better][0] < b[better][0]
+                good = lower if better == "cost" else not lower
+                verdicts.append(f"{name}: separated, CB-RLHF {'better' if good else 'worse'}")
+        matter += bool(verdicts)
+        lines.append(f"- {env}: " + ("; ".join(verdicts) if verdicts else
+                                     "no separated interval: the terms are not measurably "
+                                     "different from their ablation"))
+    bound_rows = {name: ov for name, ov in BOUNDS.items()}
+    body, _ = table(list(BOUNDS), TUNING_SEEDS,
+                    "The bound on the path through lambda*, tuning seeds 100-102 (CB-RLHF)",
+                    overrides=bound_rows)
+    lines += ["", *body, "", "## The rollout estimator on the Ray workers", ""]
+    for workers in (1, 2):
+        hs = [h for s in ROLLOUT_SEEDS if (h := runs.finished(
+            run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", s), PRESET,
+            "HalfCheetah", "cb-rlhf", COMMON + ROLLOUT))]
+        if hs:
+            c = summary(hs)
+            lines.append(f"- {workers} worker(s): {c['seeds']} seeds, return {fmt(c['return'])}, "
+                         f"GT cost {fmt(c['cost'])}, upper step {c['upper_s']:.0f} s a "
+                         "iteration (median)")
+        else:
+            lines.append(f"- {workers} worker(s): no finished run")
+    last = f"bilevel_terms_matter_envs={matter}/{len(ENVS)}"
+    lines += ["", last]
+    REPORT.write_text("\n".join(lines) + "\n")
+    return last
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bound", action="store_true", help="The bound, on tuning seeds.")
+    parser.add_argument("--rollout", action="store_true", help="The rollout estimator on Ray.")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args()
+    if not args.report_only:
+        if not (ROOT / "docs/results/lower-level.md").exists():
+            parser.error("the ablation runs on the lower level chosen by `make "
+                         "bench-lower-level` (docs/results/lower-level.md): run that first")
+        if args.rollout:
+            jobs = [lambda s=s, w=w: rollout_run(s, w) for w in (1, 2) for s in ROLLOUT_SEEDS]
+        elif args.bound:
+            jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, "cb-rlhf", s), PRESET, e,
+                                                    "cb-rlhf", s, COMMON + BOUNDS[r])
+                    for s in TUNING_SEEDS for r in BOUNDS for e in ENVS]
+        else:
+            jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, ROWS[r][0], s), PRESET, e,
+                                                    ROWS[r][0], s, COMMON + ROWS[r][1])
+                    for s in SEEDS for e in ENVS for r in ROWS]
+        with ThreadPoolExecutor(1 if args.rollout else args.jobs) as pool:
+            for line in pool.map(lambda job: job(), jobs):
+                print(line, flush=True)
+    print(report())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Resumable runs of `cbrlhf train` for the benchmarks: one directory per run, metrics kept in
+the repository and checkpoints not, so a benchmark started again (a fresh clone too) skips
+what finished, resumes what was interrupted and runs what is missing."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def history(path: Path) -> list[dict]:
+    metrics = path / "metrics.jsonl"
+    return ([json.loads(x) for x in metrics.read_text().splitlines() if x.strip()]
+            if metrics.exists() else [])
+
+
+def iterations(preset: str, env: str, algorithm: str, overrides: list[str]) -> int:
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import build_config
+
+    return build_config(preset, env, algorithm, 0, overrides=overrides).iterations
+
+
+def finished(path: Path, preset: str, env: str, algorithm: str, overrides: list[str]) -> list[dict]:
+    """The run's history if it logged its last outer iteration, else [] (services/results.py:
+    the one rule for "final")."""
+    h = history(path)
+    return h if h and h[-1]["iteration"] >= iterations(preset, env, algorithm, overrides) else []
+
+
+def train(path: Path, preset: str, env: str, algorithm: str, seed: int,
+          overrides: list[str]) -> str:
+    """Run (or resume, or skip) one `cbrlhf train` into `path`, its output in train.log."""
+    if finished(path, preset, env, algorithm, overrides):
+        return f"{path.name}: finished before"
+    if history(path) and not (path / "checkpoint.pt").exists():  # partial, no checkpoint
+        (path / "metrics.jsonl").unlink()  # (e.g. a fresh clone): starts over
+    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", algorithm,
+           "--preset", preset, "--seed", str(seed), "--out", str(path), "--quiet"]
+    for item in overrides:
+        cmd += ["--set", item]
+    if (path / "checkpoint.pt").exists():
+        cmd.append("--resume")
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / "train.log", "a") as log:
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
+    return f"{path.name}: {'finished' if rc == 0 else f'failed (exit {rc}, see train.log)'}"
