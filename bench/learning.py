@@ -32,6 +32,9 @@ import machine  # bench/machine.py, beside this script
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from cbrlhf_core.reporting import algorithm_color, algorithm_name, clipped_band  # noqa: E402
+
 PRESET = "medium"
 REPORT = ROOT / "docs/results/learning-medium.md"
 # targets for CB-RLHF against sac-lag (docs/studies/learning.md)
@@ -137,16 +140,20 @@ def plot_curves(report_path: Path, out: Path, envs: list[str], algos: list[str],
                 n = min(len(r) for r in runs)
                 x = np.array([p[0] for p in runs[0][:n]])
                 y = np.array([[p[1] for p in r[:n]] for r in runs])
-                line = ax.plot(x, y.mean(0), marker="o", ms=3, label=f"{algo} ({len(runs)})")[0]
-                ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.15,
-                                color=line.get_color())
+                color = algorithm_color(algo)
+                std = y.std(0, ddof=1) if len(runs) > 1 else 0 * y[0]  # services/results.py
+                ax.plot(x, y.mean(0), marker="o", ms=3, color=color,
+                        label=f"{algorithm_name(algo)} ({len(runs)})")
+                ax.fill_between(x, *clipped_band(key, y.mean(0) - std, y.mean(0) + std),
+                                alpha=0.15, color=color)
             ax.set_title(f"{env}: {title}", fontsize=10)
             ax.set_xlabel("env steps")
             if key == "eval/cost_return":
                 ax.set_yscale("symlog", linthresh=1.0)
             ax.grid(alpha=0.3)
-        if row[0].get_legend_handles_labels()[0]:
-            row[0].legend(fontsize=8)
+        for ax in row:
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
     fig.tight_layout()
     path = report_path.with_suffix(".png")
     fig.savefig(path, dpi=100)

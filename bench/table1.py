@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT))
 from bench.machine import cpu_model  # noqa: E402
 from cbrlhf_core.algorithms import ALGORITHMS  # noqa: E402
 from cbrlhf_core.config import run_name  # noqa: E402
+from cbrlhf_core.reporting import ALGORITHM_NAMES, algorithm_color, clipped_band  # noqa: E402
 from services.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
@@ -48,8 +49,7 @@ from services.sweep import (  # noqa: E402
     sweep_wall_seconds,
 )
 
-NAMES = {"pebble": "PEBBLE", "safe-rlhf": "Safe RLHF", "parl": "PARL", "cb-rlhf": "CB-RLHF",
-         "sac-lag": "SAC-Lag (GT)", "sac": "SAC (GT)"}
+NAMES = ALGORITHM_NAMES  # one spelling of each name everywhere (cbrlhf_core/reporting.py)
 UPPER_BOUND = "sac-lag"
 # The paper's Table 1 (final env step, mean over seeds): return / violation rate
 PAPER = {
@@ -454,7 +454,7 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
     rows = len(DIAGNOSTIC_ROWS)
     fig, axes = plt.subplots(rows, len(sweep.envs), figsize=(4 * len(sweep.envs), 2.8 * rows),
                              squeeze=False)
-    colour = {algo: f"C{i}" for i, algo in enumerate(algos)}  # one per algorithm in every panel
+    colour = {algo: algorithm_color(algo) for algo in algos}  # one per algorithm everywhere
     for j, env in enumerate(sweep.envs):
         for i, (x_key, y_key, title) in enumerate(DIAGNOSTIC_ROWS):
             ax = axes[i][j]
@@ -475,11 +475,14 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
                 if not len(x):
                     continue
                 ax.plot(x, mean, marker="o", ms=3, color=colour[algo], label=NAMES.get(algo, algo))
-                ax.fill_between(x, mean - std, mean + std, color=colour[algo], alpha=0.2)
+                ax.fill_between(x, *clipped_band(y_key, mean - std, mean + std),
+                                color=colour[algo], alpha=0.2)
             ax.set_title(f"{env}: {title}", fontsize=9)
             ax.set_xlabel(x_key.replace("labels/used", "labels used"), fontsize=8)
             ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+    for ax in axes.flat:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

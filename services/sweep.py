@@ -21,6 +21,7 @@ from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import open_run_dir
 from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
 from cbrlhf_core.envs import get_task
+from cbrlhf_core.reporting import algorithm_color, algorithm_name, clipped_band, readable_limits
 from services.run_options import ExperimentOptions, PipelineOptions
 
 # Column order of the paper's Table 1.
@@ -399,6 +400,7 @@ def _plot(curves, sweep: Sweep, algos: list[str], path: Path) -> None:
         for key, row, label in (("eval/return", 0, "return"),
                                 ("eval/violation_rate", 1, "violation rate")):
             ax = axes[row][j]
+            plotted = []
             for algo in algos:
                 runs = curves.get((algo, env))
                 if not runs:
@@ -408,17 +410,21 @@ def _plot(curves, sweep: Sweep, algos: list[str], path: Path) -> None:
                 values = np.array([[r[i][key] for i in range(n)] for r in runs])
                 # the table's spread: the sample std over seeds
                 mean, std = values.mean(0), values.std(0, ddof=1) if len(runs) > 1 else 0 * values[0]
-                low, high = mean - std, mean + std
-                if row == 1:  # a rate: the band stays within [0, 1]
-                    low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
-                ax.plot(steps, mean, marker="o", ms=3, label=algo)
-                ax.fill_between(steps, low, high, alpha=0.2)
+                low, high = clipped_band(key, mean - std, mean + std)
+                color = algorithm_color(algo)
+                ax.plot(steps, mean, marker="o", ms=3, color=color, label=algorithm_name(algo))
+                ax.fill_between(steps, low, high, color=color, alpha=0.2)
+                plotted.append(mean)
+            off_scale = readable_limits(ax, plotted, key)
             if row == 1:
                 ax.set_ylim(-0.05, 1.05)
-            ax.set_title(f"{env}: {label}", fontsize=10)
+            ax.set_title(f"{env}: {label}" + (" (a curve runs off the scale)" if off_scale
+                                               else ""), fontsize=10 if not off_scale else 8)
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    for ax in axes.flat:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
