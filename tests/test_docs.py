@@ -95,3 +95,23 @@ def test_the_checker_finds_links():
                                    "z.md"]
     assert slug("2. Where J_c is measured, and on what scale") == \
         "2-where-j_c-is-measured-and-on-what-scale"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm", ["cb-rlhf", "pebble", "sac-lag"])
+def test_every_metrics_key_of_a_run_is_explained_in_the_tutorial(algorithm):
+    from cbrlhf_core.config import build_config
+    from cbrlhf_core.feedback import SyntheticOracle
+    from cbrlhf_core.trainer import Trainer
+
+    cfg = build_config("test", env="Swimmer", algo=algorithm, seed=0)
+    trainer = Trainer(cfg, SyntheticOracle(cfg.feedback.teacher, seed=cfg.seed))
+    keys = {k for m in trainer.run() for k in m}
+    trainer.close()
+    import fnmatch
+
+    text = (ROOT / "docs" / "tutorial.md").read_text()
+    patterns = [p for p in re.findall(r"`([^`\s]+)`", text) if "*" in p]  # `eval_sampled/*`
+    missing = sorted(k for k in keys if f"`{k}`" not in text
+                     and not any(fnmatch.fnmatchcase(k, p) for p in patterns))
+    assert not missing, f"docs/tutorial.md does not explain {missing}"
