@@ -22,6 +22,7 @@ from cbrlhf_core.checkpoint import open_run_dir
 from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
 from cbrlhf_core.envs import get_task
 from cbrlhf_core.reporting import algorithm_color, algorithm_name, clipped_band, readable_limits
+from services.results import SPREAD, mean_std, t_interval
 from services.run_options import ExperimentOptions, PipelineOptions
 
 # Column order of the paper's Table 1.
@@ -331,31 +332,27 @@ def run_history(run_dir: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    """The mean and the sample std (n - 1) over seeds; one seed has std 0."""
-    a = np.asarray(values, float)
-    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
-
-
 def aggregate(sweep: Sweep, out_dir: Path) -> dict:
-    """table.md and table.csv (final evaluation, mean ± std over seeds) and table.png."""
+    """table.md and table.csv (the final evaluation of the finished runs: mean ± sample std
+    over seeds, 95 % t-intervals, services/results.py) and table.png (their curves)."""
     rows = []
     curves: dict[tuple[str, str], list[list[dict]]] = {}
+    done = final_evaluations(sweep, out_dir)  # the one rule for "final": finished runs only
     for algo, env in itertools.product(sweep.algorithms, sweep.envs):
-        finals = []
+        by_seed = done.get((algo, env), {})
+        finals = [by_seed[seed] for seed in sweep.seeds if seed in by_seed]
         for seed in sweep.seeds:
-            history = run_history(out_dir / run_name(env, algo, seed))
-            evals = [m for m in history if "eval/return" in m]
-            if evals:
-                finals.append(evals[-1])
-                curves.setdefault((algo, env), []).append(evals)
+            if seed in by_seed:
+                curves.setdefault((algo, env), []).append(
+                    [m for m in run_history(out_dir / run_name(env, algo, seed))
+                     if "eval/return" in m])
         if not finals:
             rows.append({"algorithm": algo, "env": env, "seeds": 0})
             continue
         returns = [m["eval/return"] for m in finals]
         violations = [m["eval/violation_rate"] for m in finals]
         ret, viol = mean_std(returns), mean_std(violations)
-        ret_ci, viol_ci = bootstrap_ci(returns), bootstrap_ci(violations)
+        ret_ci, viol_ci = t_interval(returns), t_interval(violations)
         rows.append({"algorithm": algo, "env": env, "seeds": len(finals),
                      "env_steps": finals[0]["env_steps"], "return_mean": ret[0],
                      "return_std": ret[1], "violation_mean": viol[0], "violation_std": viol[1],
@@ -372,8 +369,9 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
     algos = [a for a in PAPER_ORDER if a in sweep.algorithms] + [
         a for a in sweep.algorithms if a not in PAPER_ORDER]
     cell = {(r["algorithm"], r["env"]): r for r in rows}
-    lines = [f"# {sweep.name}: final return / violation rate (mean ± std over "
-             f"{len(sweep.seeds)} seeds)", "",
+    lines = [f"# {sweep.name}: final return / violation rate of the finished runs (mean ± "
+             f"{SPREAD} over up to {len(sweep.seeds)} seeds; seeds counted per cell in "
+             "table.csv, with 95 % t-intervals)", "",
              "| env | " + " | ".join(algos) + " |", "| --- |" + " --- |" * len(algos)]
     for env in sweep.envs:
         parts = []
