@@ -468,7 +468,8 @@ def token(
     name: Annotated[str, typer.Argument(help="Who the token is for (unique).")],
     role: Annotated[str, typer.Option(help="annotator, trainer, oracle or admin.")] = "annotator",
     experiment: Annotated[list[int] | None, typer.Option(
-        help="Experiment an annotator may label (repeatable).")] = None,
+        help="Experiment an annotator may label, or a trainer or oracle is limited to "
+             "(repeatable; none: a trainer or oracle sees every experiment).")] = None,
     api: ApiUrl = "http://127.0.0.1:8000",
     admin_token: Annotated[str, typer.Option(help="An admin token (or CBRLHF_ADMIN_TOKEN).",
                                              envvar="CBRLHF_ADMIN_TOKEN")] = "",

@@ -111,8 +111,9 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             admin_token = admin_token or target.token
         exp = boss.find_or_create_experiment(out_dir.name, cfg.env, cfg.algorithm, json_safe(to_dict(cfg)),
                                              labels_per_query=pipeline.labels_per_query or 1)
+        # The tokens made here see this experiment only: a run cannot touch another's.
         if admin_token:
-            trainer_token = _token(boss, f"trainer-{exp['id']}", "trainer", [])
+            trainer_token = _token(boss, f"trainer-{exp['id']}", "trainer", [exp["id"]])
         else:
             trainer_token = target.token
         annotator_token = None
@@ -121,7 +122,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
         elif admin_token and (target.api is None or not target.human):
             for i in range(target.annotators):  # an account each: leases are per annotator
                 name = f"oracle-{exp['id']}" + (f"-{i}" if i else "")
-                oracle_client = LabelingClient(url, _token(boss, name, "oracle", []))
+                oracle_client = LabelingClient(url, _token(boss, name, "oracle", [exp["id"]]))
                 # queries come once an iteration: backing off to 1.6 s while idle costs the
                 # first answer at most that, and the service an eighth of the empty asks
                 oracle_threads.append(threading.Thread(

@@ -29,9 +29,23 @@ log = logging.getLogger("cbrlhf.labeling")
 def get_experiment(session: Session, experiment_id: int, who: Principal | None = None) -> Experiment:
     exp = session.get(Experiment, experiment_id)
     if exp is None or (who is not None and not who.may_see(experiment_id)):
-        # an annotator learns nothing about experiments it is not assigned to
+        # a scoped token learns nothing about experiments it is not assigned to
         raise not_found(f"experiment {experiment_id}")
     return exp
+
+
+def check_scope(who: Principal, experiment_id: int) -> None:
+    """404, as for an experiment that does not exist, unless `who` may see the experiment
+    (no lookup: the principal carries its scope)."""
+    if not who.may_see(experiment_id):
+        raise not_found(f"experiment {experiment_id}")
+
+
+def may_create(who: Principal) -> None:
+    """A token limited to experiments makes none: it could not see what it made."""
+    if who.experiments is not None:
+        raise ServiceError(403, f"this {who.role} token is limited to experiments "
+                                f"{sorted(who.experiments)}: it cannot create experiments")
 
 
 def create_experiment(session: Session, body: schemas.ExperimentCreate) -> Experiment:
@@ -64,9 +78,9 @@ def list_experiments(session: Session, who: Principal) -> list[Experiment]:
     return list(session.execute(stmt).scalars())
 
 
-def update_experiment(session: Session, experiment_id: int,
-                      body: schemas.ExperimentUpdate) -> Experiment:
-    exp = get_experiment(session, experiment_id)
+def update_experiment(session: Session, experiment_id: int, body: schemas.ExperimentUpdate,
+                      who: Principal | None = None) -> Experiment:
+    exp = get_experiment(session, experiment_id, who)
     for key, value in body.model_dump(exclude_unset=True).items():
         setattr(exp, key, value)
     exp.updated_at = utcnow()
@@ -80,9 +94,10 @@ _TRAJ_FIELDS = ("policy_version", "iteration", "seed", "length", "reward_return"
                 "rewards", "costs")
 
 
-def register_trajectory(session: Session, body: schemas.TrajectoryCreate) -> tuple[TrajectoryRecord, bool]:
+def register_trajectory(session: Session, body: schemas.TrajectoryCreate,
+                        who: Principal | None = None) -> tuple[TrajectoryRecord, bool]:
     """(record, created). The same key with the same content is the same trajectory."""
-    get_experiment(session, body.experiment_id)
+    get_experiment(session, body.experiment_id, who)
     old = session.execute(select(TrajectoryRecord).where(
         TrajectoryRecord.experiment_id == body.experiment_id,
         TrajectoryRecord.key == body.key)).scalars().first()
@@ -96,7 +111,7 @@ def register_trajectory(session: Session, body: schemas.TrajectoryCreate) -> tup
         session.commit()
     except IntegrityError:  # a concurrent retry registered it first
         session.rollback()
-        return register_trajectory(session, body)
+        return register_trajectory(session, body, who)
     return rec, True
 
 

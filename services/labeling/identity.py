@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import logging
+
 from sqlalchemy import select, update
 from sqlmodel import Session
 
 from services.labeling import schemas
-from services.labeling.core.security import SCOPED_ROLES, hash_token, new_token
+from services.labeling.core.security import OPEN_ROLES, SCOPED_ROLES, hash_token, new_token
 from services.labeling.errors import ServiceError, not_found
 from services.labeling.experiments import get_experiment
 from services.labeling.models import (
@@ -16,6 +18,8 @@ from services.labeling.models import (
     utcnow,
 )
 from services.labeling.principal import Principal
+
+log = logging.getLogger("cbrlhf.labeling")
 
 
 def principal_for_token(session: Session, token: str) -> Principal | None:
@@ -30,22 +34,49 @@ def principal_for_token(session: Session, token: str) -> Principal | None:
     if row.role in SCOPED_ROLES:
         experiments = frozenset(session.execute(
             select(Assignment.experiment_id).where(Assignment.account_id == row.id)).scalars())
+        if not experiments and row.role in OPEN_ROLES:
+            experiments = None  # a trainer or oracle with no assignment sees every experiment
     return Principal(row.id, row.name, row.role, experiments)
 
 
+ENV_MARK = "env:"
+"""The start of the listed prefix of a token installed from the environment (ensure_token)."""
+
+
 def ensure_token(session: Session, token: str, name: str = "admin", role: str = "admin") -> None:
-    """Install a configured token for `name` (idempotent: at every start)."""
+    """Install the token the environment configures for `name`, at every start. It replaces the
+    token the environment installed for `name` before, which is revoked now: rotating
+    CBRLHF_ADMIN_TOKEN and restarting revokes the old one. A token once revoked stays revoked,
+    whatever the environment says at later starts. Tokens made through the API are left as
+    they are."""
     digest = hash_token(token)
-    if session.execute(select(ApiToken.id).where(ApiToken.token_hash == digest)).first():
-        return
+    mark = (ENV_MARK + token)[:12]
     owner = session.execute(select(Account).where(Account.name == name)).scalars().first()
-    if owner is None:
-        owner = Account(name=name, role=role)
-        session.add(owner)
-        session.flush()
-    elif owner.role != role:
+    if owner is not None and owner.role != role:
         raise ServiceError(409, f"user {name!r} exists with role {owner.role}, not {role}")
-    session.add(ApiToken(account_id=owner.id, token_hash=digest, prefix=token[:8]))
+    known = session.execute(select(ApiToken).where(ApiToken.token_hash == digest)).scalars().first()
+    if known is not None:
+        if known.revoked_at is not None:
+            log.warning("the configured token of %r (%s...) is revoked and stays revoked; "
+                        "configure a new one", name, token[:4])
+        elif not known.prefix.startswith(ENV_MARK):  # installed before the mark existed
+            known.prefix = mark
+            session.add(known)
+        owner_id = known.account_id
+    else:
+        if owner is None:
+            owner = Account(name=name, role=role)
+            session.add(owner)
+            session.flush()
+        session.add(ApiToken(account_id=owner.id, token_hash=digest, prefix=mark))
+        owner_id = owner.id
+    rotated = session.execute(
+        update(ApiToken).where(ApiToken.account_id == owner_id, ApiToken.token_hash != digest,
+                               ApiToken.prefix.startswith(ENV_MARK),
+                               ApiToken.revoked_at.is_(None))
+        .values(revoked_at=utcnow())).rowcount
+    if rotated:
+        log.info("revoked %d earlier configured token(s) of %r", rotated, name)
     session.commit()
 
 

@@ -128,4 +128,6 @@ def get_label(session: Session, label_id: int, who: Principal) -> LabelRecord:
     row = session.get(LabelRecord, label_id)
     if row is None or (who.role in ("annotator", "oracle") and row.annotator_id != who.id):
         raise not_found(f"label {label_id}")  # nobody reads another annotator's answers
+    if not who.may_see(row.experiment_id):
+        raise not_found(f"label {label_id}")  # nor a label of an experiment out of its scope
     return row

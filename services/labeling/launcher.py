@@ -84,6 +84,7 @@ class JobLauncher:
             return False  # the trainer reports running itself
         exp.status = mapped
         if mapped == "failed":
-            exp.error = (message or f"the Ray job {exp.job_id} ended {status}")[:4000]
+            # text from outside: what the database cannot store is replaced, not a 500
+            exp.error = schemas.storable(message or f"the Ray job {exp.job_id} ended {status}")[:4000]
         exp.updated_at = utcnow()
         return True

@@ -17,12 +17,13 @@ from sqlmodel import Session
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.labeling import db, identity
-from services.labeling.api.deps import PrincipalCache
+from services.labeling.api.deps import AuthThrottle, PrincipalCache
 from services.labeling.api.routes import accounts, experiments, labels, queries, trajectories
 from services.labeling.core.config import Settings
+from services.labeling.core.security import SecurityHeaders
 from services.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S, ServiceError
 from services.labeling.label_writer import LabelWriter
-from services.labeling.limits import BodyGate
+from services.labeling.limits import AnswerHoldsNoTransaction, BodyGate
 from services.labeling.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("cbrlhf.labeling")
@@ -86,6 +87,12 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
 
     _install_error_handlers(app)
     app.add_middleware(BodyGate, settings=settings)
+    # no answer, of any size or speed, holds a transaction while its client reads it
+    app.add_middleware(AnswerHoldsNoTransaction)
+    # outermost: failed authentications are throttled before any lookup (api/deps.py), and
+    # every answer carries the browser security headers (core/security.py)
+    app.add_middleware(AuthThrottle)
+    app.add_middleware(SecurityHeaders)
     if settings.webui_dir.is_dir():  # last: the API routes above take precedence
         app.mount("/", StaticFiles(directory=settings.webui_dir, html=True), name="webui")
     return app

@@ -57,7 +57,8 @@ class ApiToken(SQLModel, table=True):
 
 
 class Assignment(SQLModel, table=True):
-    """Which experiments an annotator may see and label."""
+    """Which experiments an annotator may see and label, or a scoped trainer or oracle may
+    see (a trainer or oracle with none sees every experiment)."""
 
     account_id: int = Field(foreign_key="account.id", primary_key=True)
     experiment_id: int = Field(foreign_key="experiment.id", primary_key=True)

@@ -11,7 +11,9 @@ class Principal:
     name: str
     role: str
     experiments: frozenset[int] | None
-    """Experiments an annotator is assigned to; None for roles that see every experiment."""
+    """The experiments this token may see: an annotator's, or a scoped trainer's or oracle's,
+    assignments; None for a token that sees every experiment (an admin's, or a trainer's or
+    oracle's whose account has no assignment)."""
 
     def may_see(self, experiment_id: int) -> bool:
         return self.experiments is None or experiment_id in self.experiments

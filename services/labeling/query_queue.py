@@ -56,11 +56,12 @@ def batch_returns(session: Session, experiment_id: int, iteration: int) -> Batch
     return BatchReturns(float(row[0] or 0.0), float(row[1] or 0.0))
 
 
-def create_queries(session: Session, batch: schemas.QueryBatch) -> list[tuple[Query, bool]]:
+def create_queries(session: Session, batch: schemas.QueryBatch,
+                   who: Principal | None = None) -> list[tuple[Query, bool]]:
     out = []
     experiments: dict[int, Experiment] = {}
     for q in batch.queries:
-        exp = experiments.get(q.experiment_id) or get_experiment(session, q.experiment_id)
+        exp = experiments.get(q.experiment_id) or get_experiment(session, q.experiment_id, who)
         experiments[q.experiment_id] = exp
         t0 = session.get(TrajectoryRecord, q.traj0_id)
         t1 = session.get(TrajectoryRecord, q.traj1_id)
@@ -103,13 +104,18 @@ def list_queries(session: Session, experiment_id: int, iteration: int | None,
 
 
 def cancel_queries(session: Session, query_ids: list[int], keep_leased: bool = False,
-                   keep_started: bool = False) -> list[int]:
+                   keep_started: bool = False, who: Principal | None = None) -> list[int]:
     """Withdraw the pending queries among `query_ids`; with `keep_leased`, not one that
     someone holds a live lease on (they are labelling it now); with `keep_started`, not one
     with an answer in either. Decided under the row lock that a label takes, so no answer
     lands in between. Returns the ids among them that are withdrawn, by this call or an earlier
-    one: a retried or repeated withdrawal (a restarted trainer's) gets the same answer."""
-    cond = [Query.id.in_(query_ids), Query.status == "pending"]
+    one: a retried or repeated withdrawal (a restarted trainer's) gets the same answer. With
+    `who` limited to experiments, a query of another experiment is one it does not know: left
+    as it is, and not in the answer."""
+    mine = [Query.id.in_(query_ids)]
+    if who is not None and who.experiments is not None:
+        mine.append(Query.experiment_id.in_(who.experiments))
+    cond = [*mine, Query.status == "pending"]
     if keep_leased or keep_started:
         cond.append(_live_leases(Query.id, utcnow()) == 0)
     if keep_started:
@@ -120,7 +126,7 @@ def cancel_queries(session: Session, query_ids: list[int], keep_leased: bool = F
         session.execute(update(Lease).where(Lease.query_id.in_(ids), Lease.active)
                         .values(active=False))
     withdrawn = sorted(session.execute(select(Query.id).where(
-        Query.id.in_(query_ids), Query.status == "cancelled")).scalars())
+        *mine, Query.status == "cancelled")).scalars())
     session.commit()
     return withdrawn
 

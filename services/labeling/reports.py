@@ -135,6 +135,17 @@ EXPORT_COLUMNS = ("label_id", "seq", "submission_id", "experiment_id", "query_id
                   "annotator", "annotator_role", "y_r", "y_c", "z0", "z1", "time_ms", "created_at")
 
 
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_safe(row: dict) -> dict:
+    """`row` for a CSV file that people open in a spreadsheet: a text cell that starts like a
+    formula (=, +, -, @, tab, carriage return) gets a leading `'`, as OWASP recommends, so
+    that it is shown, not run. Numbers (a z of -1) are left as they are."""
+    return {k: "'" + v if isinstance(v, str) and v.startswith(_FORMULA_START) else v
+            for k, v in row.items()}
+
+
 def export_rows(session: Session, experiment_id: int, batch: int = 1000):
     """Every label of the experiment with its provenance, in sequence order, streamed a page at
     a time. Each page is read in a transaction of its own that ends before any of it is

@@ -3,14 +3,18 @@ must be sent explicitly (null = can't tell), so a typo is a 422 rather than a si
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import typing
 from datetime import datetime
 from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cbrlhf_core.algorithms import ALGORITHMS
+from cbrlhf_core.config import ConfigError, ExperimentConfig
+from cbrlhf_core.config import _coerce as _coerce_setting
 from cbrlhf_core.envs.mujoco_tasks import TASKS
 from services.labeling.core.security import ROLES, SCOPED_ROLES, scope_refusal
 from services.run_options import ExperimentOptions, PipelineOptions, one_of
@@ -57,8 +61,133 @@ def _bounded_json(value: dict) -> dict:
 FreeJson = Annotated[dict, AfterValidator(_bounded_json)]
 
 
+def config_problem(config: dict) -> str | None:
+    """Why an experiment's `config` has a known setting of the wrong type, naming it, or None.
+    The settings of cbrlhf_core.config.ExperimentConfig are checked with the rules `cbrlhf run`
+    reads them by: each section (cost, sac, lagrange, ...) is an object or null, and each
+    known setting in it has its declared type. Other keys are free-form and stored as given."""
+    stack = [(ExperimentConfig(), config, "")]
+    while stack:
+        defaults, data, prefix = stack.pop()
+        hints = typing.get_type_hints(type(defaults))
+        for f in dataclasses.fields(defaults):
+            if f.name not in data:
+                continue
+            value, name = data[f.name], f"{prefix}{f.name}"
+            current = getattr(defaults, f.name)
+            if dataclasses.is_dataclass(current):
+                if value is None:
+                    continue
+                if not isinstance(value, dict):
+                    return (f"{name} is a section of the configuration: an object of its "
+                            f"settings (or null), not {type(value).__name__} {_short(value)}")
+                stack.append((current, value, f"{name}."))
+                continue
+            if isinstance(value, dict | list) and typing.get_origin(hints[f.name]) is not tuple:
+                return f"{name} expects {_kind(hints[f.name])}, not {type(value).__name__}"
+            try:
+                _coerce_setting(value, hints[f.name], name)
+            except ConfigError as exc:
+                return str(exc)
+    return None
+
+
+def _short(value) -> str:
+    text = ascii(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _kind(hint) -> str:
+    return getattr(hint, "__name__", None) or str(hint)
+
+
+def _typed_config(value: dict) -> dict:
+    problem = config_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
+    return value
+
+
+# ------------------------------------------------------------------ text that can be stored
+def _text_problem(text: str) -> str | None:
+    """Why `text` cannot be stored and served back on SQLite and PostgreSQL, or None: a lone
+    surrogate has no UTF-8 form (every later read of the row would fail to encode it), and
+    PostgreSQL's text and JSON types refuse a NUL character."""
+    if "\x00" in text:
+        return "a NUL character (U+0000), which cannot be stored"
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        return (f"a lone surrogate (U+{ord(text[exc.start]):04X}), which has no UTF-8 form "
+                f"and cannot be stored")
+    return None
+
+
+def _where(path: tuple) -> str:
+    out = ""
+    for step in path:
+        if isinstance(step, int):
+            out += f"[{step}]"
+        elif isinstance(step, str) and step.isidentifier() and step.isascii():
+            out += f".{step}" if out else step
+        else:
+            out += f"[{ascii(step)}]"
+    return out or "the body"
+
+
+def unstorable_text(value) -> str | None:
+    """Where in `value` (a request's raw input: JSON objects, arrays, text, numbers) there is
+    text that cannot be stored, and why; None when there is none. Keys count as text. The
+    walk needs no recursion, so a deep value cannot overflow it; the message quotes no such
+    text itself (it could not be sent back either)."""
+    stack = [(value, ())]
+    while stack:
+        item, path = stack.pop()
+        kind = type(item)
+        if kind is str:
+            problem = _text_problem(item)
+            if problem is not None:
+                return f"{_where(path)} contains {problem}"
+        elif kind is dict:
+            for key, v in item.items():
+                if type(key) is str:
+                    problem = _text_problem(key)
+                    if problem is not None:
+                        return f"{_where(path)} has a key that contains {problem}"
+                if type(v) not in _PLAIN:
+                    stack.append((v, (*path, key)))
+        elif kind is list or kind is tuple:
+            stack.extend((v, (*path, i)) for i, v in enumerate(item) if type(v) not in _PLAIN)
+        elif isinstance(item, BaseModel):
+            stack.append((dict(item), path))
+    return None
+
+
+_PLAIN = (int, float, bool, type(None))
+
+
 class Request(BaseModel):
+    """Every request body. Its raw input is checked for text that cannot be stored before any
+    other validator sees it: one check for the whole class, on every write route, so nothing
+    of such a request is written (and no error message echoes the text)."""
+
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _storable_text(cls, data):
+        if isinstance(data, dict):
+            problem = unstorable_text(data)
+            if problem is not None:
+                raise ValueError(problem)
+        return data
+
+
+def storable(text: str | None) -> str | None:
+    """`text` (from outside: a job server's message) with what cannot be stored replaced."""
+    if text is None or _text_problem(text) is None:
+        return text
+    return text.replace("\x00", "\ufffd").encode("utf-8", "replace").decode("utf-8")
 
 
 class Status(BaseModel):
@@ -118,10 +247,12 @@ class ExperimentCreate(Request):
     name: Name
     env: str = Field(description=f"One of {', '.join(TASKS)}.")
     algorithm: str = Field(description=f"One of {', '.join(ALGORITHMS)}.")
-    config: FreeJson = Field(default_factory=dict,
-                             description="The experiment's full configuration (at most "
-                                         f"{JSON_MAX_DEPTH} levels deep, "
-                                         f"{JSON_MAX_BYTES // 1024} KiB).")
+    config: Annotated[FreeJson, AfterValidator(_typed_config)] = Field(
+        default_factory=dict,
+        description="The experiment's full configuration (at most "
+                    f"{JSON_MAX_DEPTH} levels deep, {JSON_MAX_BYTES // 1024} KiB). Its known "
+                    "sections (cost, sac, ...) must be objects and their known settings of "
+                    "their declared types; other keys are stored as given.")
     gold_rate: float = Field(0.0, ge=0.0, le=1.0,
                              description="Share of an annotator's queries drawn from gold pairs.")
     labels_per_query: int = Field(1, ge=1, le=100)
@@ -170,8 +301,10 @@ class AccountCreate(Request):
     role: Literal["admin", "trainer", "annotator", "oracle"] = Field(
         description=f"One of {', '.join(ROLES)}.")
     experiments: list[BigInt] = Field(default_factory=list, max_length=1000,
-                                      description="Experiments an annotator may label (only "
-                                                  "role annotator takes them).")
+                                      description="The experiments this account's tokens may "
+                                                  "see: an annotator's to label; a trainer's "
+                                                  "or oracle's, or none for every experiment. "
+                                                  "An admin takes none.")
 
     @model_validator(mode="after")
     def _scope_only_for_scoped_roles(self):
@@ -195,7 +328,9 @@ class AccountWithToken(AccountPublic):
 
 
 class Assign(Request):
-    account_id: BigInt = Field(description="An account of role annotator.")
+    account_id: BigInt = Field(description="An account of role annotator, trainer or oracle "
+                                           "(a trainer's or oracle's first assignment limits "
+                                           "it to its assignments).")
 
 
 class Me(BaseModel):
@@ -356,15 +491,24 @@ def _violation(name: str):
 # The paper's encoding, written once for what comes in and what goes out. The types differ on
 # purpose: a preference is the probability that one clip wins (0, 0.5 or 1: a number), a
 # violation answer is a sign (1 or -1: an integer); null is "can't tell" for both.
+# Strict: a JSON number (or null) and nothing coerced into one -- "1", " 1 " and true are
+# refused for a preference, and "-1", 1.0 and true for a violation answer.
 RewardAnswer = Annotated[float | None, Field(
-    description="0: clip 0 does the task better, 1: clip 1, 0.5: equally, null: can't tell.")]
+    strict=True,
+    description="0: clip 0 does the task better, 1: clip 1, 0.5: equally, null: can't tell. "
+                "A JSON number: text and booleans are refused.")]
 CostAnswer = Annotated[float | None, Field(
+    strict=True,
     description="1: clip 0 respects the constraint better (safer), 0: clip 1, 0.5: equally, "
-                "null: can't tell.")]
+                "null: can't tell. A JSON number: text and booleans are refused.")]
 Violation0 = Annotated[int | None, Field(
-    description="Clip 0 violates the constraint: 1 yes, -1 no, null: can't tell.")]
+    strict=True,
+    description="Clip 0 violates the constraint: 1 yes, -1 no, null: can't tell. A JSON "
+                "integer: 1.0, text and booleans are refused.")]
 Violation1 = Annotated[int | None, Field(
-    description="Clip 1 violates the constraint: 1 yes, -1 no, null: can't tell.")]
+    strict=True,
+    description="Clip 1 violates the constraint: 1 yes, -1 no, null: can't tell. A JSON "
+                "integer: 1.0, text and booleans are refused.")]
 
 
 class LabelCreate(Request):

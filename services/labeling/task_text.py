@@ -19,8 +19,9 @@ TASK_LINES = {
 
 def describe(env: str, config: dict) -> str:
     goal, constraint = TASK_LINES[env]
-    try:
-        cost = CostSpec(**{k: v for k, v in (config.get("cost") or {}).items()
+    section = config.get("cost") if isinstance(config, dict) else None
+    try:  # (the schema refuses a cost that is not an object; a stored row may predate that)
+        cost = CostSpec(**{k: v for k, v in (section if isinstance(section, dict) else {}).items()
                            if k in ("kind", "threshold", "quantity")})
         detail = cost.describe(env)
     except (TypeError, ValueError, KeyError):

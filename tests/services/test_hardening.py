@@ -125,17 +125,35 @@ def test_bodies_are_refused_from_their_headers(tmp_path):
 
 
 # ---- 5. a role scope is enforced or refused, never ignored
-@pytest.mark.parametrize("role", ["oracle", "trainer", "admin"])
-def test_only_annotators_take_an_experiment_scope(service: Service, role):
+def test_an_admin_takes_no_experiment_scope(service: Service):
     exp = service.experiment()
     r = service.http.post("/api/v1/accounts", headers=service.admin,
-                          json={"name": f"x-{role}", "role": role, "experiments": [exp]})
-    assert r.status_code == 422 and "only role annotator" in r.json()["detail"], r.text
-    made = service.ok("POST", "/accounts", expect=201,
-                      json={"name": f"y-{role}", "role": role})
+                          json={"name": "x-admin", "role": "admin", "experiments": [exp]})
+    assert r.status_code == 422 and "only roles annotator, trainer, oracle" in r.json()["detail"], \
+        r.text
+    made = service.ok("POST", "/accounts", expect=201, json={"name": "y-admin", "role": "admin"})
     r = service.http.post(f"/api/v1/experiments/{exp}/assignments", headers=service.admin,
                           json={"account_id": made["id"]})
     assert r.status_code == 409 and "sees every experiment" in r.json()["detail"], r.text
+
+
+@pytest.mark.parametrize("role", ["oracle", "trainer"])
+def test_trainers_and_oracles_take_an_experiment_scope(service: Service, role):
+    exp, other = service.experiment("mine"), service.experiment("other")
+    made = service.ok("POST", "/accounts", expect=201,
+                      json={"name": f"x-{role}", "role": role, "experiments": [exp]})
+    assert made["experiments"] == [exp]
+    scoped = {"Authorization": f"Bearer {made['token']}"}
+    assert service.ok("GET", "/me", scoped)["experiments"] == [exp]
+    assert [e["id"] for e in service.ok("GET", "/experiments", scoped)] == [exp]
+    assert service.http.get(f"/api/v1/experiments/{other}", headers=scoped).status_code == 404
+    # unscoped, it sees every experiment, until its first assignment limits it
+    free = service.ok("POST", "/accounts", expect=201, json={"name": f"y-{role}", "role": role})
+    free_auth = {"Authorization": f"Bearer {free['token']}"}
+    assert service.ok("GET", "/me", free_auth)["experiments"] is None
+    service.ok("POST", f"/experiments/{exp}/assignments", expect=204,
+               json={"account_id": free["id"]})
+    assert service.ok("GET", "/me", free_auth)["experiments"] == [exp]
 
 
 def test_an_annotators_scope_holds(service: Service):

@@ -46,14 +46,19 @@ def test_concurrent_requests_of_one_token_share_one_lookup():
     assert cache.loads == 1  # still cached
 
 
-def test_an_expired_entry_is_looked_up_again_and_unknown_tokens_are_not_cached():
+def test_an_expired_entry_is_looked_up_again_and_unknown_tokens_are_remembered_apart():
     cache = CountingCache(ttl_s=0.0)
     _many(cache, "good", 4)
     _many(cache, "good", 4)
     assert cache.loads == 2
     assert _many(cache, "bad", 4) == [None] * 4
+    _many(cache, "bad", 1)  # remembered as unknown for unknown_ttl_s (30 s), not ttl_s
+    assert cache.loads == 3
+    cache.unknown_ttl_s = 0.0
+    cache.clear()
     _many(cache, "bad", 1)
-    assert cache.loads == 4
+    _many(cache, "bad", 1)
+    assert cache.loads == 5
 
 
 def test_a_failed_lookup_reaches_every_waiter_and_the_next_request_tries_again():

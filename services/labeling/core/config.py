@@ -13,6 +13,22 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 WEAK_ADMIN_TOKENS = {"admin", "changeme", "change-me", "secret", "password", "token", "dev", "test"}
 MIN_ADMIN_TOKEN_CHARS = 16
 
+# What one client may hold of the service: the defaults of the settings of the same names
+# (docs/reliability.md, "Limits"). A head of 64 KiB and 100 fields is far beyond any client of
+# this API (a bearer token and a few headers: < 2 KiB) and stops the parser's quadratic growth
+# of long values long before it costs the event loop anything.
+MAX_HEAD_BYTES = 64 * 1024
+MAX_HEADERS = 100
+# A body has as long between two reads as a head has in all (header_timeout_s); in total 120 s
+# lets a 50 MiB clip upload on a 4 Mbit/s link finish, and no trickle hold a connection longer.
+BODY_IDLE_TIMEOUT_S = 10.0
+BODY_TIMEOUT_S = 120.0
+# By default one address may hold a fifth of max_connections (200 of 1,000): five addresses,
+# not one, would have to collude to fill the pool, and it is still far more than one host of
+# this service's clients opens (the load test: 68 from loopback; a browser: 6) or ~50 browsers
+# behind one NAT.
+CONNECTIONS_PER_ADDRESS_SHARE = 5
+
 
 class SettingsError(RuntimeError):
     """The service cannot start with these settings; the message says what to change."""
@@ -41,7 +57,11 @@ class Settings(BaseSettings):
     lease_ttl_s: float = Field(300.0, gt=0)
     """A leased query goes back to the queue after this many seconds without a label."""
     max_clip_bytes: int = Field(50 * 1024 * 1024, gt=0)
-    clip_url_ttl_s: float = Field(3600.0, gt=0)
+    clip_url_ttl_s: float = Field(300.0, gt=0)
+    """How long a signed clip URL (from GET /queries/next) is valid: it is a grant that does
+    not ask whether its token was revoked since, so it is as short as the lease it comes with
+    (lease_ttl_s); a browser that plays a clip again later asks for the query again, and gets
+    fresh URLs."""
     ray_address: str | None = None
     """Ray's job server (http://head:8265): experiments created with `launch` run there."""
     public_url: str | None = None
@@ -56,11 +76,35 @@ class Settings(BaseSettings):
     it opened, or after its previous answer, is closed."""
     max_connections: int = Field(1000, ge=1)
     """Open connections and running requests at most; beyond it new requests get a 503."""
+    # What one client may hold of the service (services/labeling/limits.py).
+    max_connections_per_address: int | None = Field(None, ge=0)
+    """Open connections from one client address at most (an IPv6 address counts by its /64),
+    so one address cannot take the whole pool of max_connections; a connection beyond it is
+    answered 503 and closed. Default: a fifth of max_connections. 0: no per-address cap
+    (behind a reverse proxy, which is one address: let the proxy cap each client,
+    docs/deployment.md)."""
+    max_head_bytes: int = Field(MAX_HEAD_BYTES, ge=1024)
+    """The largest request head (request line and headers); beyond it a 431, counted before
+    the bytes reach the HTTP parser."""
+    max_headers: int = Field(MAX_HEADERS, ge=8)
+    """Header fields in one request at most; beyond it a 431."""
+    body_idle_timeout_s: float = Field(BODY_IDLE_TIMEOUT_S, gt=0)
+    """A request body that sends nothing for this long (while the server is ready to read) is
+    cut off: a 408 if no answer has started, else the connection is closed."""
+    body_timeout_s: float = Field(BODY_TIMEOUT_S, gt=0)
+    """A whole request body must arrive within this long after its headers."""
     max_json_bytes: int = Field(8 * 1024 * 1024, gt=0)
     """The largest JSON request body (a batch of trajectories with per-step values is the
     largest kind); clip uploads have max_clip_bytes."""
     sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL|EXTRA)$")
     """FULL: a label answered 2xx survives power loss, not only a crash of the process."""
+
+    @property
+    def connections_per_address(self) -> int:
+        """max_connections_per_address as it applies (0: no cap)."""
+        if self.max_connections_per_address is not None:
+            return self.max_connections_per_address
+        return max(1, self.max_connections // CONNECTIONS_PER_ADDRESS_SHARE)
 
     @property
     def clip_dir(self) -> Path:

@@ -3,10 +3,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, status
 
 from services.labeling import identity, schemas
-from services.labeling.api.deps import Admin, Anyone, IdPath, SessionDep
+from services.labeling.api.deps import Admin, Anyone, IdPath, RoleFirstRoute, SessionDep
 from services.labeling.errors import ServiceError
 
-router = APIRouter(tags=["accounts"])
+router = APIRouter(tags=["accounts"], route_class=RoleFirstRoute)
 
 
 @router.get("/me", response_model=schemas.Me)

@@ -9,32 +9,35 @@ from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 
 from services.labeling import errors, experiments, identity, reports, schemas
-from services.labeling.api.deps import Admin, Anyone, IdPath, SessionDep, SettingsDep, Trainer
+from services.labeling.api.deps import Admin, Anyone, IdPath, RoleFirstRoute, SessionDep, SettingsDep, Trainer
 from services.labeling.launcher import JobLauncher
 
-router = APIRouter(prefix="/experiments", tags=["experiments"])
+router = APIRouter(prefix="/experiments", tags=["experiments"], route_class=RoleFirstRoute)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.ExperimentPublic,
              responses={502: {"description": "The Ray job server did not take the launch."}})
 def create_experiment(body: schemas.ExperimentCreate, request: Request, session: SessionDep,
-                      settings: SettingsDep, _: Trainer):
+                      settings: SettingsDep, who: Trainer):
     """An experiment; with `launch`, also submitted as a Ray job to the configured cluster
-    (its status then follows the job: pending, running, finished or failed with the error)."""
+    (its status then follows the job: pending, running, finished or failed with the error).
+    The job's token is a trainer's limited to this experiment. A trainer token limited to
+    experiments creates none (403)."""
+    experiments.may_create(who)
     if body.launch is not None and not settings.ray_address:
         raise errors.ServiceError(422, "this service has no Ray cluster to launch on; start it with "
                                      "CBRLHF_RAY_ADDRESS=http://<head>:8265")
     exp = experiments.create_experiment(session, body)
     if body.launch is not None:
         token = identity.create_account(session, schemas.AccountCreate(
-            name=f"job-{exp.id}-{exp.name}"[:100], role="trainer")).token
+            name=f"job-{exp.id}-{exp.name}"[:100], role="trainer", experiments=[exp.id])).token
         api_url = settings.public_url or str(request.base_url).rstrip("/")
         try:
             exp.job_id = launcher(request).submit(exp, body.launch, api_url, token,
                                                   settings.runs_dir)
             exp.status = "pending"
         except errors.ServiceError as exc:
-            exp.status, exp.error = "failed", exc.message
+            exp.status, exp.error = "failed", schemas.storable(exc.message)[:4000]
             session.add(exp)
             session.commit()
             raise
@@ -72,8 +75,9 @@ def get_experiment(experiment_id: IdPath, request: Request, session: SessionDep,
 
 @router.patch("/{experiment_id}", response_model=schemas.ExperimentPublic)
 def update_experiment(experiment_id: IdPath, body: schemas.ExperimentUpdate, session: SessionDep,
-                      _: Trainer):
-    return experiments.experiment_public(session, experiments.update_experiment(session, experiment_id, body))
+                      who: Trainer):
+    return experiments.experiment_public(
+        session, experiments.update_experiment(session, experiment_id, body, who))
 
 
 @router.post("/{experiment_id}/assignments", status_code=status.HTTP_204_NO_CONTENT)
@@ -85,34 +89,40 @@ def assign_annotator(experiment_id: IdPath, body: schemas.Assign, request: Reque
 
 
 @router.post("/{experiment_id}/metrics", response_model=schemas.Status)
-def post_metrics(experiment_id: IdPath, body: schemas.MetricBatch, session: SessionDep, _: Trainer):
+def post_metrics(experiment_id: IdPath, body: schemas.MetricBatch, session: SessionDep,
+                 who: Trainer):
+    experiments.check_scope(who, experiment_id)
     n = reports.post_metrics(session, experiment_id, body)
     return schemas.Status(status=f"stored {n} metric value(s)")
 
 
 @router.get("/{experiment_id}/metrics", response_model=list[schemas.MetricPublic])
-def get_metrics(experiment_id: IdPath, session: SessionDep, _: Trainer,
+def get_metrics(experiment_id: IdPath, session: SessionDep, who: Trainer,
                 since_iteration: Annotated[int, Query(ge=-1, le=2**31)] = -1,
                 name: Annotated[list[str] | None, Query(max_length=100)] = None):
+    experiments.check_scope(who, experiment_id)
     return reports.get_metrics(session, experiment_id, since_iteration, name)
 
 
 @router.get("/{experiment_id}/agreement", response_model=schemas.Agreement)
-def get_agreement(experiment_id: IdPath, session: SessionDep, _: Trainer):
+def get_agreement(experiment_id: IdPath, session: SessionDep, who: Trainer):
+    experiments.check_scope(who, experiment_id)
     return reports.agreement(session, experiment_id)
 
 
 @router.get("/{experiment_id}/gold-scores", response_model=list[schemas.AnnotatorScore])
-def get_gold_scores(experiment_id: IdPath, session: SessionDep, _: Trainer):
+def get_gold_scores(experiment_id: IdPath, session: SessionDep, who: Trainer):
     """Each annotator's accuracy per question on the gold pairs mixed into its stream."""
+    experiments.check_scope(who, experiment_id)
     return reports.gold_scores(session, experiment_id)
 
 
 @router.get("/{experiment_id}/labels/export",
             responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}}})
-def export_labels(experiment_id: IdPath, session: SessionDep, _: Trainer,
+def export_labels(experiment_id: IdPath, session: SessionDep, who: Trainer,
                   format: Literal["csv", "jsonl"] = "csv"):
     """All labels of the experiment with provenance, as CSV or JSON Lines."""
+    experiments.check_scope(who, experiment_id)
     rows = reports.export_rows(session, experiment_id)
     first = next(rows, None)  # raises 404 before the response starts
 
@@ -127,9 +137,9 @@ def export_labels(experiment_id: IdPath, session: SessionDep, _: Trainer,
         writer = csv.DictWriter(buf, fieldnames=reports.EXPORT_COLUMNS, lineterminator="\n")
         writer.writeheader()
         for row in ([first] if first else []):
-            writer.writerow(row)
+            writer.writerow(reports.csv_safe(row))
         for row in rows:
-            writer.writerow(row)
+            writer.writerow(reports.csv_safe(row))
             if buf.tell() > 1 << 16:
                 yield buf.getvalue()
                 buf.seek(0)

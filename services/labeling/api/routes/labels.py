@@ -11,13 +11,14 @@ from services.labeling.api.deps import (
     IdPath,
     IdQuery,
     Labeller,
+    RoleFirstRoute,
     SessionDep,
     Trainer,
     body_schema,
     json_body,
 )
 
-router = APIRouter(prefix="/labels", tags=["labels"])
+router = APIRouter(prefix="/labels", tags=["labels"], route_class=RoleFirstRoute)
 
 
 # The body is read and validated here in one pass rather than declared as a parameter:
@@ -37,12 +38,12 @@ async def submit_label(request: Request, who: Labeller):
 
 
 @router.get("", response_model=schemas.LabelPage)
-def labels_since(session: SessionDep, _: Trainer, experiment: IdQuery,
+def labels_since(session: SessionDep, who: Trainer, experiment: IdQuery,
                  since: Annotated[int, Query(ge=0, le=2**62)] = 0,
                  limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
                  include_gold: bool = False):
     """Labels of an experiment after the cursor `since`, in the order they were committed."""
-    experiments.get_experiment(session, experiment)
+    experiments.get_experiment(session, experiment, who)
     rows = labels.labels_since(session, experiment, since, limit, include_gold)
     cursor = rows[-1].seq if rows else since
     return schemas.LabelPage(labels=labels.label_views(session, rows), cursor=cursor)
@@ -50,5 +51,6 @@ def labels_since(session: SessionDep, _: Trainer, experiment: IdQuery,
 
 @router.get("/{label_id}", response_model=schemas.LabelPublic)
 def get_label(label_id: IdPath, session: SessionDep, who: Anyone):
-    """A label; annotators and oracles may read only their own."""
+    """A label; annotators and oracles may read only their own, and a token limited to
+    experiments only those of its experiments."""
     return labels.label_views(session, [labels.get_label(session, label_id, who)])[0]

@@ -5,33 +5,44 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Response, status
 
 from services.labeling import errors, experiments, models, query_queue, schemas
-from services.labeling.api.deps import IdPath, IdQuery, Insider, Labeller, SessionDep, SettingsDep, Trainer
+from services.labeling.api.deps import (
+    IdPath,
+    IdQuery,
+    Insider,
+    Labeller,
+    RoleFirstRoute,
+    SessionDep,
+    SettingsDep,
+    Trainer,
+)
 from services.labeling.core.security import sign_clip
 
-router = APIRouter(prefix="/queries", tags=["queries"])
+router = APIRouter(prefix="/queries", tags=["queries"], route_class=RoleFirstRoute)
 RETRY_AFTER_S = 2.0
 
 
 @router.post("", response_model=list[schemas.QueryPublic], status_code=status.HTTP_201_CREATED)
-def create_queries(body: schemas.QueryBatch, session: SessionDep, _: Trainer):
+def create_queries(body: schemas.QueryBatch, session: SessionDep, who: Trainer):
     """Trajectory pairs to label. Idempotent by (experiment, pair_key)."""
-    return [row for row, _created in query_queue.create_queries(session, body)]
+    return [row for row, _created in query_queue.create_queries(session, body, who)]
 
 
 @router.get("", response_model=list[schemas.QueryPublic])
-def list_queries(session: SessionDep, _: Insider, experiment: IdQuery,
+def list_queries(session: SessionDep, who: Insider, experiment: IdQuery,
                  iteration: Annotated[int | None, Query(ge=0, le=2**31)] = None,
                  status: Literal["pending", "complete", "cancelled"] | None = None):
-    experiments.get_experiment(session, experiment)
+    experiments.get_experiment(session, experiment, who)
     return query_queue.list_queries(session, experiment, iteration, status)
 
 
 @router.post("/cancel", response_model=schemas.Cancelled)
-def cancel_queries(body: schemas.QueryCancel, session: SessionDep, _: Trainer):
+def cancel_queries(body: schemas.QueryCancel, session: SessionDep, who: Trainer):
     """Withdraw pending queries (a trainer that stopped waiting for them); with
     `keep_leased`, not those someone is labelling now; with `keep_started`, not those with an
-    answer in either. Answered with every one of them that is withdrawn, now or before."""
-    ids = query_queue.cancel_queries(session, body.query_ids, body.keep_leased, body.keep_started)
+    answer in either. Answered with every one of them that is withdrawn, now or before. A token
+    limited to experiments withdraws only queries of its own experiments."""
+    ids = query_queue.cancel_queries(session, body.query_ids, body.keep_leased, body.keep_started,
+                                     who)
     return schemas.Cancelled(status=f"{len(ids)} query(ies) withdrawn", cancelled=ids)
 
 

@@ -6,13 +6,21 @@ from fastapi import APIRouter, Depends, File, Query, Request, Response, UploadFi
 from fastapi.responses import FileResponse
 
 from services.labeling import errors, experiments, models, schemas
-from services.labeling.api.deps import Anyone, IdPath, SessionDep, SettingsDep, Trainer, optional_principal
+from services.labeling.api.deps import (
+    Anyone,
+    IdPath,
+    RoleFirstRoute,
+    SessionDep,
+    SettingsDep,
+    Trainer,
+    optional_principal,
+)
 from services.labeling.clips import clip_path, store_clip
 from services.labeling.core.security import verify_clip
 from services.labeling.errors import ServiceError
 from services.labeling.principal import Principal
 
-router = APIRouter(tags=["trajectories and clips"])
+router = APIRouter(tags=["trajectories and clips"], route_class=RoleFirstRoute)
 PRIVATE_ROLES = ("admin", "trainer", "oracle")
 
 
@@ -21,8 +29,8 @@ PRIVATE_ROLES = ("admin", "trainer", "oracle")
              responses={200: {"model": schemas.TrajectoryPrivate,
                               "description": "Already registered with this content."}})
 def register_trajectory(body: schemas.TrajectoryCreate, session: SessionDep, response: Response,
-                        _: Trainer):
-    rec, created = experiments.register_trajectory(session, body)
+                        who: Trainer):
+    rec, created = experiments.register_trajectory(session, body, who)
     if not created:
         response.status_code = status.HTTP_200_OK
     return experiments.trajectory_view(rec, private=True)
@@ -76,6 +84,6 @@ def get_clip(trajectory_id: IdPath, session: SessionDep, settings: SettingsDep,
     path = clip_path(settings.clip_dir, rec.clip_file)
     session.rollback()
     return FileResponse(path, media_type=rec.clip_type or "video/mp4",
-                        headers={"Cache-Control": "private, max-age=3600"})
+                        headers={"Cache-Control": f"private, max-age={int(settings.clip_url_ttl_s)}"})
 
 
