@@ -29,14 +29,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import machine  # bench/machine.py, beside this script
 import numpy as np
+
+from runs import train as train_run  # bench/runs.py
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "medium"
@@ -101,23 +101,10 @@ def iterations() -> int:
 
 def one_run(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag",
             overrides: list[str] | None = None) -> str:
+    """One resumable `cbrlhf train` (bench/runs.py) of the variant's settings."""
     path = run_path(out, variant, env, seed, algorithm)
-    done = history(path)
-    if done and done[-1]["iteration"] >= iterations():
-        return f"{variant}/{path.name}: finished before"
-    if done and not (path / "checkpoint.pt").exists():  # a partial run without its checkpoint
-        (path / "metrics.jsonl").unlink()  # (e.g. a fresh clone) starts over
-    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", algorithm,
-           "--preset", PRESET, "--seed", str(seed), "--out", str(path), "--quiet"]
-    for item in COMMON + (VARIANTS[variant] if overrides is None else overrides):
-        cmd += ["--set", item]
-    if (path / "checkpoint.pt").exists():
-        cmd.append("--resume")
-    path.mkdir(parents=True, exist_ok=True)
-    with open(path / "train.log", "a") as log:
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
-    return f"{variant}/{path.name}: {'finished' if rc == 0 else f'failed (exit {rc})'}"
+    own = VARIANTS[variant] if overrides is None else overrides
+    return f"{variant}/" + train_run(path, PRESET, env, algorithm, seed, COMMON + own)
 
 
 def finished(out: Path, variant: str, env: str, seed: int,

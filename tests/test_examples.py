@@ -23,6 +23,16 @@ def _run(*args, cwd=ROOT):
     return out.stdout
 
 
+def _cbrlhf(command: str, *args: str) -> None:
+    """`cbrlhf <command>` at the test preset with the custom cost of examples/custom_cost.py,
+    from the repository root (where the plugin module is found)."""
+    out = subprocess.run(
+        [str(BIN / "cbrlhf"), command, *args, "--preset", "test", "--quiet",
+         "--set", "plugins=examples.custom_cost", "--set", "cost.kind=speed-limit"],
+        capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
 @pytest.mark.slow
 def test_train_and_plot_trains_and_draws_its_curves(tmp_path):
     out = _run("examples/train_and_plot.py", "--preset", "test", "--out", str(tmp_path))
@@ -49,12 +59,7 @@ def test_a_custom_query_strategy_chooses_the_labelled_pairs():
 
 @pytest.mark.slow
 def test_plugins_reach_the_command_line(tmp_path):
-    out = subprocess.run(
-        [str(BIN / "cbrlhf"), "train", "--env", "Swimmer", "--algorithm", "sac-lag",
-         "--preset", "test", "--out", str(tmp_path / "run"), "--quiet",
-         "--set", "plugins=examples.custom_cost", "--set", "cost.kind=speed-limit"],
-        capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
+    _cbrlhf("train", "--env", "Swimmer", "--algorithm", "sac-lag", "--out", str(tmp_path / "run"))
     assert "kind: speed-limit" in (tmp_path / "run" / "config.yaml").read_text()
 
 
@@ -62,12 +67,7 @@ def test_plugins_reach_the_command_line(tmp_path):
 @pytest.mark.ray
 def test_a_custom_cost_reaches_the_ray_workers(tmp_path):
     """cb-rlhf's labelled clips come from the rollout workers, which must know the cost."""
-    out = subprocess.run(
-        [str(BIN / "cbrlhf"), "run", "--oracle", "--no-clips", "--env", "Swimmer",
-         "--preset", "test", "--out", str(tmp_path / "run"), "--quiet",
-         "--set", "plugins=examples.custom_cost", "--set", "cost.kind=speed-limit"],
-        capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
+    _cbrlhf("run", "--oracle", "--no-clips", "--env", "Swimmer", "--out", str(tmp_path / "run"))
     rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 3 and rows[-1]["labels/used"] > 0
 

@@ -118,6 +118,16 @@ class ReplayBuffer:
             self.data[column][start:end] = fn(self.data["obs"][start:end],
                                               self.data["act"][start:end])
 
+    def _recent_runs(self, steps: int) -> tuple[Tensor, list[int]]:
+        """The storage indices of the last `steps` transitions, oldest first, and the edges
+        of their runs of consecutive steps of one episode (a run ends where the episode or
+        the step count breaks)."""
+        n = min(steps, self.size)
+        idx = (torch.arange(self.pos - n, self.pos, device=self.device) % self.capacity)
+        episode, step = self.data["episode"][idx], self.data["step"][idx]
+        breaks = torch.nonzero((episode[1:] != episode[:-1]) | (step[1:] != step[:-1] + 1))
+        return idx, [0, *(breaks.squeeze(-1) + 1).tolist(), n]
+
     @torch.no_grad()
     def recent_clip_costs(self, steps: int, length: int, gamma: float,
                           column: str = "c_hat") -> tuple[Tensor, Tensor, Tensor]:
@@ -129,15 +139,11 @@ class ReplayBuffer:
         window sum, the mean window sum and the run's length (to weight a run cut short by the
         window's start). A run shorter than `length` is one window of its own length. Empty
         tensors when the buffer is empty."""
-        n = min(steps, self.size)
-        if n == 0:
+        if min(steps, self.size) == 0:
             empty = torch.zeros(0, device=self.device)
             return empty, empty, empty
-        idx = (torch.arange(self.pos - n, self.pos, device=self.device) % self.capacity)
+        idx, edges = self._recent_runs(steps)
         values = self.data[column][idx]
-        episode, step = self.data["episode"][idx], self.data["step"][idx]
-        breaks = torch.nonzero((episode[1:] != episode[:-1]) | (step[1:] != step[:-1] + 1))
-        edges = [0, *(breaks.squeeze(-1) + 1).tolist(), n]
         worst, mean = [], []
         for a, b in zip(edges[:-1], edges[1:]):
             sums = window_sums(values[a:b], length, gamma)
@@ -154,11 +160,8 @@ class ReplayBuffer:
         n = min(steps, self.size)
         if n == 0:
             return None
-        idx = (torch.arange(self.pos - n, self.pos, device=self.device) % self.capacity)
+        idx, edges = self._recent_runs(steps)
         values = self.data[column][idx]
-        episode, step = self.data["episode"][idx], self.data["step"][idx]
-        breaks = torch.nonzero((episode[1:] != episode[:-1]) | (step[1:] != step[:-1] + 1))
-        edges = [0, *(breaks.squeeze(-1) + 1).tolist(), n]
         starts, sizes = [], []
         for a, b in zip(edges[:-1], edges[1:]):
             start = int(window_sums(values[a:b], length, gamma).argmax())
