@@ -224,10 +224,15 @@ ERROR_RESPONSES = {
     401: _error("No token, or a token that is unknown or revoked."),
     403: _error("The token's role may not do this."),
     404: _error("No such object, or one this token may not see."),
+    408: _error("The body did not arrive in time (between two reads, or in all)."),
     409: _error("Conflicts with the stored state (the message says which)."),
-    413: _error("The upload is larger than the service accepts."),
+    413: _error("The upload is larger than the service accepts, or a body was sent where "
+                "none is taken."),
     415: _error("The upload is not an MP4 or WebM video."),
     422: _error("The request does not match its schema.", ValidationErrorBody),
+    429: _error("Too many failed authentications from this address; retry after the "
+                "Retry-After header's seconds."),
+    431: _error("The request head (line and headers) is larger than the service reads."),
     502: _error("A service this one depends on (the Ray job server) did not answer."),
     503: _error("The database or the clip storage is unavailable; retry shortly."),
     507: _error("No space left on the clip storage."),

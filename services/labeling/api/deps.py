@@ -178,8 +178,10 @@ class AuthThrottle:
             if name == b"authorization":
                 header = value
                 break
-        if header is None or not header.strip():
-            return await self.app(scope, receive, send)  # no credentials: nothing to fail
+        if header is None or not header.strip() or not scope["path"].startswith("/api/"):
+            # no credentials, or a path that reads none (health checks, the pages): nothing
+            # to fail, nothing to refuse
+            return await self.app(scope, receive, send)
         client = scope.get("client")
         address = client[0] if client else "?"
         if address in self._clients:
