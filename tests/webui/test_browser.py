@@ -68,9 +68,16 @@ def browser():
         b.close()
 
 
+def new_context(browser):
+    """A browser context for the tests' own scripts: Playwright's waits evaluate strings,
+    which the pages' Content-Security-Policy forbids (no 'unsafe-eval'). That the pages
+    themselves run under their policy is test_the_pages_run_under_their_content_security_policy."""
+    return browser.new_context(viewport={"width": 1200, "height": 1000}, bypass_csp=True)
+
+
 @pytest.fixture
 def page(browser):
-    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    context = new_context(browser)
     pg = context.new_page()
     yield pg
     context.close()
@@ -381,7 +388,7 @@ def answer_shown_pair(page, n: int) -> None:
 
 
 def screenshot_dashboard(browser, url: str, admin_token: str, name: str) -> None:
-    watcher = browser.new_context(viewport={"width": 1200, "height": 1000})
+    watcher = new_context(browser)
     try:
         board = watcher.new_page()  # a context of its own: the token is per origin
         sign_in(board, url, admin_token, "/dashboard.html")
@@ -408,7 +415,7 @@ def test_a_whole_human_run_labelled_through_the_page(tmp_path, browser):
     labels are stored in the page's encoding."""
     run = HumanRun(tmp_path / "run", "--feedback", "sync", "--steps", "400",
                    "--pairs-per-iter", "3", "--label-timeout", "600")
-    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    context = new_context(browser)
     try:
         url, token, admin_token = run.tokens()
         page = context.new_page()
@@ -449,7 +456,7 @@ def test_an_async_human_run_trains_while_the_person_labels(tmp_path, browser):
     # inner loop (seconds), and the page polls for pairs every 2 s
     run = HumanRun(tmp_path / "run", "--steps", "6000", "--steps-per-iter", "1500",
                    "--pairs-per-iter", "3")
-    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    context = new_context(browser)
     given, shown, photographed = 0, "", False
     try:
         url, token, admin_token = run.tokens()
@@ -484,3 +491,28 @@ def test_an_async_human_run_trains_while_the_person_labels(tmp_path, browser):
     assert all(m["time/feedback_wait_s"] == 0 for m in metrics)  # it never waited
     assert all(m["labels/pending"] <= 3 for m in metrics) and metrics[-1]["labels/pending"] == 0
     assert 1 <= metrics[-1]["labels/used"] <= given
+
+
+def test_the_pages_run_under_their_content_security_policy(server, clips, browser):
+    """With the policy enforced (the other tests' contexts bypass it for Playwright's own
+    waits), the labeling page signs in and shows its pair, the dashboard draws, and no
+    script, style or media of either page is refused."""
+    exp, token, admin = setup_experiment(server, clips, "csp", 1)
+    context = browser.new_context(viewport={"width": 1200, "height": 1000})
+    try:
+        page = context.new_page()
+        refused: list[str] = []
+        page.on("console", lambda m: refused.append(m.text)
+                if "Content Security Policy" in m.text or "Refused to" in m.text else None)
+        sign_in(page, server, token)
+        playwright_api.expect(page.locator("#query")).to_be_visible()
+        playwright_api.expect(page.locator("#description")).to_contain_text("Swimmer")
+        playwright_api.expect(page.locator("#clip0")).to_have_js_property("readyState", 4,
+                                                                          timeout=15_000)
+        page.goto(server + "/dashboard.html")
+        page.fill("#token", ADMIN_TOKEN)
+        page.click("#sign-in-form button")
+        playwright_api.expect(page.locator("body")).to_contain_text("csp", timeout=15_000)
+        assert not refused, refused
+    finally:
+        context.close()
