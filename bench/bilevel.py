@@ -20,8 +20,6 @@ return or on the return.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -72,20 +70,9 @@ def run_path(row: str, env: str, algorithm: str, seed: int) -> Path:
 def rollout_run(seed: int, workers: int) -> str:
     """CB-RLHF with the rollout estimator through `cbrlhf run`: the rollout workers simulate."""
     path = run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", seed)
-    if runs.finished(path, PRESET, "HalfCheetah", "cb-rlhf", COMMON + ROLLOUT):
-        return f"{path.name}: finished before"
-    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "run", "--oracle", "--no-clips", "--env",
-           "HalfCheetah", "--algo", "cb-rlhf", "--preset", PRESET, "--seed", str(seed),
-           "--workers", str(workers), "--out", str(path), "--quiet"]
-    for item in COMMON + ROLLOUT:
-        cmd += ["--set", item]
-    if (path / "checkpoint.pt").exists():
-        cmd.append("--resume")
-    path.mkdir(parents=True, exist_ok=True)
-    with open(path / "run.log", "a") as log:
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
-    return f"{path.name} ({workers} workers): {'finished' if rc == 0 else f'failed (exit {rc})'}"
+    return f"({workers} workers) " + runs.train(
+        path, PRESET, "HalfCheetah", "cb-rlhf", seed, COMMON + ROLLOUT, command="run",
+        extra=("--oracle", "--no-clips", "--workers", str(workers)))
 
 
 def cell(row: str, env: str, seeds, overrides: list[str]) -> list[list[dict]]:

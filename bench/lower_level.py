@@ -28,15 +28,14 @@ is docs/results/lower-level.md and its last line `lower_level_tasks_held=<n>/4`.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import machine  # bench/machine.py, beside this script
 import numpy as np
 
-from runs import train as train_run  # bench/runs.py
+from runs import finished as runs_finished  # bench/runs.py
+from runs import train as train_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "medium"
@@ -86,19 +85,6 @@ def run_path(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac
     return out / variant / f"{env}-{algorithm}-s{seed}"
 
 
-def history(path: Path) -> list[dict]:
-    metrics = path / "metrics.jsonl"
-    return ([json.loads(x) for x in metrics.read_text().splitlines() if x.strip()]
-            if metrics.exists() else [])
-
-
-def iterations() -> int:
-    sys.path.insert(0, str(ROOT))
-    from cbrlhf_core.config import build_config
-
-    return build_config(PRESET, "Swimmer", "sac-lag", 0).iterations
-
-
 def one_run(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag",
             overrides: list[str] | None = None) -> str:
     """One resumable `cbrlhf train` (bench/runs.py) of the variant's settings."""
@@ -109,8 +95,10 @@ def one_run(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-
 
 def finished(out: Path, variant: str, env: str, seed: int,
              algorithm: str = "sac-lag") -> list[dict]:
-    h = history(run_path(out, variant, env, seed, algorithm))
-    return h if h and h[-1]["iteration"] >= iterations() else []
+    """The run's history if it logged its last iteration (bench/runs.py), else []."""
+    own = VARIANTS.get(variant, REPORTED_VARIANTS.get(variant, []))
+    return runs_finished(run_path(out, variant, env, seed, algorithm), PRESET, env, algorithm,
+                         COMMON + own)
 
 
 def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:

@@ -34,20 +34,21 @@ def finished(path: Path, preset: str, env: str, algorithm: str, overrides: list[
 
 
 def train(path: Path, preset: str, env: str, algorithm: str, seed: int,
-          overrides: list[str]) -> str:
-    """Run (or resume, or skip) one `cbrlhf train` into `path`, its output in train.log."""
+          overrides: list[str], command: str = "train", extra: tuple[str, ...] = ()) -> str:
+    """Run (or resume, or skip) one `cbrlhf <command>` (train, or run on a local Ray with
+    `extra` flags) into `path`, its output in <command>.log."""
     if finished(path, preset, env, algorithm, overrides):
         return f"{path.name}: finished before"
     if history(path) and not (path / "checkpoint.pt").exists():  # partial, no checkpoint
         (path / "metrics.jsonl").unlink()  # (e.g. a fresh clone): starts over
-    cmd = [str(ROOT / ".venv/bin/cbrlhf"), "train", "--env", env, "--algorithm", algorithm,
-           "--preset", preset, "--seed", str(seed), "--out", str(path), "--quiet"]
+    cmd = [str(ROOT / ".venv/bin/cbrlhf"), command, *extra, "--env", env, "--algorithm",
+           algorithm, "--preset", preset, "--seed", str(seed), "--out", str(path), "--quiet"]
     for item in overrides:
         cmd += ["--set", item]
     if (path / "checkpoint.pt").exists():
         cmd.append("--resume")
     path.mkdir(parents=True, exist_ok=True)
-    with open(path / "train.log", "a") as log:
+    with open(path / f"{command}.log", "a") as log:
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
                             env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
-    return f"{path.name}: {'finished' if rc == 0 else f'failed (exit {rc}, see train.log)'}"
+    return f"{path.name}: {'finished' if rc == 0 else f'failed (exit {rc}, see {command}.log)'}"

@@ -34,6 +34,7 @@ from bench.machine import cpu_model  # noqa: E402
 from cbrlhf_core.algorithms import ALGORITHMS  # noqa: E402
 from cbrlhf_core.config import run_name  # noqa: E402
 from cbrlhf_core.reporting import ALGORITHM_NAMES, algorithm_color, clipped_band  # noqa: E402
+from services.results import mean_std  # noqa: E402
 from services.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
@@ -42,7 +43,6 @@ from services.sweep import (  # noqa: E402
     env_steps_done,
     final_evaluations,
     load_sweep,
-    mean_std,
     run_history,
     sweep_commits,
     sweep_processors,
