@@ -31,7 +31,7 @@ import runs  # bench/runs.py
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from services.results import SPREAD, mean_std, separated, t_interval  # noqa: E402
+from cbrlhf.results import SPREAD, mean_std, separated, t_interval  # noqa: E402
 
 PRESET = "medium"
 ENVS = ("HalfCheetah", "Swimmer")

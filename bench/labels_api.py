@@ -30,7 +30,7 @@ import machine  # bench/machine.py, beside this script
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.labeling.client import LabelingClient  # noqa: E402
+from cbrlhf.labeling.client import LabelingClient  # noqa: E402
 from tests.pg import PostgresServer, free_port  # noqa: E402
 
 ADMIN = "bench-admin-token-0123456789abcdef"

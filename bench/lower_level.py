@@ -70,6 +70,12 @@ VARIANTS: dict[str, list[str]] = {
     "lambda-init": ["lagrange.init=1"],
     "cost-ucb": ["lagrange.cost_critics=4", "lagrange.cost_ucb=0.5"],
     "fast-dual": ["lagrange.lr=0.5"],  # lambda 10x faster: dual ascent's lambda lags on every task
+    # PID at gains for the size of J_c_hat here (~0.3 per step while violating on HalfCheetah):
+    # kp = 1 answered with a lambda of 0.3, too little against a reward of ~4 per step
+    "pid-strong": ["lagrange.kind=pid", "lagrange.pid_kp=20", "lagrange.pid_ki=0.2",
+                   "lagrange.pid_kd=20"],
+    # combinations, from the levers that held a task alone
+    "early-termination-fast-dual": ["lagrange.terminate_on_violation=true", "lagrange.lr=0.5"],
 }
 
 

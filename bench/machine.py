@@ -13,7 +13,7 @@ from pathlib import Path
 def cpu_model() -> str:
     """The processor's model name (one rule with the sweep's sessions.log)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from services.sweep import processor
+    from cbrlhf.sweep import processor
 
     return processor()
 

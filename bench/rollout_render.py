@@ -21,15 +21,15 @@ import machine  # bench/machine.py, beside this script
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.rollout.gl import configure_gl  # noqa: E402
+from cbrlhf.rollout.gl import configure_gl  # noqa: E402
 
 BACKEND = configure_gl()
 
 
 def per_worker(env: str, clip_length: int, clips: int, size: int) -> dict:
+    from cbrlhf.rollout.render import ClipRenderer, RenderSettings
     from cbrlhf_core.config import preset
     from cbrlhf_core.rollout import LocalRollout
-    from services.rollout.render import ClipRenderer, RenderSettings
 
     cfg = preset("demo")
     cfg.env = env
@@ -52,9 +52,9 @@ def per_worker(env: str, clip_length: int, clips: int, size: int) -> dict:
 
 
 def pool(env: str, clip_length: int, clips: int, workers: int) -> dict:
+    from cbrlhf.rollout.workers import RolloutPool
     from cbrlhf_core.config import preset
     from cbrlhf_core.rollout import LocalRollout
-    from services.rollout.workers import RolloutPool
 
     cfg = preset("demo")
     cfg.env = env

@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
+from cbrlhf.sweep import code_commit  # noqa: E402
 from cbrlhf_core.config import build_config  # noqa: E402
 from cbrlhf_core.feedback.oracle import SyntheticOracle  # noqa: E402
 from cbrlhf_core.trainer import Trainer  # noqa: E402
-from services.sweep import code_commit  # noqa: E402
 
 
 def per_call(fn, calls: int, warmup: int = 10) -> float:

@@ -31,11 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import cpu_model  # noqa: E402
-from cbrlhf_core.algorithms import ALGORITHMS  # noqa: E402
-from cbrlhf_core.config import run_name  # noqa: E402
-from cbrlhf_core.reporting import ALGORITHM_NAMES, algorithm_color, clipped_band  # noqa: E402
-from services.results import mean_std  # noqa: E402
-from services.sweep import (  # noqa: E402
+from cbrlhf.results import mean_std  # noqa: E402
+from cbrlhf.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
     bootstrap_ci,
@@ -48,6 +45,9 @@ from services.sweep import (  # noqa: E402
     sweep_processors,
     sweep_wall_seconds,
 )
+from cbrlhf_core.algorithms import ALGORITHMS  # noqa: E402
+from cbrlhf_core.config import run_name  # noqa: E402
+from cbrlhf_core.reporting import ALGORITHM_NAMES, algorithm_color, clipped_band  # noqa: E402
 
 NAMES = ALGORITHM_NAMES  # one spelling of each name everywhere (cbrlhf_core/reporting.py)
 UPPER_BOUND = "sac-lag"
@@ -501,7 +501,7 @@ def main() -> None:
         cbrlhf = str(Path(sys.executable).with_name("cbrlhf"))
         subprocess.run([cbrlhf, "sweep", args.config, "--out", str(out)], check=True)
     else:  # aggregate what is there (table.csv, table.png) without running anything
-        from services.sweep import aggregate
+        from cbrlhf.sweep import aggregate
 
         aggregate(sweep, out)
     commit = code_commit()

@@ -212,8 +212,8 @@ def render_cli() -> str:
 
 
 def render_rest_api() -> str:
-    from services.labeling.core.config import Settings
-    from services.labeling.main import create_app
+    from cbrlhf.labeling.core.config import Settings
+    from cbrlhf.labeling.main import create_app
 
     with tempfile.TemporaryDirectory() as tmp:
         app = create_app(Settings(data_dir=Path(tmp), dev=True, database_url=None))
@@ -253,7 +253,7 @@ def render_rest_api() -> str:
 
 def _route_roles(app) -> dict[tuple[str, str], str]:
     """(method, path) -> the roles its bearer-token dependency accepts, as table text."""
-    from services.labeling.api.deps import BearerPrincipal
+    from cbrlhf.labeling.api.deps import BearerPrincipal
 
     def principals(dependant):
         for dep in dependant.dependencies:

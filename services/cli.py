@@ -10,9 +10,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cbrlhf.cli_options import experiment_flags
+from cbrlhf.run_options import ExperimentOptions, GivenFlags, PipelineOptions
 from cbrlhf_core.config import ExperimentConfig
-from services.cli_options import experiment_flags
-from services.run_options import ExperimentOptions, GivenFlags, PipelineOptions
 
 app = typer.Typer(
     help="cbrlhf: constrained RL from human feedback (CB-RLHF and its baselines).",
@@ -296,7 +296,7 @@ def evaluate(
     if not checkpoint.is_file():
         _fail(f"there is no checkpoint at {checkpoint}")
     if video:
-        from services.rollout.gl import configure_gl
+        from cbrlhf.rollout.gl import configure_gl
 
         try:  # before MuJoCo's renderer is first imported, which reads MUJOCO_GL once
             configure_gl(gl)
@@ -327,9 +327,9 @@ def evaluate(
 
 def _render_episode(cfg, actor, path, size: int) -> None:
     """The first deterministic evaluation episode as an MP4."""
+    from cbrlhf.rollout.render import ClipRenderer, RenderError, RenderSettings
     from cbrlhf_core.evaluation import EVAL_SEED
     from cbrlhf_core.rollout import actor_policy, make_experiment_env, rollout_clips
-    from services.rollout.render import ClipRenderer, RenderError, RenderSettings
 
     try:
         settings = RenderSettings(width=size, height=size)
@@ -368,7 +368,7 @@ def config_show(cfg: ExperimentConfig, options: ExperimentOptions) -> None:
 def _settings(database_url: str | None, data_dir: str | None, dev: bool):
     from pydantic import ValidationError
 
-    from services.labeling.core.config import Settings
+    from cbrlhf.labeling.core.config import Settings
 
     kwargs: dict = {}
     if database_url:
@@ -404,9 +404,9 @@ def serve(
     import uvicorn
     from sqlalchemy.exc import SQLAlchemyError
 
-    from services.labeling.core.config import SettingsError
-    from services.labeling.limits import server_options
-    from services.labeling.main import create_app, tune_gc_for_serving
+    from cbrlhf.labeling.core.config import SettingsError
+    from cbrlhf.labeling.limits import server_options
+    from cbrlhf.labeling.main import create_app, tune_gc_for_serving
 
     settings = _settings(database_url, data_dir, dev)
     try:
@@ -445,7 +445,7 @@ def db_upgrade(database_url: DatabaseUrl = None, data_dir: DataDir = None,
     """Apply the migrations up to REVISION (the service also does this when it starts)."""
     from sqlalchemy.exc import SQLAlchemyError
 
-    from services.labeling import db
+    from cbrlhf.labeling import db
 
     settings = _settings(database_url, data_dir, dev=True)
     engine = db.engine_for(settings)
@@ -475,7 +475,7 @@ def token(
                                              envvar="CBRLHF_ADMIN_TOKEN")] = "",
 ) -> None:
     """Create an annotator (or trainer, oracle, admin) and print its token once."""
-    from services.labeling.client import ApiError, LabelingClient
+    from cbrlhf.labeling.client import ApiError, LabelingClient
 
     if not admin_token:
         _fail("--admin-token (or CBRLHF_ADMIN_TOKEN) is needed to create tokens")
@@ -511,9 +511,9 @@ def oracle(
                               "annotator).")] = 0.0,
 ) -> None:
     """Label pending queries over HTTP with the synthetic oracle (a token with role oracle)."""
+    from cbrlhf.labeling.client import ApiError, LabelingClient
+    from cbrlhf.oracle import run_oracle
     from cbrlhf_core.feedback.oracle import teacher_from_names
-    from services.labeling.client import ApiError, LabelingClient
-    from services.oracle import run_oracle
 
     if not token:
         _fail("--token (or CBRLHF_TOKEN) is needed: a token with role oracle")
@@ -574,8 +574,8 @@ def run(
 ) -> None:
     """Run one experiment on Ray: rollout workers render clips, the labeling service collects
     labels (oracle or people), the trainer actor runs Algorithm 1."""
+    from cbrlhf.rollout.gl import choose_backend, configure_gl
     from cbrlhf_core.config import ConfigError
-    from services.rollout.gl import choose_backend, configure_gl
 
     explicit = any(o.startswith("feedback.mode=") for o in options.overrides)
 
@@ -605,10 +605,10 @@ def run(
               "(GPU), or pass --no-clips")
     from pathlib import Path
 
+    from cbrlhf.labeling.client import ApiError
+    from cbrlhf.pipeline import RunTarget, run_experiment
+    from cbrlhf.rollout.render import RenderError
     from cbrlhf_core.trainer import unanswered_warning  # after configure_gl: it loads MuJoCo
-    from services.labeling.client import ApiError
-    from services.pipeline import RunTarget, run_experiment
-    from services.rollout.render import RenderError
 
     out_dir = Path(out) if out else Path("runs") / given.run_name
     cfg, checkpoint = _open_run_dir(
@@ -689,8 +689,8 @@ def sweep(
     import time
     from pathlib import Path
 
-    from services.rollout.gl import configure_gl
-    from services.sweep import SweepError, load_sweep, run_sweep
+    from cbrlhf.rollout.gl import configure_gl
+    from cbrlhf.sweep import SweepError, load_sweep, run_sweep
 
     try:
         configure_gl(gl)

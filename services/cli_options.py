@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
-from services.run_options import ExperimentOptions, GivenFlags, PipelineOptions, flag_name
+from cbrlhf.run_options import ExperimentOptions, GivenFlags, PipelineOptions, flag_name
 
 
 def _flag(name: str, field) -> inspect.Parameter:

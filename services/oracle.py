@@ -8,11 +8,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from cbrlhf.labeling.client import ApiError, LabelingClient, new_submission_id
 from cbrlhf_core.config import TeacherConfig
 from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.feedback.oracle import BatchReturns, trajectory_from_returns
-from services.labeling.client import ApiError, LabelingClient, new_submission_id
 
 
 def answer(oracle: SyntheticOracle, leased: dict):

@@ -19,10 +19,10 @@ import ray
 from ray.util.placement_group import placement_group, remove_placement_group
 from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
+from cbrlhf.labeling.client import ApiError, LabelingClient
+from cbrlhf.run_options import PipelineOptions
+from cbrlhf.trainer.actor import TrainerActor
 from cbrlhf_core.config import ExperimentConfig, TeacherConfig, to_dict
-from services.labeling.client import ApiError, LabelingClient
-from services.run_options import PipelineOptions
-from services.trainer.actor import TrainerActor
 
 log = logging.getLogger("cbrlhf.pipeline")
 
@@ -89,8 +89,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
                    resume: bool = False) -> list[dict]:
     """Run `cfg` into `out_dir`; with `resume`, continue the run its checkpoint holds (the
     caller has resolved `cfg` against it: checkpoint.open_run_dir)."""
-    from services.labeling.embedded import EmbeddedService
-    from services.oracle import run_oracle
+    from cbrlhf.labeling.embedded import EmbeddedService
+    from cbrlhf.oracle import run_oracle
 
     out_dir.mkdir(parents=True, exist_ok=True)
     started_ray = start_ray(target.ray_address)

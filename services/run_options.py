@@ -4,7 +4,7 @@
 take as flags, what a sweep file holds at its top level, and what the launch API accepts.
 `PipelineOptions` (workers, CPUs, clips, label timeout) is what `cbrlhf run` takes besides,
 a sweep file's `pipeline:` mapping, and the rest of the launch body; the Ray trainer actor
-runs with it. `services.cli_options` turns both models' fields into typer options,
+runs with it. `cbrlhf.cli_options` turns both models' fields into typer options,
 `schemas.Launch` is both, and the launcher turns them back into flags with `to_args()`.
 Adding an option is one field here (and its use).
 """
@@ -16,8 +16,8 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from cbrlhf.rollout.render import RenderSettings
 from cbrlhf_core.config import PRESETS, ExperimentConfig, build_config, run_name
-from services.rollout.render import RenderSettings
 
 Override = Annotated[str, Field(max_length=200, pattern=r"^[A-Za-z0-9_.]+=[^\s;&|`$]*$")]
 

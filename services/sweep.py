@@ -17,13 +17,13 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
+from cbrlhf.results import SPREAD, mean_std, t_interval
+from cbrlhf.run_options import ExperimentOptions, PipelineOptions
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import open_run_dir
 from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
 from cbrlhf_core.envs import get_task
 from cbrlhf_core.reporting import algorithm_color, algorithm_name, clipped_band, readable_limits
-from services.results import SPREAD, mean_std, t_interval
-from services.run_options import ExperimentOptions, PipelineOptions
 
 # Column order of the paper's Table 1.
 PAPER_ORDER = ("pebble", "safe-rlhf", "parl", "cb-rlhf")
@@ -118,8 +118,8 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
     Ctrl-C (KeyboardInterrupt) stops the sweep: no new cell starts, the running ones stop
     where their last checkpoint left them (nothing is marked failed), and the interrupt is
     raised again; the same call later resumes them."""
-    from services.labeling.embedded import EmbeddedService
-    from services.pipeline import RunTarget, run_experiment, start_ray
+    from cbrlhf.labeling.embedded import EmbeddedService
+    from cbrlhf.pipeline import RunTarget, run_experiment, start_ray
 
     out_dir.mkdir(parents=True, exist_ok=True)
     log_session(out_dir, "start")

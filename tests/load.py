@@ -23,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.labeling.client import LabelingClient  # noqa: E402
+from cbrlhf.labeling.client import LabelingClient  # noqa: E402
 
 
 def prepare(url: str, admin_token: str, clients: int, queries: int) -> dict:

@@ -25,7 +25,7 @@ PATH_SPECIFIC = ("time/",)
 
 
 def cbrlhf(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cbrlhf.cli", *args], capture_output=True,
                           text=True)
 
 

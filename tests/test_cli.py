@@ -9,7 +9,7 @@ import pytest
 
 
 def cbrlhf(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cbrlhf.cli", *args], capture_output=True,
                           text=True, cwd=cwd)
 
 
@@ -133,7 +133,7 @@ def test_ctrl_c_on_train_says_how_to_resume_and_the_resume_needs_no_flags(tmp_pa
 
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "train", "--preset", "test", "--algo",
+        [sys.executable, "-m", "cbrlhf.cli", "train", "--preset", "test", "--algo",
          "safe-rlhf", "--env", "Swimmer", "--steps", "600", "--out", str(run)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
@@ -178,7 +178,7 @@ def test_eval_repeats_a_finished_runs_last_evaluation(finished_run, tmp_path):
 
 @pytest.mark.render
 def test_eval_renders_an_episode(finished_run, tmp_path):
-    from services.rollout.gl import choose_backend
+    from cbrlhf.rollout.gl import choose_backend
 
     if choose_backend() is None:
         if os.environ.get("CBRLHF_REQUIRE_ALL") == "1":

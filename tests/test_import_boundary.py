@@ -3,7 +3,7 @@
 import ast
 import pathlib
 
-FORBIDDEN = {"ray", "fastapi", "sqlmodel", "starlette", "uvicorn", "sqlalchemy", "services"}
+FORBIDDEN = {"ray", "fastapi", "sqlmodel", "starlette", "uvicorn", "sqlalchemy", "cbrlhf"}
 CORE = pathlib.Path(__file__).resolve().parents[1] / "cbrlhf_core"
 
 

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import BinaryIO
 
-from services.labeling.errors import ServiceError
+from cbrlhf.labeling.errors import ServiceError
 
 # Leading bytes of the containers browsers play: MP4 ("ftyp" box) and WebM (EBML header).
 VIDEO_TYPES = {"mp4": "video/mp4", "webm": "video/webm"}

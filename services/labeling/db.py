@@ -15,7 +15,7 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import Engine, create_engine, event
 
-from services.labeling.core.config import Settings
+from cbrlhf.labeling.core.config import Settings
 
 ALEMBIC_DIR = Path(__file__).parent / "alembic"
 _WRITE_LOCKS: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()

@@ -11,9 +11,9 @@ from pathlib import Path
 import httpx
 import uvicorn
 
-from services.labeling.core.config import Settings
-from services.labeling.limits import server_options
-from services.labeling.main import create_app
+from cbrlhf.labeling.core.config import Settings
+from cbrlhf.labeling.limits import server_options
+from cbrlhf.labeling.main import create_app
 
 
 def _port_free(host: str, port: int) -> bool:

@@ -1,4 +1,4 @@
-"""Experiments and their trajectories (clips are stored by services.labeling.clips)."""
+"""Experiments and their trajectories (clips are stored by cbrlhf.labeling.clips)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
-from services.labeling import schemas
-from services.labeling.core.security import SCOPED_ROLES, scope_refusal
-from services.labeling.errors import ServiceError, not_found
-from services.labeling.models import (
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.core.security import SCOPED_ROLES, scope_refusal
+from cbrlhf.labeling.errors import ServiceError, not_found
+from cbrlhf.labeling.models import (
     Account,
     Assignment,
     Experiment,
@@ -19,8 +19,8 @@ from services.labeling.models import (
     TrajectoryRecord,
     utcnow,
 )
-from services.labeling.principal import Principal
-from services.labeling.task_text import describe
+from cbrlhf.labeling.principal import Principal
+from cbrlhf.labeling.task_text import describe
 
 log = logging.getLogger("cbrlhf.labeling")
 

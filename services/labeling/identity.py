@@ -7,17 +7,17 @@ import logging
 from sqlalchemy import select, update
 from sqlmodel import Session
 
-from services.labeling import schemas
-from services.labeling.core.security import OPEN_ROLES, SCOPED_ROLES, hash_token, new_token
-from services.labeling.errors import ServiceError, not_found
-from services.labeling.experiments import get_experiment
-from services.labeling.models import (
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.core.security import OPEN_ROLES, SCOPED_ROLES, hash_token, new_token
+from cbrlhf.labeling.errors import ServiceError, not_found
+from cbrlhf.labeling.experiments import get_experiment
+from cbrlhf.labeling.models import (
     Account,
     ApiToken,
     Assignment,
     utcnow,
 )
-from services.labeling.principal import Principal
+from cbrlhf.labeling.principal import Principal
 
 log = logging.getLogger("cbrlhf.labeling")
 

@@ -24,11 +24,11 @@ from datetime import datetime
 from sqlalchemy import Engine
 from sqlmodel import Session
 
-from services.labeling import db, labels, schemas
-from services.labeling.acceptance import LeaseView, label_refusal
-from services.labeling.errors import ServiceError
-from services.labeling.models import utcnow
-from services.labeling.principal import Principal
+from cbrlhf.labeling import db, labels, schemas
+from cbrlhf.labeling.acceptance import LeaseView, label_refusal
+from cbrlhf.labeling.errors import ServiceError
+from cbrlhf.labeling.models import utcnow
+from cbrlhf.labeling.principal import Principal
 
 log = logging.getLogger("cbrlhf.labeling")
 

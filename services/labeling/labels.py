@@ -1,4 +1,4 @@
-"""Labels: storing one (the ORM reference path; the rule is services.labeling.acceptance)
+"""Labels: storing one (the ORM reference path; the rule is cbrlhf.labeling.acceptance)
 and reading them back."""
 
 from __future__ import annotations
@@ -7,10 +7,10 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session
 
-from services.labeling import schemas
-from services.labeling.acceptance import LeaseView, label_refusal
-from services.labeling.errors import ServiceError, not_found
-from services.labeling.models import (
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.acceptance import LeaseView, label_refusal
+from cbrlhf.labeling.errors import ServiceError, not_found
+from cbrlhf.labeling.models import (
     Account,
     Experiment,
     LabelRecord,
@@ -18,7 +18,7 @@ from services.labeling.models import (
     Query,
     utcnow,
 )
-from services.labeling.principal import Principal
+from cbrlhf.labeling.principal import Principal
 
 _ANSWERS = ("query_id", "y_r", "y_c", "z0", "z1", "time_ms")
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import shlex
 import time
 
-from services.labeling import schemas
-from services.labeling.errors import ServiceError
-from services.labeling.models import Experiment, utcnow
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.errors import ServiceError
+from cbrlhf.labeling.models import Experiment, utcnow
 
 JOB_STATUS = {"PENDING": "pending", "RUNNING": "running", "SUCCEEDED": "finished",
               "FAILED": "failed", "STOPPED": "failed"}

@@ -29,9 +29,9 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session as OrmSession
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
-from services.labeling.core.config import Settings
-from services.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token
-from services.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S
+from cbrlhf.labeling.core.config import Settings
+from cbrlhf.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token
+from cbrlhf.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S
 
 # How long the server keeps an idle connection open. Longer than clients keep theirs in a pool
 # (httpx and requests: 5 s, uvicorn's default too): with equal timeouts a client can send a

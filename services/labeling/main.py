@@ -16,15 +16,15 @@ from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlmodel import Session
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.labeling import db, identity
-from services.labeling.api.deps import AuthThrottle, PrincipalCache
-from services.labeling.api.routes import accounts, experiments, labels, queries, trajectories
-from services.labeling.core.config import Settings
-from services.labeling.core.security import SecurityHeaders
-from services.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S, ServiceError
-from services.labeling.label_writer import LabelWriter
-from services.labeling.limits import AnswerHoldsNoTransaction, BodyGate
-from services.labeling.schemas import ERROR_RESPONSES
+from cbrlhf.labeling import db, identity
+from cbrlhf.labeling.api.deps import AuthThrottle, PrincipalCache
+from cbrlhf.labeling.api.routes import accounts, experiments, labels, queries, trajectories
+from cbrlhf.labeling.core.config import Settings
+from cbrlhf.labeling.core.security import SecurityHeaders
+from cbrlhf.labeling.errors import DATABASE_DOWN, RETRY_AFTER_S, ServiceError
+from cbrlhf.labeling.label_writer import LabelWriter
+from cbrlhf.labeling.limits import AnswerHoldsNoTransaction, BodyGate
+from cbrlhf.labeling.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("cbrlhf.labeling")
 API_PREFIX = "/api/v1"

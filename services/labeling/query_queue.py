@@ -9,14 +9,10 @@ import numpy as np
 from sqlalchemy import and_, exists, func, or_, select, update
 from sqlmodel import Session
 
-from cbrlhf_core.config import TeacherConfig
-from cbrlhf_core.data.trajectory import TrajectoryPair
-from cbrlhf_core.feedback import SyntheticOracle
-from cbrlhf_core.feedback.oracle import BatchReturns, trajectory_from_returns
-from services.labeling import schemas
-from services.labeling.errors import ServiceError
-from services.labeling.experiments import get_experiment
-from services.labeling.models import (
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.errors import ServiceError
+from cbrlhf.labeling.experiments import get_experiment
+from cbrlhf.labeling.models import (
     Experiment,
     LabelRecord,
     Lease,
@@ -24,7 +20,11 @@ from services.labeling.models import (
     TrajectoryRecord,
     utcnow,
 )
-from services.labeling.principal import Principal
+from cbrlhf.labeling.principal import Principal
+from cbrlhf_core.config import TeacherConfig
+from cbrlhf_core.data.trajectory import TrajectoryPair
+from cbrlhf_core.feedback import SyntheticOracle
+from cbrlhf_core.feedback.oracle import BatchReturns, trajectory_from_returns
 
 
 def gold_answer(t0: TrajectoryRecord, t1: TrajectoryRecord) -> tuple:

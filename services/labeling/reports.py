@@ -6,9 +6,9 @@ from __future__ import annotations
 from sqlalchemy import select, update
 from sqlmodel import Session
 
-from services.labeling import schemas
-from services.labeling.experiments import get_experiment
-from services.labeling.models import (
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.experiments import get_experiment
+from cbrlhf.labeling.models import (
     Account,
     Experiment,
     LabelRecord,

@@ -12,12 +12,12 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from cbrlhf.labeling.core.security import ROLES, SCOPED_ROLES, scope_refusal
+from cbrlhf.run_options import ExperimentOptions, PipelineOptions, one_of
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.config import ConfigError, ExperimentConfig
 from cbrlhf_core.config import _coerce as _coerce_setting
 from cbrlhf_core.envs.mujoco_tasks import TASKS
-from services.labeling.core.security import ROLES, SCOPED_ROLES, scope_refusal
-from services.run_options import ExperimentOptions, PipelineOptions, one_of
 
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:@ -]*$")]
 Key = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9_.:/-]+$")]
@@ -242,7 +242,7 @@ ERROR_RESPONSES = {
 # ------------------------------------------------------------------ experiments
 class Launch(ExperimentOptions, PipelineOptions):
     """Run the experiment on the configured Ray cluster (`cbrlhf run` as a Ray job): the
-    experiment's options and how the run uses the cluster (services.run_options)."""
+    experiment's options and how the run uses the cluster (cbrlhf.run_options)."""
 
     def to_args(self) -> list[str]:
         return ExperimentOptions.to_args(self) + PipelineOptions.to_args(self)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cbrlhf.rollout.gl import PACKAGES
 from cbrlhf_core.data.trajectory import Trajectory
-from services.rollout.gl import PACKAGES
 
 
 class RenderError(RuntimeError):

@@ -14,18 +14,18 @@ from dataclasses import asdict
 import numpy as np
 import ray
 
+from cbrlhf.rollout.gl import gl_environment
+from cbrlhf.rollout.render import RenderError, RenderSettings
 from cbrlhf_core.config import ExperimentConfig, from_dict, to_dict
 from cbrlhf_core.data.trajectory import Trajectory
 from cbrlhf_core.upper.rollout_scores import ScorePoints
-from services.rollout.gl import gl_environment
-from services.rollout.render import RenderError, RenderSettings
 
 
 @ray.remote
 class RolloutWorker:
     def __init__(self, cfg: dict, render: dict | None):
+        from cbrlhf.rollout.render import ClipRenderer
         from cbrlhf_core.rollout import LocalRollout
-        from services.rollout.render import ClipRenderer
 
         self.cfg = from_dict(cfg)
         self.local = LocalRollout(self.cfg)
@@ -65,7 +65,7 @@ def _split(items: Sequence, parts: int) -> list[list]:
 
 
 class RenderJob:
-    """Clips rendering on the workers (services.trainer.feedback.ClipJob)."""
+    """Clips rendering on the workers (cbrlhf.trainer.feedback.ClipJob)."""
 
     def __init__(self, calls: list[ray.ObjectRef]):
         self.calls = calls

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import ray
 
+from cbrlhf.labeling.client import LabelingClient
+from cbrlhf.run_options import PipelineOptions
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from cbrlhf_core.config import from_dict, to_dict
-from services.labeling.client import LabelingClient
-from services.run_options import PipelineOptions
-from services.trainer.feedback import HttpFeedbackSource
 
 log = logging.getLogger("cbrlhf.trainer")
 
@@ -29,8 +29,8 @@ log = logging.getLogger("cbrlhf.trainer")
 class TrainerActor:
     def __init__(self, cfg: dict, api: str, token: str, experiment_id: int, out_dir: str,
                  pipeline: PipelineOptions, resume: bool = False, clips_first: bool = True):
+        from cbrlhf.rollout.workers import RolloutPool
         from cbrlhf_core.trainer import Trainer
-        from services.rollout.workers import RolloutPool
 
         self.cfg = from_dict(cfg)
         self.out_dir = Path(out_dir)

@@ -10,9 +10,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from cbrlhf.labeling.client import LabelingClient
 from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
 from cbrlhf_core.feedback import Label
-from services.labeling.client import LabelingClient
 
 log = logging.getLogger("cbrlhf.trainer")
 STILL_WAITING_LOG_S = 60.0

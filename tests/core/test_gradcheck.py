@@ -197,7 +197,7 @@ def test_proposition1_branches():
 
 
 def gradcheck_cli(*args):
-    return subprocess.run([sys.executable, "-m", "services.cli", "gradcheck", *args],
+    return subprocess.run([sys.executable, "-m", "cbrlhf.cli", "gradcheck", *args],
                           capture_output=True, text=True)
 
 
@@ -241,7 +241,7 @@ def test_gradcheck_cli_studies_flag_runs_them_at_the_default_counts():
 
 def test_gradcheck_cli_rejects_bad_input():
     out = subprocess.run(
-        [sys.executable, "-m", "services.cli", "gradcheck", "--states", "9", "--horizon", "6"],
+        [sys.executable, "-m", "cbrlhf.cli", "gradcheck", "--states", "9", "--horizon", "6"],
         capture_output=True, text=True)
     assert out.returncode == 2
     assert "too many to enumerate" in out.stderr

@@ -64,7 +64,7 @@ def _click_command(args: list[str]):
     """The click command an argv reaches, and the options it names."""
     import typer
 
-    from services.cli import app
+    from cbrlhf.cli import app
 
     cmd = typer.main.get_command(app)
     rest = list(args)
@@ -168,7 +168,7 @@ def test_a_crashed_trainer_is_restarted_into_its_run_directory(env_file):
 
 
 def test_joining_a_busy_cluster_is_retried_with_growing_waits(monkeypatch, caplog):
-    from services import pipeline
+    from cbrlhf import pipeline
 
     tries = []
 

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import pytest
 from fastapi.testclient import TestClient
 
-from services.labeling.core.config import Settings
-from services.labeling.main import create_app
+from cbrlhf.labeling.core.config import Settings
+from cbrlhf.labeling.main import create_app
 from tests.pg import PostgresServer
 from tests.servers import serving
 

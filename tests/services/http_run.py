@@ -6,11 +6,11 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 
+from cbrlhf.labeling.client import LabelingClient
+from cbrlhf.oracle import run_oracle
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from cbrlhf_core.config import ExperimentConfig
 from cbrlhf_core.trainer import Trainer
-from services.labeling.client import LabelingClient
-from services.oracle import run_oracle
-from services.trainer.feedback import HttpFeedbackSource
 
 
 def train_over_http(url: str, admin: LabelingClient, cfg: ExperimentConfig, name: str,

@@ -12,10 +12,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlmodel import Session
 
-from services.labeling import db, label_writer, labels, query_queue
-from services.labeling.core.config import Settings, SettingsError
-from services.labeling.main import create_app
-from services.labeling.models import LabelRecord, utcnow
+from cbrlhf.labeling import db, label_writer, labels, query_queue
+from cbrlhf.labeling.core.config import Settings, SettingsError
+from cbrlhf.labeling.main import create_app
+from cbrlhf.labeling.models import LabelRecord, utcnow
 from tests.services.conftest import ADMIN_TOKEN, Service, auth, make_service
 
 MP4 = b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00mp42isom" + bytes(range(256)) * 8

@@ -9,13 +9,13 @@ import threading
 import numpy as np
 import pytest
 
+from cbrlhf.labeling.client import ApiError, LabelingClient
+from cbrlhf.oracle import run_oracle
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from cbrlhf_core.config import preset
 from cbrlhf_core.feedback import AsyncFeedbackSource
 from cbrlhf_core.feedback.oracle import teacher_from_names
 from cbrlhf_core.trainer import Trainer
-from services.labeling.client import ApiError, LabelingClient
-from services.oracle import run_oracle
-from services.trainer.feedback import HttpFeedbackSource
 from tests.services.conftest import ADMIN_TOKEN
 from tests.services.test_oracle_e2e import random_pairs
 

@@ -9,12 +9,12 @@ from collections import Counter
 
 import pytest
 
+from cbrlhf.labeling.client import LabelingClient
+from cbrlhf.oracle import answer
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from cbrlhf_core.config import preset
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.trainer import Trainer
-from services.labeling.client import LabelingClient
-from services.oracle import answer
-from services.trainer.feedback import HttpFeedbackSource
 from tests.servers import serving
 from tests.services.conftest import ADMIN_TOKEN
 from tests.services.http_run import same_numbers

@@ -8,7 +8,7 @@ import time
 import httpx
 import pytest
 
-from services.labeling.client import LabelingClient
+from cbrlhf.labeling.client import LabelingClient
 from tests.pg import free_port
 from tests.servers import start_serve
 from tests.services.conftest import ADMIN_TOKEN
@@ -189,7 +189,7 @@ def test_full_or_unwritable_clip_storage_is_a_clear_error_and_serves_nothing(tmp
                 f = real_open(file, mode, *args, **kwargs)
                 return Full(f) if str(file).endswith(".part") else f
 
-            monkeypatch.setattr("services.labeling.clips.open", full_open, raising=False)
+            monkeypatch.setattr("cbrlhf.labeling.clips.open", full_open, raising=False)
         with TestClient(app) as http:
             service = Service(http, cfg)
             exp = service.experiment()

@@ -8,13 +8,13 @@ import sys
 
 import pytest
 
-from services.labeling.client import LabelingClient
+from cbrlhf.labeling.client import LabelingClient
 from tests.services.conftest import ADMIN_TOKEN
 
 
 def cbrlhf(*args, env=None, timeout=60):
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("CBRLHF_")}, **(env or {})}
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cbrlhf.cli", *args], capture_output=True,
                           text=True, env=env, timeout=timeout)
 
 

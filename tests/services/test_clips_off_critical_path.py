@@ -9,8 +9,8 @@ import threading
 import numpy as np
 import torch
 
-from services.labeling.client import LabelingClient
-from services.trainer.feedback import HttpFeedbackSource
+from cbrlhf.labeling.client import LabelingClient
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from tests.services.conftest import ADMIN_TOKEN
 from tests.services.test_oracle_e2e import random_pairs
 

@@ -19,7 +19,7 @@ import httpx
 import pytest
 from sqlalchemy import insert
 
-from services.labeling import db, models
+from cbrlhf.labeling import db, models
 from tests.servers import serving
 from tests.services.conftest import ADMIN_TOKEN, auth
 

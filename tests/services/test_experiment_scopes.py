@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from services.labeling import schemas
+from cbrlhf.labeling import schemas
 from tests.services.conftest import Service, auth, make_service
 
 MP4 = b"\x00\x00\x00\x18ftypmp42" + b"\x00" * 64
@@ -166,9 +166,9 @@ def test_a_launched_jobs_token_reaches_its_own_experiment_only(database_url, tmp
 
 def test_cbrlhf_run_mints_tokens_scoped_to_its_experiment(monkeypatch, tmp_path):
     pytest.importorskip("ray")
+    from cbrlhf import oracle, pipeline
+    from cbrlhf.run_options import PipelineOptions
     from cbrlhf_core.config import ExperimentConfig
-    from services import oracle, pipeline
-    from services.run_options import PipelineOptions
 
     made = []
 

@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlmodel import Session
 
-from services.labeling import models, reports
+from cbrlhf.labeling import models, reports
 from tests.servers import serving
 from tests.services.conftest import ADMIN_TOKEN, Service, auth, make_service
 

@@ -154,8 +154,8 @@ def test_a_setting_of_the_wrong_type_is_422_naming_it(service: Service):
 
 
 def test_a_full_config_and_free_keys_are_still_stored(service: Service):
+    from cbrlhf.pipeline import json_safe
     from cbrlhf_core.config import ExperimentConfig, to_dict
-    from services.pipeline import json_safe
 
     config = {**json_safe(to_dict(ExperimentConfig())), "notes": {"anything": [1, "x"]},
               "cost": {"kind": "velocity", "threshold": 0.5, "extra": "kept"}}
@@ -183,7 +183,7 @@ def test_the_wrong_role_is_403_whatever_the_body(service: Service):
 
 
 def test_every_api_route_decides_the_role_before_the_body(service: Service):
-    from services.labeling.api.deps import RoleFirstRoute
+    from cbrlhf.labeling.api.deps import RoleFirstRoute
 
     routes, api = list(service.http.app.routes), []
     while routes:  # an included router keeps its routes (FastAPI >= 0.16x)
@@ -245,7 +245,7 @@ def test_auth_failures_are_throttled_per_address_and_others_are_unaffected(servi
 
     from fastapi.testclient import TestClient
 
-    from services.labeling.api.deps import AUTH_FAILURE_BURST
+    from cbrlhf.labeling.api.deps import AUTH_FAILURE_BURST
     from tests.services.conftest import auth
 
     app = service.http.app
@@ -291,8 +291,8 @@ def test_the_unknown_token_memory_is_bounded(tmp_path):
 
     from sqlalchemy import create_engine
 
-    from services.labeling import db
-    from services.labeling.api.deps import PrincipalCache
+    from cbrlhf.labeling import db
+    from cbrlhf.labeling.api.deps import PrincipalCache
 
     engine = create_engine(f"sqlite:///{tmp_path / 'x.db'}")
     db.upgrade(engine)
@@ -328,8 +328,8 @@ def test_pages_and_clips_carry_security_headers(service: Service):
 def test_rotating_the_configured_tokens_revokes_the_old_ones(database_url, tmp_path):
     from fastapi.testclient import TestClient
 
-    from services.labeling.core.config import Settings
-    from services.labeling.main import create_app
+    from cbrlhf.labeling.core.config import Settings
+    from cbrlhf.labeling.main import create_app
     from tests.services.conftest import auth
 
     def start(admin: str, trainer: str) -> TestClient:

@@ -10,11 +10,11 @@ from datetime import timedelta
 import pytest
 from sqlmodel import Session
 
-from services.labeling import db, labels, schemas
-from services.labeling.acceptance import LeaseView, label_refusal
-from services.labeling.errors import ServiceError
-from services.labeling.label_writer import LabelWriter, _Fallback, _Pending
-from services.labeling.models import (
+from cbrlhf.labeling import db, labels, schemas
+from cbrlhf.labeling.acceptance import LeaseView, label_refusal
+from cbrlhf.labeling.errors import ServiceError
+from cbrlhf.labeling.label_writer import LabelWriter, _Fallback, _Pending
+from cbrlhf.labeling.models import (
     Account,
     Experiment,
     Lease,
@@ -22,7 +22,7 @@ from services.labeling.models import (
     TrajectoryRecord,
     utcnow,
 )
-from services.labeling.principal import Principal
+from cbrlhf.labeling.principal import Principal
 
 STATUSES = ("pending", "cancelled", "complete")
 LEASES = (None, "live", "expired")

@@ -13,10 +13,10 @@ import time
 import pytest
 import torch
 
+from cbrlhf.labeling.client import LabelingClient
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from cbrlhf_core.config import preset
 from cbrlhf_core.trainer import Trainer
-from services.labeling.client import LabelingClient
-from services.trainer.feedback import HttpFeedbackSource
 from tests.servers import CBRLHF
 from tests.services.conftest import ADMIN_TOKEN
 

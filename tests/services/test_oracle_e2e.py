@@ -9,14 +9,14 @@ import threading
 import numpy as np
 import pytest
 
+from cbrlhf.labeling.client import LabelingClient
+from cbrlhf.oracle import run_oracle
+from cbrlhf.trainer.feedback import HttpFeedbackSource
 from cbrlhf_core.config import preset
 from cbrlhf_core.data.trajectory import Trajectory, TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.feedback.oracle import teacher_from_names
 from cbrlhf_core.trainer import Trainer
-from services.labeling.client import LabelingClient
-from services.oracle import run_oracle
-from services.trainer.feedback import HttpFeedbackSource
 from tests.servers import CBRLHF
 from tests.services.conftest import ADMIN_TOKEN
 from tests.services.http_run import same_numbers, train_over_http

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 
+from cbrlhf.labeling.client import ApiError, LabelingClient
+from cbrlhf.oracle import run_oracle
 from cbrlhf_core.feedback.oracle import teacher_from_names
-from services.labeling.client import ApiError, LabelingClient
-from services.oracle import run_oracle
 from tests.services.conftest import ADMIN_TOKEN
 
 # the plain return prefers clip 0 (10 > 5); weighted towards the clip's end, clip 1 wins

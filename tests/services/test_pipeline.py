@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cbrlhf.rollout.gl import choose_backend
 from cbrlhf_core.config import preset
 from cbrlhf_core.data.trajectory import TrajectoryPair
-from services.rollout.gl import choose_backend
 
 if choose_backend() is None and os.environ.get("CBRLHF_REQUIRE_ALL") == "1":
     raise RuntimeError("the rendering tests must run here: apt install libosmesa6")
@@ -43,9 +43,9 @@ def local_ray():
 
 
 def test_pool_rolls_out_like_the_core_and_renders_mp4(local_ray):
+    from cbrlhf.rollout.render import count_frames
+    from cbrlhf.rollout.workers import RolloutPool
     from cbrlhf_core.rollout import LocalRollout
-    from services.rollout.render import count_frames
-    from services.rollout.workers import RolloutPool
 
     cfg = tiny("HalfCheetah")
     pool = RolloutPool(cfg, workers=2, cpus_per_worker=0.5)
@@ -73,13 +73,13 @@ def test_the_pool_computes_the_rollout_score_terms_of_the_core(local_ray):
     points split over them, with the in-process backend's result; a trainer uses them."""
     import torch
 
+    from cbrlhf.rollout.workers import RolloutPool
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.models.networks import StateActionModel
     from cbrlhf_core.queries import pairs_to_batch
     from cbrlhf_core.rollout import LocalRollout
     from cbrlhf_core.trainer import Trainer
     from cbrlhf_core.upper.rollout_scores import select_points
-    from services.rollout.workers import RolloutPool
 
     cfg = tiny()
     cfg.upper.score_estimator = "rollout"
@@ -109,8 +109,8 @@ def test_the_pool_computes_the_rollout_score_terms_of_the_core(local_ray):
 
 @pytest.mark.chaos
 def test_a_killed_worker_is_replaced_and_its_task_retried(local_ray):
+    from cbrlhf.rollout.workers import RolloutPool
     from cbrlhf_core.rollout import LocalRollout
-    from services.rollout.workers import RolloutPool
 
     cfg = tiny("HalfCheetah")
     pool = RolloutPool(cfg, workers=1, cpus_per_worker=0.5)
@@ -154,7 +154,7 @@ def test_cbrlhf_run_end_to_end(tmp_path):
     names = {r[0] for r in con.execute("select distinct name from metric")}
     assert {"eval/return", "lagrange/lambda", "upper/L_r"} <= names
     clip = con.execute("select clip_file, length from trajectory limit 1").fetchone()
-    from services.rollout.render import count_frames
+    from cbrlhf.rollout.render import count_frames
 
     data = (out / "service" / "clips" / clip["clip_file"]).read_bytes()
     assert count_frames(data) == clip["length"] + 1
@@ -162,8 +162,8 @@ def test_cbrlhf_run_end_to_end(tmp_path):
 
 @pytest.mark.chaos
 def test_a_killed_trainer_resumes_from_its_checkpoint(tmp_path):
-    from services.pipeline import RunTarget, run_experiment
-    from services.run_options import PipelineOptions
+    from cbrlhf.pipeline import RunTarget, run_experiment
+    from cbrlhf.run_options import PipelineOptions
 
     cfg = tiny(iterations=3)
     out = tmp_path / "run"
@@ -253,7 +253,7 @@ def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path, how):
     interrupted (Ctrl-C: SIGINT to its process group): the next call keeps the finished runs
     as they are, resumes the interrupted one from its checkpoint and runs the rest; the wall
     time counts both sessions. Ctrl-C says how to resume and marks nothing failed."""
-    from services.sweep import sweep_wall_seconds
+    from cbrlhf.sweep import sweep_wall_seconds
 
     spec = tmp_path / "grid.yaml"
     spec.write_text("name: grid\npreset: test\nalgorithms: [safe-rlhf]\nenvs: [Swimmer]\n"
@@ -314,7 +314,7 @@ def test_sweep_files_are_checked(tmp_path):
 
 
 def test_rendering_self_test_names_what_to_install():
-    code = ("from services.rollout.render import ClipRenderer, RenderError\n"
+    code = ("from cbrlhf.rollout.render import ClipRenderer, RenderError\n"
             "try:\n    ClipRenderer('Swimmer')\nexcept RenderError as e:\n    print(e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "MUJOCO_GL": "glx", "DISPLAY": ""})

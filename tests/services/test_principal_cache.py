@@ -8,8 +8,8 @@ import asyncio
 import threading
 import time
 
-from services.labeling.api.deps import PrincipalCache
-from services.labeling.principal import Principal
+from cbrlhf.labeling.api.deps import PrincipalCache
+from cbrlhf.labeling.principal import Principal
 
 
 class CountingCache(PrincipalCache):

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from services.results import (
+from cbrlhf.results import (
     aggregate_intervals,
     mean_std,
     normalised,

@@ -7,12 +7,12 @@ import pytest
 import yaml
 from typer.main import get_command
 
-from services.cli import app
-from services.labeling import schemas
-from services.labeling.launcher import command_line
-from services.labeling.models import Experiment
-from services.run_options import ExperimentOptions, PipelineOptions
-from services.sweep import SweepError, load_sweep
+from cbrlhf.cli import app
+from cbrlhf.labeling import schemas
+from cbrlhf.labeling.launcher import command_line
+from cbrlhf.labeling.models import Experiment
+from cbrlhf.run_options import ExperimentOptions, PipelineOptions
+from cbrlhf.sweep import SweepError, load_sweep
 
 FLAGS = {"--env", "--algorithm", "--algo", "--device", "--preset", "--steps", "--steps-per-iter",
          "--pairs-per-iter", "--seed", "--set"}

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.sweep import bootstrap_ci, load_sweep, sweep_wall_seconds
+from cbrlhf.sweep import bootstrap_ci, load_sweep, sweep_wall_seconds
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bench.table1 import build_report, claim, seed_band, separation  # noqa: E402

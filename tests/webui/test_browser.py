@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.labeling.client import LabelingClient
+from cbrlhf.labeling.client import LabelingClient
 from tests.servers import serving
 from tests.services.conftest import ADMIN_TOKEN
 
@@ -31,11 +31,11 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-ne
 
 RENDER = """
 import sys
-from services.rollout.gl import configure_gl
+from cbrlhf.rollout.gl import configure_gl
 configure_gl()
 from cbrlhf_core.config import preset
 from cbrlhf_core.rollout import LocalRollout
-from services.rollout.render import ClipRenderer, RenderSettings
+from cbrlhf.rollout.render import ClipRenderer, RenderSettings
 cfg = preset("test"); cfg.env = "Swimmer"
 local = LocalRollout(cfg)
 renderer = ClipRenderer("Swimmer", RenderSettings(width=128, height=128))
@@ -172,7 +172,7 @@ def test_label_with_the_mouse_then_with_the_keyboard(server, clips, page):
 
 
 def test_frame_steps_and_the_answer_time_counts_from_playable_clips(server, clips, page):
-    from services.rollout.render import count_frames
+    from cbrlhf.rollout.render import count_frames
 
     frames = count_frames(clips[0])
     assert all(count_frames(c) == frames for c in clips)

@@ -1,9 +1,9 @@
-"""Alembic environment: the engine comes from the service (services.labeling.db.upgrade)."""
+"""Alembic environment: the engine comes from the service (cbrlhf.labeling.db.upgrade)."""
 
 from alembic import context
 from sqlmodel import SQLModel
 
-import services.labeling.models  # noqa: F401  (registers the tables)
+import cbrlhf.labeling.models  # noqa: F401  (registers the tables)
 
 config = context.config
 target_metadata = SQLModel.metadata

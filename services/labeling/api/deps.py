@@ -22,11 +22,11 @@ from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
-from services.labeling import identity
-from services.labeling.core.config import Settings
-from services.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token, hash_token
-from services.labeling.errors import ServiceError
-from services.labeling.principal import Principal
+from cbrlhf.labeling import identity
+from cbrlhf.labeling.core.config import Settings
+from cbrlhf.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token, hash_token
+from cbrlhf.labeling.errors import ServiceError
+from cbrlhf.labeling.principal import Principal
 
 M = TypeVar("M", bound=BaseModel)
 AUTH_FAILURE_BURST = 20

@@ -2,9 +2,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, status
 
-from services.labeling import identity, schemas
-from services.labeling.api.deps import Admin, Anyone, IdPath, RoleFirstRoute, SessionDep
-from services.labeling.errors import ServiceError
+from cbrlhf.labeling import identity, schemas
+from cbrlhf.labeling.api.deps import Admin, Anyone, IdPath, RoleFirstRoute, SessionDep
+from cbrlhf.labeling.errors import ServiceError
 
 router = APIRouter(tags=["accounts"], route_class=RoleFirstRoute)
 

@@ -8,9 +8,9 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 
-from services.labeling import errors, experiments, identity, reports, schemas
-from services.labeling.api.deps import Admin, Anyone, IdPath, RoleFirstRoute, SessionDep, SettingsDep, Trainer
-from services.labeling.launcher import JobLauncher
+from cbrlhf.labeling import errors, experiments, identity, reports, schemas
+from cbrlhf.labeling.api.deps import Admin, Anyone, IdPath, RoleFirstRoute, SessionDep, SettingsDep, Trainer
+from cbrlhf.labeling.launcher import JobLauncher
 
 router = APIRouter(prefix="/experiments", tags=["experiments"], route_class=RoleFirstRoute)
 

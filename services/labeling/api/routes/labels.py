@@ -5,8 +5,8 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import JSONResponse
 
-from services.labeling import experiments, labels, schemas
-from services.labeling.api.deps import (
+from cbrlhf.labeling import experiments, labels, schemas
+from cbrlhf.labeling.api.deps import (
     Anyone,
     IdPath,
     IdQuery,

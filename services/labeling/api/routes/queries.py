@@ -4,8 +4,8 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response, status
 
-from services.labeling import errors, experiments, models, query_queue, schemas
-from services.labeling.api.deps import (
+from cbrlhf.labeling import errors, experiments, models, query_queue, schemas
+from cbrlhf.labeling.api.deps import (
     IdPath,
     IdQuery,
     Insider,
@@ -15,7 +15,7 @@ from services.labeling.api.deps import (
     SettingsDep,
     Trainer,
 )
-from services.labeling.core.security import sign_clip
+from cbrlhf.labeling.core.security import sign_clip
 
 router = APIRouter(prefix="/queries", tags=["queries"], route_class=RoleFirstRoute)
 RETRY_AFTER_S = 2.0

@@ -5,8 +5,8 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, File, Query, Request, Response, UploadFile, status
 from fastapi.responses import FileResponse
 
-from services.labeling import errors, experiments, models, schemas
-from services.labeling.api.deps import (
+from cbrlhf.labeling import errors, experiments, models, schemas
+from cbrlhf.labeling.api.deps import (
     Anyone,
     IdPath,
     RoleFirstRoute,
@@ -15,10 +15,10 @@ from services.labeling.api.deps import (
     Trainer,
     optional_principal,
 )
-from services.labeling.clips import clip_path, store_clip
-from services.labeling.core.security import verify_clip
-from services.labeling.errors import ServiceError
-from services.labeling.principal import Principal
+from cbrlhf.labeling.clips import clip_path, store_clip
+from cbrlhf.labeling.core.security import verify_clip
+from cbrlhf.labeling.errors import ServiceError
+from cbrlhf.labeling.principal import Principal
 
 router = APIRouter(tags=["trajectories and clips"], route_class=RoleFirstRoute)
 PRIVATE_ROLES = ("admin", "trainer", "oracle")

@@ -1,0 +1,59 @@
+"""The installed import names: `cbrlhf` (the services/ folder) and `cbrlhf_core`, and no
+generic top-level name such as `services` that another package could also install."""
+
+import ast
+import pathlib
+import subprocess
+import sys
+import tomllib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+FOLDERS = {"cbrlhf": ROOT / "services", "cbrlhf_core": ROOT / "cbrlhf_core"}
+
+
+def packages_on_disk() -> set[str]:
+    names = set()
+    for name, folder in FOLDERS.items():
+        for init in folder.rglob("__init__.py"):
+            parts = init.parent.relative_to(folder).parts
+            names.add(".".join((name, *parts)))
+    return names
+
+
+def test_pyproject_lists_every_package_under_its_import_name():
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert setuptools["package-dir"] == {"cbrlhf": "services", "cbrlhf_core": "cbrlhf_core"}
+    assert set(setuptools["packages"]) == packages_on_disk()
+
+
+def test_no_module_imports_the_folder_name():
+    offenders = []
+    for top in ("services", "cbrlhf_core", "tests", "bench", "examples", "scripts"):
+        for path in (ROOT / top).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                    names = [node.module]
+                offenders += [f"{path.relative_to(ROOT)}: {n}" for n in names
+                              if n.split(".")[0] == "services"]
+    assert offenders == []
+
+
+def test_installed_names_resolve_outside_the_repository(tmp_path):
+    """From another folder (so the checkout is not on sys.path), `cbrlhf` is services/ and
+    `services` is nothing; `python -m cbrlhf` is the CLI."""
+    probe = ("import importlib.util, json; "
+             "print(json.dumps([importlib.util.find_spec(n) and importlib.util.find_spec(n).origin"
+             " for n in ('cbrlhf', 'cbrlhf_core', 'services')]))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True,
+                         text=True, check=True).stdout
+    import json
+    cbrlhf, core, services = json.loads(out)
+    assert pathlib.Path(cbrlhf) == ROOT / "services" / "__init__.py"
+    assert pathlib.Path(core) == ROOT / "cbrlhf_core" / "__init__.py"
+    assert services is None
+    cli = subprocess.run([sys.executable, "-m", "cbrlhf", "--help"], cwd=tmp_path,
+                         capture_output=True, text=True)
+    assert cli.returncode == 0 and "train" in cli.stdout, cli.stderr
