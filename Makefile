@@ -6,10 +6,18 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level bench-lower-level-tune bench-bilevel lint clean
 
-$(STAMP): pyproject.toml
+RUN_STAMP := $(VENV)/.installed-run
+
+# What running needs (the demo): torch and the package's own dependencies
+$(RUN_STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	# The CPU build of torch first and pinned: an unpinned torch pulls a CUDA build of several GB.
 	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e .
+	touch $(RUN_STAMP)
+
+# ... and what testing adds (pytest, playwright, schemathesis, ruff)
+$(STAMP): $(RUN_STAMP)
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
@@ -30,8 +38,8 @@ test-fast: install
 compose-test: install system
 	$(PY) -m pytest -q -m docker
 
-# the demo needs only the rendering libraries of the system packages
-demo: install
+# the demo needs only the Python packages for running and the rendering libraries
+demo: $(RUN_STAMP)
 	scripts/system-packages.sh render
 	rm -rf runs/demo
 	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
