@@ -12,8 +12,8 @@ RUN_STAMP := $(VENV)/.installed-run
 $(RUN_STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	# The CPU build of torch first and pinned: an unpinned torch pulls a CUDA build of several GB.
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e .
+	$(PY) -m pip install -q --no-compile torch==2.13.0
+	$(PY) -m pip install -q --no-compile -e .
 	touch $(RUN_STAMP)
 
 # ... and what testing adds (pytest, playwright, schemathesis, ruff)
@@ -42,7 +42,7 @@ compose-test: install system
 demo: $(RUN_STAMP)
 	scripts/system-packages.sh render
 	rm -rf runs/demo
-	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo
+	$(VENV)/bin/cbrlhf run --env Swimmer --algo cb-rlhf --oracle --preset demo --out runs/demo --clip-size 128
 
 # Every benchmark; the learning one (Table 1, 17-40 min on 2 cores) with TABLE1=1.
 # Each prints its headline figure as name=value on its last line.

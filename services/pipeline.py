@@ -123,12 +123,13 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             for i in range(target.annotators):  # an account each: leases are per annotator
                 name = f"oracle-{exp['id']}" + (f"-{i}" if i else "")
                 oracle_client = LabelingClient(url, _token(boss, name, "oracle", [exp["id"]]))
-                # queries come once an iteration: backing off to 1.6 s while idle costs the
-                # first answer at most that, and the service an eighth of the empty asks
+                # queries come once an iteration: backing off to 0.4 s while idle costs the
+                # first answer at most that (the trainer waits for it: 1.6 s was a tenth of a
+                # demo iteration), and the service half the empty asks
                 oracle_threads.append(threading.Thread(
                     target=run_oracle, name=name, daemon=True,
                     kwargs={"client": oracle_client, "teacher": target.teacher, "seed": cfg.seed,
-                            "experiment": exp["id"], "poll_s": 0.2, "max_poll_s": 1.6,
+                            "experiment": exp["id"], "poll_s": 0.2, "max_poll_s": 0.4,
                             "should_stop": stop.is_set,
                             "delay_s": target.label_delay_s}))
             for thread in oracle_threads:

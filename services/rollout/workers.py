@@ -1,9 +1,13 @@
-"""Rollout workers: Ray actors that roll out the current policy and render clips.
+"""Rollout workers and clip workers: Ray actors that roll out the current policy, and that
+render clips.
 
-The policy's weights go through the object store once per call; each worker rolls out its
-share of the seeds. A clip is a function of (weights, seed) and a video a function of the
-clip, so a worker that dies mid-task is restarted by Ray (`max_restarts`) and the task retried
-(`max_task_retries`) with an identical result."""
+The policy's weights go through the object store once per call; each rollout worker rolls out
+its share of the seeds. Clips render on actors of their own (`ClipWorker`, one per rollout
+worker), in processes of lower priority: Ray runs an actor's calls in order, so a rollout sent
+to an actor that renders would wait behind the clips, and the trainer with it; in a process of
+its own the rendering takes the cycles that training leaves. A clip is a function of (weights,
+seed) and a video a function of the clip, so a worker that dies mid-task is restarted by Ray
+(`max_restarts`) and the task retried (`max_task_retries`) with an identical result."""
 
 from __future__ import annotations
 
@@ -23,19 +27,14 @@ from cbrlhf_core.upper.rollout_scores import ScorePoints
 
 @ray.remote
 class RolloutWorker:
-    def __init__(self, cfg: dict, render: dict | None):
-        from cbrlhf.rollout.render import ClipRenderer
+    def __init__(self, cfg: dict):
         from cbrlhf_core.rollout import LocalRollout
 
         self.cfg = from_dict(cfg)
         self.local = LocalRollout(self.cfg)
-        # the rendering self-test: a worker that cannot render fails here, with the package
-        self.renderer = ClipRenderer(self.cfg.env, RenderSettings(**render)) if render else None
 
     def info(self) -> dict:
-        return {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id(),
-                "gl": os.environ.get("MUJOCO_GL"),
-                "fps": None if self.renderer is None else self.renderer.fps}
+        return {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id()}
 
     def rollout(self, actor_state: dict, policy_version: int, seeds: Sequence[int]) -> list[Trajectory]:
         return self.local(actor_state, policy_version, seeds)
@@ -43,15 +42,34 @@ class RolloutWorker:
     def score_differences(self, actor_state: dict, models: list, points, settings: dict):
         return self.local.score_differences(actor_state, models, points, **settings)
 
+    def close(self) -> None:
+        self.local.close()
+
+
+CLIP_NICENESS = 10
+"""How much lower a clip worker's priority is: clips are for the record and for people, who
+wait seconds; the trainer and its rollouts come first on a core they share."""
+
+
+@ray.remote(num_cpus=0)  # it takes the cycles left over (niced), so it reserves no CPU
+class ClipWorker:
+    def __init__(self, env: str, render: dict):
+        from cbrlhf.rollout.render import ClipRenderer
+
+        os.nice(CLIP_NICENESS)
+        # the rendering self-test: a worker that cannot render fails here, with the package
+        self.renderer = ClipRenderer(env, RenderSettings(**render))
+
+    def info(self) -> dict:
+        return {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id(),
+                "gl": os.environ.get("MUJOCO_GL"), "fps": self.renderer.fps,
+                "niceness": os.nice(0)}
+
     def render(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
-        if self.renderer is None:
-            raise RenderError("this worker pool was started without rendering")
         return [self.renderer.clip(t) for t in trajectories]
 
     def close(self) -> None:
-        self.local.close()
-        if self.renderer is not None:
-            self.renderer.close()
+        self.renderer.close()
 
 
 DEFAULT_RENDER = RenderSettings()
@@ -73,6 +91,10 @@ class RenderJob:
     def result(self) -> list[bytes]:
         return [clip for part in ray.get(self.calls) for clip in part]
 
+    def done(self) -> bool:
+        ready, _ = ray.wait(self.calls, num_returns=len(self.calls), timeout=0)
+        return len(ready) == len(self.calls)
+
 
 class RolloutPool:
     """A pool of rollout workers; callable as the core trainer's rollout function."""
@@ -85,11 +107,15 @@ class RolloutPool:
         options = {"num_cpus": cpus_per_worker, "max_restarts": max_restarts,
                    "max_task_retries": max_task_retries,
                    "runtime_env": {"env_vars": gl_environment(gl, cpus_per_worker)}}
-        settings = None if render is None else asdict(render)
-        self.workers = [RolloutWorker.options(**options).remote(to_dict(cfg), settings)
+        self.workers = [RolloutWorker.options(**options).remote(to_dict(cfg))
                         for _ in range(workers)]
+        clip_options = {k: v for k, v in options.items() if k != "num_cpus"}
+        self.clip_workers = [] if render is None else [
+            ClipWorker.options(**clip_options).remote(cfg.env, asdict(render))
+            for _ in range(workers)]
         try:
             self.info = ray.get([w.info.remote() for w in self.workers])
+            self.clip_info = ray.get([w.info.remote() for w in self.clip_workers])
         except ray.exceptions.RayActorError as exc:
             self.shutdown()
             message = str(exc.__cause__ or exc).strip().splitlines()[-1]
@@ -122,17 +148,19 @@ class RolloutPool:
         return np.concatenate(ray.get(calls))
 
     def render_clips_async(self, trajectories: Sequence[Trajectory]) -> RenderJob:
-        """Start rendering the clips on the workers; returns at once. A worker renders after
-        the calls it already has and before later ones (Ray runs an actor's calls in order)."""
-        chunks = _split(list(trajectories), len(self.workers))
-        return RenderJob([w.render.remote(c) for w, c in zip(self.workers, chunks) if c])
+        """Start rendering the clips on the clip workers; returns at once. Rollouts do not
+        wait for them: they run on the rollout workers."""
+        if not self.clip_workers:
+            raise RenderError("this worker pool was started without rendering")
+        chunks = _split(list(trajectories), len(self.clip_workers))
+        return RenderJob([w.render.remote(c) for w, c in zip(self.clip_workers, chunks) if c])
 
     def render_clips(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
         return self.render_clips_async(trajectories).result()
 
     def shutdown(self) -> None:
-        for w in self.workers:
+        for w in self.workers + self.clip_workers:
             ray.kill(w, no_restart=True)
-        self.workers = []
+        self.workers, self.clip_workers = [], []
 
     close = shutdown

@@ -19,9 +19,18 @@ STILL_WAITING_LOG_S = 60.0
 
 
 class ClipJob(Protocol):
-    """Clips being rendered (on the rollout workers): `result()` waits for them, in order."""
+    """Clips being rendered (on the clip workers): `result()` waits for them, in order;
+    `done()` says, without waiting, whether they are all rendered."""
 
     def result(self) -> list[bytes]: ...
+
+    def done(self) -> bool: ...
+
+
+ROUNDS_RENDERING_MAX = 2
+"""Rounds of clips that may still be rendering when the next round is submitted: the
+rendering lags the trainer by up to this many iterations before the trainer waits for it, so a
+renderer slower than training holds it back instead of piling up clips without bound."""
 
 
 RenderClips = Callable[[Sequence[Trajectory]], ClipJob]
@@ -45,7 +54,8 @@ class HttpFeedbackSource:
     Clips: with `clips_first` (people label) a query is published only once its clips are
     uploaded. Without it (the synthetic oracle, which reads the ground truth) the queries go
     out as soon as the pairs are registered, and the clips render on the workers while the
-    trainer goes on; they are uploaded at the next `submit` or at `finish_clips()`, and the
+    trainer goes on; each `submit` uploads those that are ready (waiting only when more than
+    ROUNDS_RENDERING_MAX rounds are behind), `finish_clips()` waits for all of them, and the
     trajectories still without a clip are in `state_dict`, so a restart renders them too.
 
     Sync (`label`): waits until every query has the labels it wants or `timeout_s` passes;
@@ -62,7 +72,7 @@ class HttpFeedbackSource:
     answers stored before its cancel."""
 
     def __init__(self, client: LabelingClient, experiment_id: int, *, timeout_s: float = 600.0,
-                 poll_s: float = 0.5, labels_per_query: int | None = None,
+                 poll_s: float = 0.2, labels_per_query: int | None = None,
                  render_clips: RenderClips | None = None, clips_first: bool = True,
                  on_progress: Callable[[int, int], None] | None = None):
         self.client = client
@@ -119,13 +129,18 @@ class HttpFeedbackSource:
         if self.clips_first:
             self.finish_clips()
 
-    def finish_clips(self) -> None:
-        """Wait for the clips still rendering and upload them; the time waited is the
-        trainer's share of the rendering (`time/feedback_render_s`)."""
-        while self.rendering:
-            upload = self.rendering[0]
+    def finish_clips(self, behind: int = 0) -> None:
+        """Upload the clips rendered so far, oldest round first, waiting for a round only
+        while more than `behind` rounds would still be rendering (0: wait for every one). The
+        time waited is the trainer's share of the rendering (`time/feedback_render_s`)."""
+        for upload in self.rendering:  # a restored checkpoint's rounds start rendering now
             if upload.job is None and self.render_clips is not None:
                 upload.job = self.render_clips(upload.trajectories)
+        while self.rendering:
+            upload = self.rendering[0]
+            if (len(self.rendering) <= behind and upload.job is not None
+                    and not upload.job.done()):
+                return
             t = time.monotonic()
             clips = upload.job.result() if upload.job is not None else []
             self.last_round["render_s"] = (self.last_round.get("render_s", 0.0)
@@ -150,7 +165,8 @@ class HttpFeedbackSource:
         if not pairs:
             return
         self.last_round = {}
-        self.finish_clips()  # the last iteration's, rendered while the trainer went on
+        # the earlier iterations' clips, rendered while the trainer went on
+        self.finish_clips(behind=0 if self.clips_first else ROUNDS_RENDERING_MAX)
         started = time.monotonic()
         trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
         keys = [f"{p.pair_key}/{side}" for p in pairs for side in (0, 1)]

@@ -20,8 +20,10 @@ class HeldRender:
     test releases them, and the job records how many queries the service held when the
     trainer first waited for it."""
 
-    def __init__(self, admin: LabelingClient, exp: int, released: bool = False):
+    def __init__(self, admin: LabelingClient, exp: int, released: bool = False,
+                 says_done: bool = True):
         self.admin, self.exp = admin, exp
+        self.says_done = says_done  # False: a slow renderer, never done before it is asked
         self.release = threading.Event()
         if released:
             self.release.set()
@@ -32,6 +34,9 @@ class HeldRender:
         render = self
 
         class Job:
+            def done(self) -> bool:
+                return render.says_done and render.release.is_set()
+
             def result(self) -> list[bytes]:
                 render.queries_when_waited.append(len(render.admin.queries(render.exp)))
                 assert render.release.wait(10), "the test never released the clips"
@@ -70,6 +75,23 @@ def test_the_oracles_queries_go_out_before_their_clips_which_follow(server):
     assert _has_clip(source, later, 2) == [True] * 4
     assert render.queries_when_waited == [3, 5]  # waited for only after the queries were out
     assert "time/feedback_render_s" in source.round_metrics()
+
+
+def test_the_trainer_waits_for_clips_only_when_rendering_falls_rounds_behind(server):
+    from cbrlhf.trainer.feedback import ROUNDS_RENDERING_MAX
+
+    admin, exp, trainer = _setup(server, "behind")
+    render = HeldRender(admin, exp, released=True, says_done=False)
+    source = HttpFeedbackSource(trainer, exp, render_clips=render, clips_first=False)
+    rng = np.random.default_rng(0)
+    for k in range(1, ROUNDS_RENDERING_MAX + 2):  # the rounds the bound lets render
+        source.submit(random_pairs(2, k, rng), k)
+    assert render.queries_when_waited == []  # no submit waited for a clip
+    source.submit(random_pairs(2, 9, rng), 9)  # one round more than the bound
+    assert render.queries_when_waited == [2 * (ROUNDS_RENDERING_MAX + 1)]  # the oldest only
+    assert render.rendered == 4 and len(source.rendering) == ROUNDS_RENDERING_MAX + 1
+    source.finish_clips()
+    assert render.rendered == 4 * (ROUNDS_RENDERING_MAX + 2) and source.rendering == []
 
 
 def test_peoples_queries_are_published_only_with_their_clips(server):

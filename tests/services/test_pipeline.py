@@ -50,7 +50,7 @@ def test_pool_rolls_out_like_the_core_and_renders_mp4(local_ray):
     cfg = tiny("HalfCheetah")
     pool = RolloutPool(cfg, workers=2, cpus_per_worker=0.5)
     try:
-        assert {i["gl"] for i in pool.info} == {choose_backend()}
+        assert {i["gl"] for i in pool.clip_info} == {choose_backend()}
         local = LocalRollout(cfg)
         weights = local.actor.state_dict()
         trajs = pool(weights, 3, list(range(5)))
@@ -107,6 +107,31 @@ def test_the_pool_computes_the_rollout_score_terms_of_the_core(local_ray):
         pool.shutdown()
 
 
+def test_a_rollout_does_not_wait_behind_rendering_clips(local_ray):
+    """Clips render on clip workers of lower priority: a rollout asked while many clips are
+    rendering comes back before they are done (on an actor that rendered it would queue
+    behind them: Ray runs an actor's calls in order)."""
+    from cbrlhf.rollout.workers import CLIP_NICENESS, RolloutPool
+    from cbrlhf_core.rollout import LocalRollout
+
+    cfg = tiny("HalfCheetah")
+    pool = RolloutPool(cfg, workers=1, cpus_per_worker=0.5)
+    try:
+        base = ray.get(pool.workers[0].info.remote())
+        assert pool.clip_info[0]["pid"] != base["pid"]
+        assert pool.clip_info[0]["niceness"] >= CLIP_NICENESS
+        weights = LocalRollout(cfg).actor.state_dict()
+        trajs = pool(weights, 1, list(range(4)))
+        job = pool.render_clips_async(trajs * 10)  # 40 clips: seconds of rendering
+        again = pool(weights, 2, [7])
+        assert len(again) == 1 and again[0].seed == 7
+        ready, _ = ray.wait(job.calls, timeout=0)
+        assert ready == [], "the rollout waited for the clips"
+        assert len(job.result()) == 40
+    finally:
+        pool.shutdown()
+
+
 @pytest.mark.chaos
 def test_a_killed_worker_is_replaced_and_its_task_retried(local_ray):
     from cbrlhf.rollout.workers import RolloutPool
@@ -118,12 +143,12 @@ def test_a_killed_worker_is_replaced_and_its_task_retried(local_ray):
         weights = LocalRollout(cfg).actor.state_dict()
         trajs = pool(weights, 1, list(range(6)))
         expected = pool.render_clips(trajs)
-        pid = pool.info[0]["pid"]
-        pending = pool.workers[0].render.remote(trajs)
+        pid = pool.clip_info[0]["pid"]
+        pending = pool.clip_workers[0].render.remote(trajs)
         time.sleep(0.5)  # mid-task
         os.kill(pid, signal.SIGKILL)
         assert ray.get(pending, timeout=120) == expected
-        assert ray.get(pool.workers[0].info.remote())["pid"] != pid  # a new process
+        assert ray.get(pool.clip_workers[0].info.remote())["pid"] != pid  # a new process
     finally:
         pool.shutdown()
 
