@@ -6,13 +6,13 @@ from pathlib import Path
 
 SUMMARY_COLUMNS = (
     ("iteration", "iter", "{:.0f}"),
-    ("env_steps", "env steps", "{:.0f}"),
+    ("env_steps", "steps", "{:.0f}"),
     ("eval/return", "return", "{:.2f}"),
     ("eval/reward_return", "GT reward", "{:.2f}"),
     ("eval/cost_return", "GT cost", "{:.2f}"),
     ("eval/violation_rate", "violation rate", "{:.2f}"),
     ("lagrange/lambda", "lambda", "{:.3f}"),
-    ("labels/used", "labels used", "{:.0f}"),
+    ("labels/used", "labels", "{:.0f}"),
 )
 
 PLOTS = (
