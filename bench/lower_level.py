@@ -56,16 +56,18 @@ VIOLATION_HELD, REWARD_SHARE = 0.2, 0.7
 # Algorithm 1's dual ascent with every lever off, spelled out so that it stays today's lower
 # level whatever the defaults become
 DUAL_ASCENT = ["lagrange.kind=dual-ascent", "lagrange.terminate_on_violation=false",
-               "lagrange.termination_penalty=0", "lagrange.margin=0", "lagrange.every=100",
-               "lagrange.lr=0.05", "lagrange.init=0", "lagrange.cost_critics=1",
-               "lagrange.cost_ucb=0"]
+               "lagrange.termination_penalty=0", "lagrange.margin=0",
+               "lagrange.threshold_margin=0", "lagrange.every=100", "lagrange.lr=0.05",
+               "lagrange.init=0", "lagrange.cost_critics=1", "lagrange.cost_ucb=0"]
 VARIANTS: dict[str, list[str]] = {
     "dual-ascent": DUAL_ASCENT,
     "early-termination": ["lagrange.terminate_on_violation=true"],
     "early-termination-penalty": ["lagrange.terminate_on_violation=true",
                                   "lagrange.termination_penalty=10"],
     "pid": ["lagrange.kind=pid"],
-    "margin": ["lagrange.margin=0.05"],
+    # the bound's cost is a hinge, never negative: a margin on J_c (lagrange.margin) cannot
+    # hold there, so its margin is a tighter training threshold
+    "threshold-margin": ["lagrange.threshold_margin=0.1"],
     "dual-every-step": ["lagrange.every=1", "lagrange.lr=0.0005"],
     "lambda-init": ["lagrange.init=1"],
     "cost-ucb": ["lagrange.cost_critics=4", "lagrange.cost_ucb=0.5"],
@@ -76,6 +78,10 @@ VARIANTS: dict[str, list[str]] = {
                    "lagrange.pid_kd=20"],
     # combinations, from the levers that held a task alone
     "early-termination-fast-dual": ["lagrange.terminate_on_violation=true", "lagrange.lr=0.5"],
+    # HalfCheetah: lambda ~8 (lr 0.05) keeps the fast gait and violates, ~56 (lr 0.5) stops it
+    "mid-dual": ["lagrange.lr=0.15"],
+    "early-termination-penalty-mid-dual": ["lagrange.terminate_on_violation=true",
+                                           "lagrange.termination_penalty=10", "lagrange.lr=0.15"],
 }
 
 

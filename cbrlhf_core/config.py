@@ -30,16 +30,20 @@ class CostConfig:
     quantity: str | None = None
     """Which physical quantity the paper cost reads (task-dependent); None = task default."""
 
-    def spec(self, task: str):
+    def spec(self, task: str, scale: float = 1.0):
         """The environment's CostSpec for `task`, validated and with its defaults filled in
-        (raises ConfigError with the reason)."""
+        (raises ConfigError with the reason); `scale` multiplies its threshold (the training
+        cost of `lagrange.threshold_margin`)."""
+        import dataclasses
+
         from cbrlhf_core.envs import CostSpec
 
         try:
-            return CostSpec(kind=self.kind, threshold=self.threshold,
+            spec = CostSpec(kind=self.kind, threshold=self.threshold,
                             quantity=self.quantity).resolve(task)
         except ValueError as e:
             raise ConfigError(f"cost: {e}") from None
+        return spec if scale == 1.0 else dataclasses.replace(spec, threshold=spec.threshold * scale)
 
 
 @dataclass
@@ -100,7 +104,14 @@ class LagrangeConfig:
     Algorithm 1's projected step; "pid" the PID Lagrangian of Stooke et al. (2020)."""
     margin: float = 0.0
     """Train against J_c <= -margin (per-step cost units) instead of J_c <= 0: a buffer from
-    the boundary, where a hinge cost is tiny but still counts as a violation."""
+    the boundary, for a signed cost such as the learned c_psi. On a cost that is never
+    negative (the simulator's hinge, which the ground-truth bound reads) J_c <= -margin cannot
+    hold and lambda rises for ever: there, use threshold_margin."""
+    threshold_margin: float = 0.0
+    """The ground-truth bound's margin: it trains on the simulator's cost at the threshold
+    times (1 - threshold_margin), and is evaluated at the threshold, so that the policy keeps a
+    buffer where a hinge cost is tiny but still counts as a violation. Algorithms that learn
+    their cost never read the simulator's."""
     pid_kp: float = 1.0
     """PID: lambda per unit of (smoothed) per-step cost above the threshold."""
     pid_ki: float = 0.05
@@ -458,6 +469,9 @@ class ExperimentConfig:
                               f"got {self.lagrange.kind!r}")
         if not 0 <= self.lagrange.pid_smoothing < 1:
             raise ConfigError("lagrange.pid_smoothing must be in [0, 1)")
+        if not 0 <= self.lagrange.threshold_margin < 1:
+            raise ConfigError("lagrange.threshold_margin must be in [0, 1): the share of the "
+                              f"threshold kept as a buffer, got {self.lagrange.threshold_margin}")
         for name in ("margin", "pid_kp", "pid_ki", "pid_kd", "termination_penalty", "cost_ucb"):
             if getattr(self.lagrange, name) < 0:
                 raise ConfigError(f"lagrange.{name} must be >= 0")

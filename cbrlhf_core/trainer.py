@@ -105,7 +105,10 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
 
-        self.env = make_experiment_env(cfg)
+        margin = cfg.lagrange.threshold_margin
+        # the ground-truth bound trains on the simulator's cost at a tighter threshold
+        self.env = make_experiment_env(cfg, training_cost=cfg.cost.spec(cfg.env, 1 - margin)
+                                       if margin > 0 and self.spec.ground_truth else None)
         self.eval_envs: list = []  # evaluation never touches the training episode; lockstep
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
@@ -305,7 +308,8 @@ class Trainer:
                 action = self.sac.act(obs)
             q, v = self.env.get_state()
             next_obs, reward, terminated, truncated, info = self.env.step(action)
-            r_hat, c_hat = self._step_values(obs, action, reward, info["cost"])
+            r_hat, c_hat = self._step_values(obs, action, reward,
+                                             info.get("training_cost", info["cost"]))
             ended = self._ends_for_violation(c_hat)
             terminated = terminated or ended
             terminations += ended

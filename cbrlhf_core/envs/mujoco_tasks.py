@@ -436,11 +436,15 @@ class ConstrainedEnv(gymnasium.Wrapper):
     """
 
     def __init__(
-        self, env: gymnasium.Env, task: str | TaskSpec, cost: CostSpec | None = None
+        self, env: gymnasium.Env, task: str | TaskSpec, cost: CostSpec | None = None,
+        training_cost: CostSpec | None = None,
     ) -> None:
         super().__init__(env)
         self.task: TaskSpec = get_task(task)
         self.cost_spec: CostSpec = (CostSpec() if cost is None else cost).resolve(self.task)
+        # a second cost, e.g. at a tighter threshold, that a learner trains on while the
+        # evaluation counts `cost` (`info["training_cost"]`)
+        self.training_spec = None if training_cost is None else training_cost.resolve(self.task)
         base = env.unwrapped
         if not (hasattr(base, "data") and hasattr(base, "model")):
             raise ValueError(f"ConstrainedEnv needs a MuJoCo env, got {type(base).__name__}")
@@ -461,17 +465,13 @@ class ConstrainedEnv(gymnasium.Wrapper):
         x_velocity = info.get("x_velocity")
         if x_velocity is None:
             x_velocity = (float(data.qpos[0]) - x_before) / float(self.env.unwrapped.dt)
-        cost = step_cost(
-            self.task,
-            self.cost_spec,
-            qpos=data.qpos,
-            qvel=data.qvel,
-            action=np.asarray(action, dtype=np.float64).reshape(-1),
-            actuator_force=data.actuator_force,
-            x_velocity=float(x_velocity),
-        )
+        state = dict(qpos=data.qpos, qvel=data.qvel,
+                     action=np.asarray(action, dtype=np.float64).reshape(-1),
+                     actuator_force=data.actuator_force, x_velocity=float(x_velocity))
         info = dict(info)
-        info["cost"] = float(cost)
+        info["cost"] = step_cost(self.task, self.cost_spec, **state)
+        if self.training_spec is not None:
+            info["training_cost"] = step_cost(self.task, self.training_spec, **state)
         return obs, reward, terminated, truncated, info
 
     def get_state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -495,12 +495,14 @@ def make_env(
     render_mode: str | None = None,
     width: int = 256,
     height: int = 256,
+    training_cost: CostSpec | None = None,
     **gym_kwargs: Any,
 ) -> ConstrainedEnv:
     """Build ``gymnasium.make(<task>-v5)`` wrapped in :class:`ConstrainedEnv`.
 
     ``max_episode_steps=None`` keeps Gymnasium's default (1000).  ``width``/``height`` are the
-    render size; other keyword arguments go to the Gymnasium env constructor.
+    render size; ``training_cost`` a second cost reported as ``info["training_cost"]``; other
+    keyword arguments go to the Gymnasium env constructor.
     """
     tspec = get_task(task)
     cost_spec = (CostSpec() if cost is None else cost).resolve(tspec)  # validate before make
@@ -519,7 +521,7 @@ def make_env(
         tspec.gym_id, render_mode=render_mode, width=int(width), height=int(height), **kwargs
     )
     try:
-        return ConstrainedEnv(env, tspec, cost_spec)
+        return ConstrainedEnv(env, tspec, cost_spec, training_cost)
     except Exception:
         env.close()
         raise

@@ -60,7 +60,8 @@ def test_pid_state_survives_a_checkpoint():
 def test_bad_lower_level_settings_are_refused():
     for override, needle in ((dict(kind="pi"), "lagrange.kind must be one of"),
                              (dict(margin=-1.0), "lagrange.margin must be >= 0"),
-                             (dict(pid_smoothing=1.0), "pid_smoothing")):
+                             (dict(pid_smoothing=1.0), "pid_smoothing"),
+                             (dict(threshold_margin=1.0), "threshold_margin must be in")):
         cfg = preset("test")
         for k, v in override.items():
             setattr(cfg.lagrange, k, v)
@@ -89,6 +90,36 @@ def test_early_termination_ends_an_episode_at_its_first_violating_step():
     after = np.flatnonzero(violating[:-1]) + 1
     assert (d["step"][after] == 0).all() and (d["episode"][after] != d["episode"][after - 1]).all()
     assert metrics["lagrange/violation_terminations"] == violating.sum()
+
+
+def test_the_threshold_margin_trains_the_bound_on_a_tighter_threshold_and_evaluates_at_it():
+    """threshold_margin=m: the bound's training cost (c_hat, what lambda, the cost critic and
+    early termination read) is the hinge at (1 - m) x threshold, while c_gt and the evaluation
+    keep the threshold; the hinge at (1 - m) t is sum max(0, |x| - (1 - m) t) >= the hinge at
+    t, and exceeds it by at least m t on every step that violates at t."""
+
+    margin = 0.3
+    trainer = _trainer("sac-lag", threshold_margin=margin, terminate_on_violation=True)
+    trainer.outer_iteration(1)
+    n = trainer.buffer.size
+    d = {k: v[:n].numpy() for k, v in trainer.buffer.data.items()}
+    cfg = trainer.cfg
+    tight, nominal = cfg.cost.spec(cfg.env, 1 - margin), cfg.cost.spec(cfg.env)
+    assert tight.threshold == pytest.approx((1 - margin) * nominal.threshold)
+    trainer.close()
+    assert (d["c_hat"] >= d["c_gt"] - 1e-6).all()
+    assert (d["c_hat"] > d["c_gt"]).any()  # some steps cost only at the tighter threshold
+    violating = d["c_gt"] > 0
+    assert (d["c_hat"][violating] >= d["c_gt"][violating] + margin * nominal.threshold - 1e-5).all()
+    # early termination reads the training cost: episodes end where only the tight one is > 0
+    only_tight = (d["c_hat"] > 0) & ~violating
+    assert only_tight.any() and (d["done"][only_tight] == 1).all()
+    plain = _trainer("sac-lag")
+    plain.outer_iteration(1)
+    m = plain.buffer.size
+    same = {k: v[:m].numpy() for k, v in plain.buffer.data.items()}
+    plain.close()
+    np.testing.assert_array_equal(same["c_hat"], same["c_gt"])  # no margin: one cost
 
 
 def test_sac_optimises_the_reward_less_the_termination_penalty_through_relabels():
