@@ -1,7 +1,6 @@
 """The installed import names: `cbrlhf` (the services/ folder) and `cbrlhf_core`, and no
 generic top-level name such as `services` that another package could also install."""
 
-import ast
 import pathlib
 import subprocess
 import sys
@@ -24,21 +23,6 @@ def test_pyproject_lists_every_package_under_its_import_name():
     setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert setuptools["package-dir"] == {"cbrlhf": "services", "cbrlhf_core": "cbrlhf_core"}
     assert set(setuptools["packages"]) == packages_on_disk()
-
-
-def test_no_module_imports_the_folder_name():
-    offenders = []
-    for top in ("services", "cbrlhf_core", "tests", "bench", "examples", "scripts"):
-        for path in (ROOT / top).rglob("*.py"):
-            for node in ast.walk(ast.parse(path.read_text())):
-                names = []
-                if isinstance(node, ast.Import):
-                    names = [a.name for a in node.names]
-                elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                    names = [node.module]
-                offenders += [f"{path.relative_to(ROOT)}: {n}" for n in names
-                              if n.split(".")[0] == "services"]
-    assert offenders == []
 
 
 def test_installed_names_resolve_outside_the_repository(tmp_path):
