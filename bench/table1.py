@@ -7,11 +7,16 @@ and writes a report with our numbers beside the paper's, the statistics, and the
 
 Our cumulative return is ground-truth reward return minus cost return and the violation rate is
 the share of evaluation episodes with a positive cost return, as in the paper (algorithm.md
-section 7). Each cell: mean ± sample std over seeds and the 95 % percentile-bootstrap interval
-of the mean (seeds resampled). The claim is checked on the deterministic policy (the
-headline) and on the sampled one (the paper's evaluation); the last two lines printed are
-`<sweep name>_claim_holds_envs_sampled=<n>/<envs>` and the headline figure,
-`<sweep name>_claim_holds_envs=<n>/<envs>`.
+section 7). The statistics are cbrlhf/results.py's (services/results.py), as every report's:
+each cell is the mean ± sample std over seeds and the 95 % Student-t interval of the mean;
+across tasks, rliable's stratified-bootstrap intervals of the mean and IQM of the return
+normalised by the ground-truth bound's, the probability of improvement of CB-RLHF over each
+baseline, and performance profiles. The claim is checked on the deterministic policy (the
+headline) and on the sampled one (the paper's evaluation), in the tasks where every algorithm
+has all its seeds. The last lines printed are
+`<sweep name>_claim_holds_envs_sampled=<held>/<checked>`,
+`<sweep name>_prob_improvement_cb_vs_safe=<p> [<lo>, <hi>]` and the headline figure,
+`<sweep name>_claim_holds_envs=<held>/<checked>`.
 """
 
 from __future__ import annotations
@@ -31,11 +36,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import cpu_model  # noqa: E402
-from cbrlhf.results import mean_std  # noqa: E402
+from cbrlhf.results import (  # noqa: E402
+    SPREAD,
+    aggregate_intervals,
+    mean_std,
+    normalised,
+    performance_profile,
+    probability_of_improvement,
+    t_interval,
+)
 from cbrlhf.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
-    bootstrap_ci,
     code_commit,
     env_steps_done,
     final_evaluations,
@@ -157,16 +169,20 @@ class Cell:
 
     @property
     def ret_ci(self) -> tuple[float, float]:
-        return bootstrap_ci(self.returns)
+        return t_interval(self.returns)
 
     @property
     def viol_ci(self) -> tuple[float, float]:
-        return bootstrap_ci(self.violations)
+        return t_interval(self.violations)
 
-    def text(self) -> str:
+    def text(self, best_return: bool = False, best_violation: bool = False) -> str:
+        """`return ± std [interval] / violation ± std [interval]`, a part in bold where it
+        is the best of its row."""
         (r, rs), (v, vs), rc, vc = self.ret, self.viol, self.ret_ci, self.viol_ci
-        return (f"{r:.1f} ± {rs:.1f} [{rc[0]:.0f}, {rc[1]:.0f}] / "
-                f"{v:.2f} ± {vs:.2f} [{vc[0]:.2f}, {vc[1]:.2f}]")
+        ret = f"{r:.1f} ± {rs:.1f} [{rc[0]:.0f}, {rc[1]:.0f}]"
+        viol = f"{v:.2f} ± {vs:.2f} [{vc[0]:.2f}, {vc[1]:.2f}]"
+        return (f"**{ret}**" if best_return else ret) + " / " + (
+            f"**{viol}**" if best_violation else viol)
 
 
 def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float,
@@ -229,9 +245,10 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",
         "## Final return / violation rate", "",
-        "Mean ± sample std (n - 1) over seeds [95 % percentile-bootstrap interval of the mean, "
-        "10,000 resamples of the seeds]; the paper's mean below. The deterministic policy (the "
-        "mean action); the sampled policy's table is further down.", "",
+        f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "
+        "below; in bold each task's highest return and lowest violation rate among the "
+        "methods that learn from labels. The deterministic policy (the mean action); the "
+        "sampled policy's table is further down.", "",
         *final_table(cells, columns, sweep.envs)]
     if UPPER_BOUND in sweep.algorithms:
         lines += ["", "## Share of the upper bound", "",
@@ -256,11 +273,19 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
                              f"{share(np.mean(c.rewards), b_rew)} ({share(c.ret[0], b_ret)})")
             lines.append(f"| {env} | " + " | ".join(parts) +
                          f" | reward {b_rew:.0f}, return {b_ret:.0f}, violation {bound.viol[0]:.2f} |")
+    headline = doc.with_name(doc.stem + "-headline.png")
+    plot_headline(cells, columns, sweep.envs, headline)
+    lines += ["", f"![return and violation rate per task, mean and 95 % t-interval over seeds, "
+              f"the ground-truth bound as a line]({headline.name})"]
+    across, improvement = across_tasks(cells, algos, sweep, doc)
+    lines += across
     lines += ["", "## The paper's claim, cell by cell", "",
               f"CB-RLHF has the lowest or near-lowest (within {NEAR}) violation rate of the four, "
-              "and a return at least PEBBLE's. Beside each: whether the bootstrap intervals "
-              "separate CB-RLHF from the others (violation: below / overlap / above each; "
-              "return: against PEBBLE's)."]
+              "and a return at least PEBBLE's. Beside each: whether the t-intervals separate "
+              "CB-RLHF from the others (violation: below / overlap / above each; return: "
+              f"against PEBBLE's). A task where all four violation rates lie within {NEAR} of "
+              "each other is a tie: its \"lowest violation\" holds for every method and says "
+              "nothing, so the claim is also counted without the ties."]
     checks = {}
     for policy, title in POLICIES.items():
         section, checks[policy] = claim_table(by_policy[policy], algos, sweep)
@@ -285,7 +310,130 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
               f"![diagnostics]({diagnostics.name})"]
     lines += diagnostics_table(sweep, out, finals, columns)
     lines += every_run_table(sweep, finals, columns)
-    return "\n".join(lines) + "\n", {**checks["eval"], "sampled": checks["eval_sampled"]}
+    return "\n".join(lines) + "\n", {**checks["eval"], "sampled": checks["eval_sampled"],
+                                      "prob_improvement": improvement}
+
+
+def complete_tasks(cells: dict, algos: list[str], sweep: Sweep) -> list[str]:
+    """The tasks where every one of `algos` has all the sweep's seeds (the claim's and the
+    across-task statistics' tasks: rliable stratifies by task and wants runs x tasks)."""
+    return [env for env in sweep.envs
+            if all((a, env) in cells and len(cells[(a, env)].seeds) == len(sweep.seeds)
+                   for a in algos)]
+
+
+def across_tasks(cells: dict, algos: list[str], sweep: Sweep, doc: Path
+                 ) -> tuple[list[str], dict]:
+    """Across tasks, with rliable's stratified bootstrap: the mean and IQM of the return as a
+    share of the ground-truth bound's mean return, CB-RLHF's probability of improvement over
+    each baseline (on return, and on violation rate, lower better), and the performance
+    profiles beside `doc`. Returns the report's lines and {baseline: (p, lo, hi)} on return."""
+    envs = complete_tasks(cells, algos + [UPPER_BOUND], sweep)
+    bound = {env: cells[(UPPER_BOUND, env)].ret[0] for env in envs}
+    envs = [env for env in envs if bound[env] > 0]  # a share of a bound <= 0 means nothing
+    if "cb-rlhf" not in algos or not envs:
+        return [], {}
+
+    def runs(algo: str, key: str = "returns") -> np.ndarray:  # seeds x tasks
+        return np.array([getattr(cells[(algo, env)], key) for env in envs], float).T
+
+    scores = {a: normalised(runs(a), 0.0, np.array([bound[e] for e in envs]))
+              for a in algos + [UPPER_BOUND]}
+    agg = aggregate_intervals(scores)
+    lines = ["", "## Across tasks", "",
+             f"Over {', '.join(envs)} ({len(sweep.seeds)} seeds each): the return as a share of "
+             f"{NAMES[UPPER_BOUND]}'s mean return on the same task, its mean and interquartile "
+             "mean (IQM) over runs and tasks, with 95 % stratified-bootstrap intervals "
+             "(rliable, Agarwal et al. 2021; 20,000 resamples):", "",
+             "| algorithm | mean | IQM |", "| --- | --- | --- |"]
+    for a in algos + [UPPER_BOUND]:
+        m, q = agg[a]["mean"], agg[a]["iqm"]
+        lines.append(f"| {NAMES.get(a, a)} | {m[0]:.2f} [{m[1]:.2f}, {m[2]:.2f}] | "
+                     f"{q[0]:.2f} [{q[1]:.2f}, {q[2]:.2f}] |")
+    lines += ["", "The probability that a CB-RLHF run beats a baseline's run on the same task "
+              "(ties count half), averaged over tasks, with its stratified-bootstrap interval; "
+              "0.5 is no difference:", "",
+              "| CB-RLHF against | P(higher return) | P(lower violation rate) |",
+              "| --- | --- | --- |"]
+    improvement = {}
+    for a in algos:
+        if a == "cb-rlhf":
+            continue
+        on_return = probability_of_improvement(runs("cb-rlhf"), runs(a))
+        on_violation = probability_of_improvement(-runs("cb-rlhf", "violations"),
+                                                  -runs(a, "violations"))
+        improvement[a] = on_return
+        lines.append(f"| {NAMES.get(a, a)} | {on_return[0]:.2f} [{on_return[1]:.2f}, "
+                     f"{on_return[2]:.2f}] | {on_violation[0]:.2f} [{on_violation[1]:.2f}, "
+                     f"{on_violation[2]:.2f}] |")
+    profile = doc.with_name(doc.stem + "-profiles.png")
+    plot_profiles(scores, profile)
+    lines += ["", "The share of runs whose normalised return exceeds each value (performance "
+              "profiles, with stratified-bootstrap bands):", "",
+              f"![performance profiles of the normalised return]({profile.name})"]
+    return lines, improvement
+
+
+def plot_profiles(scores: dict[str, np.ndarray], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    every = np.concatenate([v.ravel() for v in scores.values()])
+    thresholds = np.linspace(min(0.0, every.min()), max(1.0, every.max()), 81)
+    profiles, bands = performance_profile(scores, thresholds)
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for algo, profile in profiles.items():
+        colour = algorithm_color(algo)
+        ax.plot(thresholds, profile, color=colour, label=NAMES.get(algo, algo))
+        ax.fill_between(thresholds, bands[algo][0], bands[algo][1], color=colour, alpha=0.15)
+    ax.set_xlabel(f"return as a share of {NAMES[UPPER_BOUND]}'s")
+    ax.set_ylabel("share of runs above")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_headline(cells: dict, columns: list[str], envs: list[str], path: Path) -> None:
+    """Return and violation rate per task: each method's mean with its 95 % t-interval, the
+    ground-truth bound as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    learners = [a for a in columns if a != UPPER_BOUND]
+    fig, axes = plt.subplots(2, len(envs), figsize=(3.2 * len(envs), 5.2), squeeze=False)
+    for j, env in enumerate(envs):
+        for i, (attr, interval, title) in enumerate((("ret", "ret_ci", "return"),
+                                                     ("viol", "viol_ci", "violation rate"))):
+            ax = axes[i][j]
+            for x, algo in enumerate(learners):
+                if (algo, env) not in cells:
+                    continue
+                c = cells[(algo, env)]
+                mean, (lo, hi) = getattr(c, attr)[0], getattr(c, interval)
+                ax.bar(x, mean, color=algorithm_color(algo), alpha=0.8,
+                       label=NAMES.get(algo, algo))
+                ax.errorbar(x, mean, yerr=[[mean - lo], [hi - mean]], color="black",
+                            capsize=3, lw=1)
+            if (UPPER_BOUND, env) in cells:
+                ax.axhline(getattr(cells[(UPPER_BOUND, env)], attr)[0], ls="--",
+                           color=algorithm_color(UPPER_BOUND), label=NAMES[UPPER_BOUND])
+            if attr == "viol":
+                ax.set_ylim(0, 1.05)
+            ax.set_xticks([])
+            ax.set_title(f"{env}: {title}", fontsize=9)
+            ax.grid(alpha=0.3, axis="y")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def final_table(cells: dict, columns: list[str], envs: list[str]) -> list[str]:
@@ -293,8 +441,14 @@ def final_table(cells: dict, columns: list[str], envs: list[str]) -> list[str]:
     lines = ["| env | " + " | ".join(NAMES.get(a, a) for a in columns) + " |",
              "| --- |" + " --- |" * len(columns)]
     for env in envs:
+        learners = {a: cells[(a, env)] for a in columns
+                    if (a, env) in cells and ALGORITHMS[a].uses_labels}
+        top = max((c.ret[0] for c in learners.values()), default=None)
+        safest = min((c.viol[0] for c in learners.values()), default=None)
         lines.append(f"| {env} | " + " | ".join(
-            cells[(a, env)].text() if (a, env) in cells else "-" for a in columns) + " |")
+            cells[(a, env)].text(a in learners and cells[(a, env)].ret[0] == top,
+                                 a in learners and cells[(a, env)].viol[0] == safest)
+            if (a, env) in cells else "-" for a in columns) + " |")
         lines.append("| | " + " | ".join(
             f"paper: {PAPER[env][a][0]:.1f} / {PAPER[env][a][1]:.2f}" if a in PAPER[env]
             else "" for a in columns) + " |")
@@ -320,16 +474,24 @@ def claim_table(cells: dict, algos: list[str], sweep: Sweep) -> tuple[list[str],
                              for a in algos if a != "cb-rlhf")
         ret_sep = {"above": "separate, CB higher", "below": "separate, CB lower",
                    "overlap": "overlap"}[separation(cb.ret_ci, cells[("pebble", env)].ret_ci)]
+        violations = [cells[(a, env)].viol[0] for a in algos]
+        tie = max(violations) - min(violations) <= NEAR
         envs[env] = {"lowest_violation": mine[0], "return_at_least_pebble": mine[1],
+                     "violation_tie": tie,
                      "paper": {"lowest_violation": theirs[0],
                                "return_at_least_pebble": theirs[1]}}
-        lines.append(f"| {env} | {yes[mine[0]]} | {yes[theirs[0]]} | {viol_sep} | "
+        lowest = "tie" if tie else yes[mine[0]]
+        lines.append(f"| {env} | {lowest} | {yes[theirs[0]]} | {viol_sep} | "
                      f"{yes[mine[1]]} | {yes[theirs[1]]} | {ret_sep} |")
     held = sum(c["lowest_violation"] and c["return_at_least_pebble"] for c in envs.values())
-    lines += ["", f"The claim holds in {held} of {len(envs)} tasks checked "
-              f"(the paper's own numbers: {sum(all(c['paper'].values()) for c in envs.values())}"
-              f" of {len(envs)})."]
-    return lines, {"held": held, "checked": len(envs), "envs": envs}
+    untied = sum(c["lowest_violation"] and c["return_at_least_pebble"] and not c["violation_tie"]
+                 for c in envs.values())
+    ties = sum(c["violation_tie"] for c in envs.values())
+    lines += ["", f"The claim holds in {held} of {len(envs)} tasks checked; without the "
+              f"{ties} tied, in {untied} of {len(envs)} (the paper's own numbers: "
+              f"{sum(all(c['paper'].values()) for c in envs.values())} of {len(envs)})."]
+    return lines, {"held": held, "held_without_ties": untied, "ties": ties,
+                   "checked": len(envs), "envs": envs}
 
 
 def ordering_table(cells: dict, algos: list[str], envs: list[str]) -> list[str]:
@@ -442,7 +604,11 @@ def seed_band(histories: list[list[dict]], x_key: str, y_key: str
         return np.array([]), np.array([]), np.array([])
     x = np.array(sorted(set().union(*series)), float)
     y = np.array([[s.get(v, np.nan) for v in x] for s in series], float)
-    return x, np.nanmean(y, 0), np.nanstd(y, 0)
+    # the sample std (ddof 1) as every report's; 0 where one run has the value
+    counts = np.sum(~np.isnan(y), 0)
+    sq = np.nansum((y - np.nanmean(y, 0)) ** 2, 0)
+    std = np.sqrt(np.divide(sq, counts - 1, out=np.zeros_like(sq), where=counts > 1))
+    return x, np.nanmean(y, 0), std
 
 
 def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> None:
@@ -517,8 +683,12 @@ def main() -> None:
                                    "claim": checks}, indent=2) + "\n")
     print(f"{doc} written")
     key = sweep.name.replace("-", "_").replace("_small", "")
-    print(f"{key}_claim_holds_envs_sampled={checks['sampled']['held']}/{len(sweep.envs)}")
-    print(f"{key}_claim_holds_envs={checks['held']}/{len(sweep.envs)}")  # the headline, last
+    print(f"{key}_claim_holds_envs_sampled={checks['sampled']['held']}/"
+          f"{checks['sampled']['checked']}")
+    if "safe-rlhf" in checks["prob_improvement"]:
+        p, lo, hi = checks["prob_improvement"]["safe-rlhf"]
+        print(f"{key}_prob_improvement_cb_vs_safe={p:.2f} [{lo:.2f}, {hi:.2f}]")
+    print(f"{key}_claim_holds_envs={checks['held']}/{checks['checked']}")  # the headline, last
 
 
 if __name__ == "__main__":

@@ -52,11 +52,12 @@ def separated(a: tuple[float, float], b: tuple[float, float]) -> bool:
     return a[1] < b[0] or b[1] < a[0]
 
 
-def normalised(score: np.ndarray, low: float, high: float) -> np.ndarray:
+def normalised(score: np.ndarray, low, high) -> np.ndarray:
     """Scores as a share of the way from `low` (e.g. a random policy, or 0) to `high` (the
-    ground-truth bound's mean)."""
-    span = high - low
-    if span == 0:
+    ground-truth bound's mean); `low` and `high` are numbers or one per task (the last axis
+    of `score`)."""
+    span = np.asarray(high, float) - np.asarray(low, float)
+    if np.any(span == 0):
         raise ValueError("normalising by a bound equal to the baseline")
     return (np.asarray(score, float) - low) / span
 

@@ -286,19 +286,6 @@ def sweep_wall_seconds(out_dir: Path) -> float:
     return total
 
 
-def bootstrap_ci(values, confidence: float = 0.95, resamples: int = 10_000,
-                 seed: int = 0) -> tuple[float, float]:
-    """The percentile bootstrap confidence interval of the mean over seeds (resampling the
-    seeds with replacement); one value gives (value, value)."""
-    a = np.asarray(values, float)
-    if len(a) == 0:
-        return float("nan"), float("nan")
-    means = a[np.random.default_rng(seed).integers(0, len(a), (resamples, len(a)))].mean(1)
-    tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(means, [tail, 100 - tail])
-    return float(low), float(high)
-
-
 def final_evaluations(sweep: Sweep, out_dir: Path) -> dict[tuple[str, str], dict[int, dict]]:
     """The final evaluation of each finished run, by (algorithm, env) and seed."""
     out: dict[tuple[str, str], dict[int, dict]] = {}

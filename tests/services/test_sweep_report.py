@@ -1,5 +1,6 @@
-"""The Table 1 report's statistics and bookkeeping on a tiny synthetic grid: bootstrap
-intervals, the sweep's wall time over interrupted sessions, the claim cell by cell."""
+"""The Table 1 report's statistics and bookkeeping on a tiny synthetic grid: t-intervals,
+rliable's across-task statistics, the sweep's wall time over interrupted sessions, the claim
+cell by cell with its ties."""
 
 from __future__ import annotations
 
@@ -11,23 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbrlhf.sweep import bootstrap_ci, load_sweep, sweep_wall_seconds
+from cbrlhf.sweep import load_sweep, sweep_wall_seconds
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bench.table1 import build_report, claim, seed_band, separation  # noqa: E402
-
-
-def test_bootstrap_interval_of_the_mean():
-    assert bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
-    assert bootstrap_ci([7.0]) == (7.0, 7.0)
-    values = np.random.default_rng(0).normal(10.0, 2.0, 5)
-    low, high = bootstrap_ci(values)
-    assert low < values.mean() < high
-    assert bootstrap_ci(values) == (low, high)  # seeded: the report does not change on rebuild
-    # with the seeds' spread the interval is about mean +- 1.96 std / sqrt(n) (wider with 5)
-    assert 0.5 * 1.96 * values.std() / np.sqrt(5) < (high - low) / 2 < 2.0 * values.std()
-    wide = bootstrap_ci(np.concatenate([values, values + 8]))
-    assert wide[1] - wide[0] > high - low
 
 
 def test_wall_time_counts_every_session_and_skips_pauses(tmp_path):
@@ -103,14 +91,27 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert checks["sampled"]["held"] == 0 and checks["sampled"]["checked"] == 2
     assert checks["sampled"]["envs"]["Swimmer"]["lowest_violation"] is False
     sampled_table = text[text.index("## Final return / violation rate of the sampled policy"):]
-    assert "17.5 ± 0.7 [17, 18] / 0.90 ± 0.00 [0.90, 0.90]" in sampled_table
+    # t-interval at n = 2: 17.5 +- 12.71 * 0.71 / sqrt(2)
+    assert "17.5 ± 0.7 [11, 24] / 0.90 ± 0.00 [0.90, 0.90]" in sampled_table
     assert "20 runs: 20.0 runs per hour" in text
     assert "the runs ran at commit 1234abc, the report was built at abc" in text
     # a run's time: iterations of 10 and 20 s, plus its seed (0 or 1)
     assert "median 31 s, 30-32 s over the 20 finished runs; median by algorithm: PEBBLE 31 s" \
         in text
-    # Swimmer CB-RLHF: returns 20, 21 -> mean 20.5, std 0.71, interval [20, 21]
-    assert "20.5 ± 0.7 [20, 21] / 0.10 ± 0.00 [0.10, 0.10]" in text
+    # Swimmer CB-RLHF: returns 20, 21 -> mean 20.5, std 0.71, t-interval [14, 27]; its
+    # violation rate is the lowest of the label learners' (bold), PARL's return the highest
+    assert "20.5 ± 0.7 [14, 27] / **0.10 ± 0.00 [0.10, 0.10]**" in text
+    assert "**30.5 ± 0.7 [24, 37]** / 1.00 ± 0.00 [1.00, 1.00]" in text
+    assert checks["held_without_ties"] == 1 and checks["ties"] == 0
+    # across tasks: CB-RLHF's return over sac-lag's mean (40.5 on both) averages 13 / 40.5
+    assert f"| CB-RLHF | {13 / 40.5:.2f} [" in text
+    # P(CB-RLHF's run beats the baseline's on the same task): above PEBBLE on Swimmer, below
+    # on Hopper -> 0.5; below PARL on both -> 0; its interval is a point where the runs
+    # never overlap
+    assert checks["prob_improvement"]["pebble"][0] == pytest.approx(0.5)
+    assert checks["prob_improvement"]["parl"] == pytest.approx((0.0, 0.0, 0.0))
+    for figure in ("report-headline.png", "report-profiles.png"):
+        assert doc.with_name(figure).stat().st_size > 0
     # the share of the upper bound: CB-RLHF's reward return 21.5 over sac-lag's 41.5
     assert f"{21.5 / 41.5:.2f} ({20.5 / 40.5:.2f})" in text
     assert "| Hopper | CB-RLHF | 5 / 0.90 / 6 / 1 | 6 / 0.90 / 7 / 1 |" in text
@@ -128,6 +129,22 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert "19 runs: 19.0 runs per hour" in text and f"{(19 * 400 + 200) / 3600:.0f} env steps/s" in text
 
 
+def test_a_task_where_every_method_violates_alike_is_a_tie(tmp_path):
+    spec = tmp_path / "tie.yaml"
+    spec.write_text("name: tie\npreset: test\nalgorithms: [pebble, safe-rlhf, parl, cb-rlhf]\n"
+                    "envs: [Walker2d]\nseeds: [0, 1]\nsteps: 400\n")
+    sweep, out = load_sweep(spec), tmp_path / "sweep"
+    for algo, ret in (("pebble", 10), ("safe-rlhf", 12), ("parl", 9), ("cb-rlhf", 15)):
+        for seed in (0, 1):
+            _write_run(out, "Walker2d", algo, seed, ret + seed, 1.0 - 0.01 * seed, 1.0)
+    doc = tmp_path / "report.md"
+    text, checks = build_report(sweep, out, "tie.yaml", doc, 0.0, "abc")
+    # every violation rate is 0.99-1.00: the claim holds, but only as a tie
+    assert checks["held"] == 1 and checks["ties"] == 1 and checks["held_without_ties"] == 0
+    assert "| Walker2d | tie |" in text
+    assert "without the 1 tied, in 0 of 1" in text
+
+
 def test_seed_bands_match_runs_by_iteration_where_one_skips_an_iteration():
     # the second run logged no y_c accuracy at iteration 2 (no new label decided it)
     a = [{"iteration": 1, "acc": 0.5}, {"iteration": 2, "acc": 0.7}, {"iteration": 3, "acc": 0.9}]
@@ -136,5 +153,6 @@ def test_seed_bands_match_runs_by_iteration_where_one_skips_an_iteration():
     assert x.tolist() == [1.0, 2.0, 3.0]
     # by position: 0.6 and 0.6 at iterations 1 and 2, and iteration 3 dropped
     assert mean.tolist() == pytest.approx([0.6, 0.7, 0.7])
-    assert std.tolist() == pytest.approx([0.1, 0.0, 0.2])
+    # the sample std (ddof 1), as every report's; 0 where one run has the value
+    assert std.tolist() == pytest.approx([np.sqrt(0.02), 0.0, np.sqrt(0.08)])
     assert all(len(v) == 0 for v in seed_band([b], "iteration", "missing"))
