@@ -417,6 +417,9 @@ def plot_headline(cells: dict, columns: list[str], envs: list[str], path: Path) 
                     continue
                 c = cells[(algo, env)]
                 mean, (lo, hi) = getattr(c, attr)[0], getattr(c, interval)
+                if attr == "viol":  # a rate's interval stays in [0, 1]
+                    lo, hi = (float(b[0]) for b in clipped_band(
+                        "eval/violation_rate", np.array([lo]), np.array([hi])))
                 ax.bar(x, mean, color=algorithm_color(algo), alpha=0.8,
                        label=NAMES.get(algo, algo))
                 ax.errorbar(x, mean, yerr=[[mean - lo], [hi - mean]], color="black",
