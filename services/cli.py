@@ -264,9 +264,10 @@ def _print_results(history: list[dict], cfg, out_dir, extra: str) -> None:
     """The results table, the plots, and where everything is."""
     from cbrlhf_core.reporting import SUMMARY_COLUMNS, summary_rows, write_plots
 
-    table = Table(title=f"{cfg.algorithm} on {cfg.env} (seed {cfg.seed})")
+    # no padding at the edges and no wrapping: the eight columns fit a terminal of 80
+    table = Table(title=f"{cfg.algorithm} on {cfg.env} (seed {cfg.seed})", pad_edge=False)
     for _, name, _ in SUMMARY_COLUMNS:
-        table.add_column(name, justify="right")
+        table.add_column(name, justify="right", no_wrap=True)
     for row in summary_rows(history):
         table.add_row(*row)
     console.print(table)

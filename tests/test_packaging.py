@@ -41,3 +41,18 @@ def test_installed_names_resolve_outside_the_repository(tmp_path):
     cli = subprocess.run([sys.executable, "-m", "cbrlhf", "--help"], cwd=tmp_path,
                          capture_output=True, text=True)
     assert cli.returncode == 0 and "train" in cli.stdout, cli.stderr
+
+
+def test_package_data_holds_every_file_the_migrations_read():
+    """A non-editable install (the Docker image) has only the listed files: alembic's env.py
+    and its versions must be among them, or the service cannot create its tables."""
+    import fnmatch
+
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    patterns = setuptools["package-data"]["cbrlhf.labeling"]
+    folder = ROOT / "services" / "labeling"
+    files = [p.relative_to(folder).as_posix() for p in (folder / "alembic").rglob("*")
+             if p.is_file() and "__pycache__" not in p.parts]
+    assert "alembic/env.py" in files
+    missing = [f for f in files if not any(fnmatch.fnmatch(f, pat) for pat in patterns)]
+    assert missing == []
