@@ -188,12 +188,15 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
             c = cell(runs)
             ok = held(env, c) and len(runs) == len(seeds)
             count += ok
+            # a screen on fewer seeds says so: held on the seeds run, not yet on all of them
+            verdict = "yes" if ok else (f"on {len(runs)} of {len(seeds)} seeds"
+                                        if held(env, c) else "no")
             lines.append(
                 f"| {variant} | {env} | {len(runs)} | {c['violation'][0]:.2f} ± "
                 f"{c['violation'][1]:.2f} | {c['violation_sampled'][0]:.2f} ± "
                 f"{c['violation_sampled'][1]:.2f} | {c['cost'][0]:.1f} ± {c['cost'][1]:.1f} | "
                 f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | {c['wall_s'][0]:.0f} | "
-                f"{'yes' if ok else 'no'} |")
+                f"{verdict} |")
         if count > best_held:
             best, best_held = variant, count
     plot = doc.with_suffix(".png")
