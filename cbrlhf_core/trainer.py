@@ -528,7 +528,10 @@ class Trainer:
         self.history.append(metrics)
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            with open(self.out_dir / "metrics.jsonl", "a") as f:
+            # the file is the history: a run's first iteration starts it afresh, so the lines
+            # of an interrupted start that never checkpointed are not kept before it
+            first = len(self.history) == 1
+            with open(self.out_dir / "metrics.jsonl", "w" if first else "a") as f:
                 f.write(json.dumps(metrics) + "\n")
             self._log_tensorboard(metrics)
             self.save(self.out_dir / "checkpoint.pt")

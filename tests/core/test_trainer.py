@@ -41,6 +41,21 @@ def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path):
     assert history == reference
 
 
+def test_a_fresh_start_drops_the_lines_of_a_start_that_never_checkpointed(tmp_path):
+    """Interrupted between its first metrics line and its first checkpoint, a run starts again
+    from nothing: its metrics.jsonl must not keep the lost iteration's line before the new."""
+    import json
+
+    (tmp_path / "metrics.jsonl").write_text(json.dumps({"iteration": 1, "stale": True}) + "\n")
+    trainer = Trainer(tiny("sac-lag"), SyntheticOracle(seed=0), out_dir=tmp_path,
+                      tensorboard=False)
+    trainer.outer_iteration(1)
+    trainer.outer_iteration(2)
+    trainer.close()
+    lines = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [m["iteration"] for m in lines] == [1, 2] and not any("stale" in m for m in lines)
+
+
 def test_dual_step_moves_lambda_with_the_sign_of_the_cost():
     cfg = tiny("cb-rlhf")
     cfg.lagrange.estimator = "critic"  # J_c_hat from the cost critic at start states
