@@ -82,6 +82,10 @@ VARIANTS: dict[str, list[str]] = {
     "mid-dual": ["lagrange.lr=0.15"],
     "early-termination-penalty-mid-dual": ["lagrange.terminate_on_violation=true",
                                            "lagrange.termination_penalty=10", "lagrange.lr=0.15"],
+    # HalfCheetah's early reward is negative, so ending an episode pays: a penalty of the size
+    # of the value of going on (~100 steps of ~1 reward) takes that away
+    "early-termination-penalty-100": ["lagrange.terminate_on_violation=true",
+                                      "lagrange.termination_penalty=100"],
 }
 
 
