@@ -86,6 +86,10 @@ VARIANTS: dict[str, list[str]] = {
     # of the value of going on (~100 steps of ~1 reward) takes that away
     "early-termination-penalty-100": ["lagrange.terminate_on_violation=true",
                                       "lagrange.termination_penalty=100"],
+    # Walker2d with the penalty crossed the boundary by a hair in every episode (GT cost 1.5)
+    "early-termination-penalty-threshold-margin": [
+        "lagrange.terminate_on_violation=true", "lagrange.termination_penalty=10",
+        "lagrange.threshold_margin=0.1"],
 }
 
 
