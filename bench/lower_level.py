@@ -182,7 +182,10 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
     lines += [f"- **{v}**: {', '.join(f'`{o}`' for o in VARIANTS[v]) or 'the defaults'}"
               for v in variants]
     info = machine.describe()
-    lines += ["", f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}.", "",
+    lines += ["", f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}. A run's wall "
+              "time is the sum of its iterations' times, two runs at a time, and includes any "
+              "time it was paused for other measurements: the screen's times are not the "
+              "wall-time comparison, which the reported seeds make.", "",
               "| variant | task | seeds | violation (det.) | violation (sampled) | GT cost | "
               "GT reward | median wall (s) | held |", "| --- |" + " --- |" * 8]
     best, best_held = None, -1

@@ -466,10 +466,8 @@ def claim_table(cells: dict, algos: list[str], sweep: Sweep) -> tuple[list[str],
              "| --- | --- | --- | --- | --- | --- | --- |"]
     yes = {True: "yes", False: "no"}
     envs = {}
-    for env in sweep.envs:
-        if not all((a, env) in cells and len(cells[(a, env)].seeds) == len(sweep.seeds)
-                   for a in algos) or not {"cb-rlhf", "pebble"} <= set(algos):
-            continue
+    checked = complete_tasks(cells, algos, sweep) if {"cb-rlhf", "pebble"} <= set(algos) else []
+    for env in checked:
         mine = claim({a: (cells[(a, env)].ret[0], cells[(a, env)].viol[0]) for a in algos})
         theirs = claim(PAPER[env])
         cb = cells[("cb-rlhf", env)]
