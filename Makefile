@@ -12,13 +12,13 @@ RUN_STAMP := $(VENV)/.installed-run
 $(RUN_STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	# The CPU build of torch first and pinned: an unpinned torch pulls a CUDA build of several GB.
-	$(PY) -m pip install -q --no-compile torch==2.13.0
-	$(PY) -m pip install -q --no-compile -e .
+	scripts/pip-install.sh $(PY) torch==2.13.0
+	scripts/pip-install.sh $(PY) -e .
 	touch $(RUN_STAMP)
 
 # ... and what testing adds (pytest, playwright, schemathesis, ruff)
 $(STAMP): $(RUN_STAMP)
-	$(PY) -m pip install -q -e '.[dev]'
+	scripts/pip-install.sh $(PY) -e '.[dev]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -52,7 +52,7 @@ bench: bench-table1
 endif
 
 bench-sac: install
-	$(PY) -m pip install -q -e '.[dev,bench]'
+	scripts/pip-install.sh $(PY) -e '.[dev,bench]'
 	$(PY) bench/sac_speed.py
 
 # Rollout workers: render+encode frames/s, pool scaling from 1 to 2 workers
@@ -71,7 +71,7 @@ bench-hypergrad: install
 # Learning parity of our SAC with Stable-Baselines3's (HalfCheetah, Hopper, 3 seeds each,
 # ~15 min on 2 cores at 20k steps; resumes an interrupted run)
 bench-sac-learning: install
-	$(PY) -m pip install -q -e '.[dev,bench]'
+	scripts/pip-install.sh $(PY) -e '.[dev,bench]'
 	$(PY) bench/sac_learning.py
 
 # Every algorithm and the upper bounds on the medium preset, HalfCheetah and Swimmer, 3 seeds
