@@ -368,7 +368,9 @@ class Trainer:
         if self.queries is None:
             return 0, pairs_to_batch([], [], fb.clip_length, self.device), self.label_iteration[:0]
         if fb.mode == "sync":
+            started = time.perf_counter()
             pairs = self.queries(k)
+            metrics["time/feedback_queries_s"] = time.perf_counter() - started
             metrics.update(self.queries.last_metrics)  # what the selector measured
             labels = self.feedback.label(pairs, k) if pairs else []
             arrived = pairs_to_batch(pairs, labels, fb.clip_length, self.device)
@@ -387,7 +389,9 @@ class Trainer:
         asked = dict(self.pending)  # the pairs an answer may be for
         self._keep_pending()
         room = 0 if last else fb.pending_bound - len(self.pending)
+        started = time.perf_counter()
         pairs = self.queries(k, min(fb.pairs_per_iter, room)) if room > 0 else []
+        metrics["time/feedback_queries_s"] = time.perf_counter() - started
         if pairs:
             metrics.update(self.queries.last_metrics)
             self.feedback.submit(pairs, k)

@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 
 from cbrlhf.labeling.client import ApiError, LabelingClient, new_submission_id
+from cbrlhf.labeling.schemas import LEASE_BATCH_MAX
 from cbrlhf_core.config import TeacherConfig
 from cbrlhf_core.data.trajectory import TrajectoryPair
 from cbrlhf_core.feedback import SyntheticOracle
@@ -47,22 +48,29 @@ def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
                idle_exit_s: float | None = None, poll_s: float | None = None,
                max_poll_s: float | None = None,
                on_label: Callable[[dict], None] | None = None,
-               should_stop: Callable[[], bool] = lambda: False, delay_s: float = 0.0) -> int:
+               should_stop: Callable[[], bool] = lambda: False, delay_s: float = 0.0,
+               batch: int | None = None) -> int:
     """Label pending queries until `max_labels` are given, nothing was pending for `idle_exit_s`
-    seconds, or `should_stop()`; returns the number of labels given. With nothing pending it
-    asks again after `poll_s` (default: the service's `retry_after_s`), and with `max_poll_s`
-    the wait doubles with each empty answer up to that bound, back to `poll_s` after a label:
-    a trainer's queries come in bursts, and every empty ask costs the service a request.
-    `delay_s`: seconds spent on each pair before answering, as a person watching the clips
-    would (a slow annotator)."""
+    seconds, or `should_stop()`; returns the number of labels given.
+
+    It leases up to `batch` queries at a time (`POST /queries/lease`: one request for a round
+    instead of one per query); by default as many as the service hands out at once, and one
+    with `delay_s`, so that a slow annotator holds one lease and leaves the rest to the others.
+    With nothing pending it asks again after `poll_s` (default: the service's
+    `retry_after_s`), and with `max_poll_s` the wait doubles with each empty answer up to that
+    bound, back to `poll_s` after a label: a trainer's queries come in bursts, and every empty
+    ask costs the service a request. `delay_s`: seconds spent on each pair before answering,
+    as a person watching the clips would (a slow annotator)."""
     oracle = SyntheticOracle(teacher, seed=seed)
+    if batch is None:
+        batch = 1 if delay_s > 0 else LEASE_BATCH_MAX
     given = 0
     idle_since = time.monotonic()
     empty = 0  # empty answers since the last label
     while not should_stop() and (max_labels is None or given < max_labels):
-        nxt = client.next_query(experiment)
-        leased = nxt["query"]
-        if leased is None:
+        count = batch if max_labels is None else min(batch, max_labels - given)
+        nxt = client.lease_queries(count, experiment)
+        if not nxt["queries"]:
             if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
                 break
             wait = poll_s if poll_s is not None else nxt["retry_after_s"]
@@ -72,22 +80,24 @@ def run_oracle(client: LabelingClient, teacher: TeacherConfig, seed: int = 0,
             time.sleep(wait)
             continue
         empty = 0
-        try:
-            lab = answer(oracle, leased)
-        except ApiError:
-            client.release_lease(leased["query_id"])  # free for an annotator who can answer
-            raise
-        if delay_s > 0:
-            time.sleep(delay_s)
-        try:
-            stored = client.submit_label(leased["query_id"], lab.y_r, lab.y_c, lab.z0, lab.z1,
-                                         submission_id=new_submission_id())
-        except ApiError as exc:
-            if exc.status != 409:  # 409: the query was withdrawn or filled meanwhile
+        for i, leased in enumerate(nxt["queries"]):
+            try:
+                lab = answer(oracle, leased)
+            except ApiError:
+                for q in nxt["queries"][i:]:  # free for an annotator who can answer
+                    client.release_lease(q["query_id"])
                 raise
-            continue
-        given += 1
-        idle_since = time.monotonic()
-        if on_label is not None:
-            on_label(stored)
+            if delay_s > 0:
+                time.sleep(delay_s)
+            try:
+                stored = client.submit_label(leased["query_id"], lab.y_r, lab.y_c, lab.z0,
+                                             lab.z1, submission_id=new_submission_id())
+            except ApiError as exc:
+                if exc.status != 409:  # 409: the query was withdrawn or filled meanwhile
+                    raise
+                continue
+            given += 1
+            idle_since = time.monotonic()
+            if on_label is not None:
+                on_label(stored)
     return given

@@ -107,6 +107,10 @@ class LabelingClient:
     def register_trajectory(self, **fields) -> dict:
         return self._json("POST", "/trajectories", json=fields)
 
+    def register_trajectories(self, trajectories: list[dict]) -> list[dict]:
+        """Each dict holds `register_trajectory`'s fields; one request, all or none."""
+        return self._json("POST", "/trajectories/batch", json={"trajectories": trajectories})
+
     def upload_clip(self, trajectory_id: int, clip: str | Path | bytes, name: str = "clip.mp4") -> dict:
         """Upload a clip given as a file path or as the bytes of an MP4/WebM file."""
         if isinstance(clip, bytes):
@@ -136,6 +140,12 @@ class LabelingClient:
     def next_query(self, experiment_id: int | None = None) -> dict:
         params = {} if experiment_id is None else {"experiment": experiment_id}
         return self._json("GET", "/queries/next", params=params)
+
+    def lease_queries(self, count: int, experiment_id: int | None = None) -> dict:
+        """Up to `count` leased queries at once: {"queries": [...], "iteration_remaining",
+        "retry_after_s"}."""
+        return self._json("POST", "/queries/lease",
+                          json={"count": count, "experiment": experiment_id})
 
     def release_lease(self, query_id: int) -> None:
         """Give a leased query back without labelling it."""

@@ -97,22 +97,39 @@ _TRAJ_FIELDS = ("policy_version", "iteration", "seed", "length", "reward_return"
 def register_trajectory(session: Session, body: schemas.TrajectoryCreate,
                         who: Principal | None = None) -> tuple[TrajectoryRecord, bool]:
     """(record, created). The same key with the same content is the same trajectory."""
-    get_experiment(session, body.experiment_id, who)
-    old = session.execute(select(TrajectoryRecord).where(
-        TrajectoryRecord.experiment_id == body.experiment_id,
-        TrajectoryRecord.key == body.key)).scalars().first()
-    if old is not None:
-        if any(getattr(old, f) != getattr(body, f) for f in _TRAJ_FIELDS):
-            raise ServiceError(409, f"trajectory {body.key!r} is registered with other content")
-        return old, False
-    rec = TrajectoryRecord(**body.model_dump())
-    session.add(rec)
+    return register_trajectories(session, [body], who)[0]
+
+
+def register_trajectories(session: Session, bodies: list[schemas.TrajectoryCreate],
+                          who: Principal | None = None) -> list[tuple[TrajectoryRecord, bool]]:
+    """(record, created) per body, in order, in one transaction: all are registered or none.
+    A key already registered with the same content is that trajectory; with other content the
+    batch is refused (409)."""
+    for experiment_id in dict.fromkeys(b.experiment_id for b in bodies):
+        get_experiment(session, experiment_id, who)
+    out: list[tuple[TrajectoryRecord, bool]] = []
+    made: dict[tuple[int, str], TrajectoryRecord] = {}  # a key twice in one batch is one row
+    for body in bodies:
+        old = made.get((body.experiment_id, body.key)) or session.execute(
+            select(TrajectoryRecord).where(TrajectoryRecord.experiment_id == body.experiment_id,
+                                           TrajectoryRecord.key == body.key)).scalars().first()
+        if old is not None:
+            if any(getattr(old, f) != getattr(body, f) for f in _TRAJ_FIELDS):
+                session.rollback()
+                raise ServiceError(409, f"trajectory {body.key!r} is registered with other "
+                                        f"content")
+            out.append((old, False))
+            continue
+        rec = TrajectoryRecord(**body.model_dump())
+        session.add(rec)
+        made[(body.experiment_id, body.key)] = rec
+        out.append((rec, True))
     try:
         session.commit()
-    except IntegrityError:  # a concurrent retry registered it first
+    except IntegrityError:  # a concurrent retry registered some of them first
         session.rollback()
-        return register_trajectory(session, body, who)
-    return rec, True
+        return register_trajectories(session, bodies, who)
+    return out
 
 
 def get_trajectory(session: Session, trajectory_id: int, who: Principal) -> TrajectoryRecord:

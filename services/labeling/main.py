@@ -91,7 +91,8 @@ def create_app(settings: Settings | None = None, engine=None) -> FastAPI:
     app.add_middleware(AnswerHoldsNoTransaction)
     # outermost: failed authentications are throttled before any lookup (api/deps.py), and
     # every answer carries the browser security headers (core/security.py)
-    app.add_middleware(AuthThrottle)
+    app.add_middleware(AuthThrottle, burst=settings.auth_failure_burst,
+                       per_s=settings.auth_failures_per_s)
     app.add_middleware(SecurityHeaders)
     if settings.webui_dir.is_dir():  # last: the API routes above take precedence
         app.mount("/", StaticFiles(directory=settings.webui_dir, html=True), name="webui")

@@ -140,9 +140,17 @@ def _live_leases(query_id_col, now, exclude_annotator: int | None = None):
 
 def next_query(session: Session, who: Principal, experiment_id: int | None,
                ttl_s: float) -> tuple[Query | None, Lease | None]:
-    """Lease the next query to `who`: its own live lease first (renewed), then, at the
-    experiment's gold rate, a gold pair it has not answered, then the oldest pending query that
-    still has room (labels done + live leases of others < labels wanted)."""
+    """Lease the next query to `who` (`lease_queries` of one)."""
+    leased = lease_queries(session, who, experiment_id, ttl_s, 1)
+    return leased[0] if leased else (None, None)
+
+
+def lease_queries(session: Session, who: Principal, experiment_id: int | None, ttl_s: float,
+                  count: int) -> list[tuple[Query, Lease]]:
+    """Lease up to `count` queries to `who`, in one transaction: its own live leases first
+    (renewed), then for each further one, at the experiment's gold rate, a gold pair it has
+    not answered, else the oldest pending query that still has room (labels done + live
+    leases < labels wanted) and that it neither answered nor holds."""
     now = utcnow()
     if experiment_id is not None:
         get_experiment(session, experiment_id, who)
@@ -154,53 +162,59 @@ def next_query(session: Session, who: Principal, experiment_id: int | None,
         return stmt if scope is None else stmt.where(Query.experiment_id.in_(scope))
 
     expires = now + timedelta(seconds=ttl_s)
-    own = session.execute(in_scope(
-        select(Lease, Query).join(Query, Query.id == Lease.query_id)
-        .where(Lease.annotator_id == who.id, Lease.active, Lease.expires_at > now,
-               Query.status == "pending"))
-        .order_by(Lease.id)).first()
-    if own is not None:
-        lease, query = own
+    out: list[tuple[Query, Lease]] = []
+    for lease, query in session.execute(in_scope(
+            select(Lease, Query).join(Query, Query.id == Lease.query_id)
+            .where(Lease.annotator_id == who.id, Lease.active, Lease.expires_at > now,
+                   Query.status == "pending"))
+            .order_by(Lease.id).limit(count)).all():
         lease.expires_at = expires
         session.add(lease)
-        session.commit()
-        return query, lease
+        out.append((query, lease))
 
     answered = exists().where(LabelRecord.query_id == Query.id, LabelRecord.annotator_id == who.id)
-    query = None
+    held = exists().where(Lease.query_id == Query.id, Lease.annotator_id == who.id, Lease.active,
+                          Lease.expires_at > now)
+    rate = 0.0
     if who.role == "annotator":
         rates = session.execute(in_scope(select(Experiment.id, Experiment.gold_rate)
                                       .join(Query, Query.experiment_id == Experiment.id))
                              .where(Experiment.gold_rate > 0).distinct()).all()
         rate = max((r.gold_rate for r in rates), default=0.0)
+    while len(out) < count:
+        query = None
         if rate > 0 and random.random() < rate:
             query = session.execute(in_scope(select(Query).where(
-                Query.gold, Query.status == "pending", ~answered)).order_by(Query.id)
+                Query.gold, Query.status == "pending", ~answered, ~held)).order_by(Query.id)
                 .limit(1).with_for_update(skip_locked=True)).scalars().first()
-    tried: list[int] = []
-    while query is None and len(tried) < 50:
-        candidate = session.execute(in_scope(select(Query).where(
-            Query.gold.is_(False), Query.status == "pending", ~answered,
-            Query.labels_done + _live_leases(Query.id, now) < Query.labels_wanted,
-            Query.id.not_in(tried)))
-            .order_by(Query.id).limit(1).with_for_update(skip_locked=True)).scalars().first()
-        if candidate is None:
+        tried: list[int] = []
+        while query is None and len(tried) < 50:
+            candidate = session.execute(in_scope(select(Query).where(
+                Query.gold.is_(False), Query.status == "pending", ~answered, ~held,
+                Query.labels_done + _live_leases(Query.id, now) < Query.labels_wanted,
+                Query.id.not_in(tried)))
+                .order_by(Query.id).limit(1).with_for_update(skip_locked=True)).scalars().first()
+            if candidate is None:
+                break
+            # On PostgreSQL the scan's snapshot may predate a lease committed just before the
+            # row lock was granted; counted again now, under the lock, the count is current.
+            live = session.execute(select(func.count()).where(
+                Lease.query_id == candidate.id, Lease.active, Lease.expires_at > now)).scalar_one()
+            if candidate.labels_done + live < candidate.labels_wanted:
+                query = candidate
+            else:
+                tried.append(candidate.id)
+        if query is None:
             break
-        # On PostgreSQL the scan's snapshot may predate a lease committed just before the row
-        # lock was granted; counted again now, under the lock, the count is current.
-        live = session.execute(select(func.count()).where(
-            Lease.query_id == candidate.id, Lease.active, Lease.expires_at > now)).scalar_one()
-        if candidate.labels_done + live < candidate.labels_wanted:
-            query = candidate
-        else:
-            tried.append(candidate.id)
-    if query is None:
+        lease = Lease(query_id=query.id, annotator_id=who.id, expires_at=expires)
+        session.add(lease)
+        session.flush()  # the next scan counts this lease
+        out.append((query, lease))
+    if out:
+        session.commit()
+    else:
         session.rollback()
-        return None, None
-    lease = Lease(query_id=query.id, annotator_id=who.id, expires_at=expires)
-    session.add(lease)
-    session.commit()
-    return query, lease
+    return out
 
 
 def iteration_remaining(session: Session, who: Principal, experiment_id: int | None) -> int:

@@ -28,6 +28,8 @@ Finite = Annotated[float, Field(allow_inf_nan=False, ge=-1e300, le=1e300)]
 # A free-form JSON field is stored as given and read back by every list of its table: bounded
 # in depth and size before anything is written, so a stored row can always be answered with.
 JSON_MAX_DEPTH = 32
+LEASE_BATCH_MAX = 100
+"""Queries one `POST /queries/lease` hands out at most."""
 JSON_MAX_BYTES = 256 * 1024
 
 
@@ -382,6 +384,10 @@ class TrajectoryPublic(BaseModel):
     has_clip: bool
 
 
+class TrajectoryBatch(Request):
+    trajectories: list[TrajectoryCreate] = Field(min_length=1, max_length=1000)
+
+
 class TrajectoryPrivate(TrajectoryPublic):
     seed: int
     reward_return: float
@@ -471,6 +477,18 @@ class LeasedQuery(BaseModel):
 
 class NextQuery(BaseModel):
     query: LeasedQuery | None
+    iteration_remaining: int = Field(description="Labels the newest iteration still needs.")
+    retry_after_s: float = Field(description="When nothing is pending: ask again after this.")
+
+
+class LeaseRequest(Request):
+    experiment: int | None = Field(None, ge=0, le=2**62,
+                                   description="Only this experiment's queries.")
+    count: int = Field(ge=1, le=LEASE_BATCH_MAX, description="Queries to lease at most.")
+
+
+class LeasedQueries(BaseModel):
+    queries: list[LeasedQuery]
     iteration_remaining: int = Field(description="Labels the newest iteration still needs.")
     retry_after_s: float = Field(description="When nothing is pending: ask again after this.")
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import ray
@@ -68,11 +68,33 @@ class ClipWorker:
     def render(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
         return [self.renderer.clip(t) for t in trajectories]
 
+    def render_and_upload(self, trajectories: Sequence[Trajectory], ids: Sequence[int],
+                          service: ClipService) -> list[int]:
+        """Render each clip and upload it as the clip of the trajectory id beside it: the
+        videos go from this process to the service, through neither the object store nor
+        the trainer. Returns the ids whose clips were uploaded."""
+        from cbrlhf.labeling.client import LabelingClient
+
+        with LabelingClient(service.url, service.token) as client:
+            for traj_id, trajectory in zip(ids, trajectories):
+                client.upload_clip(traj_id, self.renderer.clip(trajectory),
+                                   name=f"{traj_id}.mp4")
+        return list(ids)
+
     def close(self) -> None:
         self.renderer.close()
 
 
 DEFAULT_RENDER = RenderSettings()
+
+
+@dataclass(frozen=True)
+class ClipService:
+    """Where a clip worker uploads the clips it renders: the labeling service's URL and a
+    token that may upload them (the trainer's)."""
+
+    url: str
+    token: str
 
 
 def _split(items: Sequence, parts: int) -> list[list]:
@@ -83,12 +105,13 @@ def _split(items: Sequence, parts: int) -> list[list]:
 
 
 class RenderJob:
-    """Clips rendering on the workers (cbrlhf.trainer.feedback.ClipJob)."""
+    """Clips rendering on the workers (cbrlhf.trainer.feedback.ClipJob): `result()` gives
+    the clips in order, or the ids of the uploaded ones (`upload_clips_async`)."""
 
     def __init__(self, calls: list[ray.ObjectRef]):
         self.calls = calls
 
-    def result(self) -> list[bytes]:
+    def result(self) -> list:
         return [clip for part in ray.get(self.calls) for clip in part]
 
     def done(self) -> bool:
@@ -154,6 +177,17 @@ class RolloutPool:
             raise RenderError("this worker pool was started without rendering")
         chunks = _split(list(trajectories), len(self.clip_workers))
         return RenderJob([w.render.remote(c) for w, c in zip(self.clip_workers, chunks) if c])
+
+    def upload_clips_async(self, service: ClipService, trajectories: Sequence[Trajectory],
+                           ids: Sequence[int]) -> RenderJob:
+        """Start rendering the clips on the clip workers, each worker uploading its own to
+        the service as the clip of the trajectory id beside it; returns at once."""
+        if not self.clip_workers:
+            raise RenderError("this worker pool was started without rendering")
+        parts = _split(list(zip(trajectories, ids)), len(self.clip_workers))
+        return RenderJob([w.render_and_upload.remote([t for t, _ in part], [i for _, i in part],
+                                                     service)
+                          for w, part in zip(self.clip_workers, parts) if part])
 
     def render_clips(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
         return self.render_clips_async(trajectories).result()

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from functools import partial
 from pathlib import Path
 
 import ray
@@ -29,7 +30,7 @@ log = logging.getLogger("cbrlhf.trainer")
 class TrainerActor:
     def __init__(self, cfg: dict, api: str, token: str, experiment_id: int, out_dir: str,
                  pipeline: PipelineOptions, resume: bool = False, clips_first: bool = True):
-        from cbrlhf.rollout.workers import RolloutPool
+        from cbrlhf.rollout.workers import ClipService, RolloutPool
         from cbrlhf_core.trainer import Trainer
 
         self.cfg = from_dict(cfg)
@@ -45,7 +46,8 @@ class TrainerActor:
         self.source = HttpFeedbackSource(
             self.client, experiment_id, timeout_s=pipeline.label_timeout_s,
             labels_per_query=pipeline.labels_per_query,
-            render_clips=self.pool.render_clips_async if pipeline.clips else None,
+            render_clips=(partial(self.pool.upload_clips_async, ClipService(api, token))
+                          if pipeline.clips else None),
             # people see a query only with its clips; the synthetic oracle needs none
             clips_first=clips_first,
             on_progress=self._on_labels)

@@ -19,10 +19,10 @@ STILL_WAITING_LOG_S = 60.0
 
 
 class ClipJob(Protocol):
-    """Clips being rendered (on the clip workers): `result()` waits for them, in order;
-    `done()` says, without waiting, whether they are all rendered."""
+    """Clips being rendered and uploaded (by the clip workers): `result()` waits until they
+    are all in the service; `done()` says, without waiting, whether they are."""
 
-    def result(self) -> list[bytes]: ...
+    def result(self) -> object: ...
 
     def done(self) -> bool: ...
 
@@ -33,8 +33,10 @@ rendering lags the trainer by up to this many iterations before the trainer wait
 renderer slower than training holds it back instead of piling up clips without bound."""
 
 
-RenderClips = Callable[[Sequence[Trajectory]], ClipJob]
-"""Starts rendering the trajectories' clips and returns at once (RolloutPool.render_clips_async)."""
+RenderClips = Callable[[Sequence[Trajectory], Sequence[int]], ClipJob]
+"""Starts rendering the trajectories' clips, each to be uploaded as the clip of the trajectory
+id beside it, and returns at once (RolloutPool.upload_clips_async bound to the service): the
+videos never pass through the trainer."""
 
 
 @dataclass
@@ -109,8 +111,8 @@ class HttpFeedbackSource:
         self.rendering = [_ClipUpload(list(u["ids"]), list(u["trajectories"]))
                           for u in state.get("unrendered", [])]
 
-    def _register(self, tau: Trajectory, key: str, iteration: int) -> dict:
-        return self.client.register_trajectory(
+    def _registration(self, tau: Trajectory, key: str, iteration: int) -> dict:
+        return dict(
             experiment_id=self.experiment_id, key=key, policy_version=int(tau.policy_version),
             iteration=iteration, seed=int(tau.seed), length=len(tau),
             reward_return=float(tau.rewards.sum()), cost_return=float(tau.costs.sum()),
@@ -124,29 +126,28 @@ class HttpFeedbackSource:
         if self.render_clips is None or not todo:
             return
         upload = _ClipUpload([rec["id"] for rec, _ in todo], [tau for _, tau in todo])
-        upload.job = self.render_clips(upload.trajectories)
+        upload.job = self.render_clips(upload.trajectories, upload.ids)
         self.rendering.append(upload)
         if self.clips_first:
             self.finish_clips()
 
     def finish_clips(self, behind: int = 0) -> None:
-        """Upload the clips rendered so far, oldest round first, waiting for a round only
+        """Forget the rounds whose clips are uploaded, oldest first, waiting for a round only
         while more than `behind` rounds would still be rendering (0: wait for every one). The
         time waited is the trainer's share of the rendering (`time/feedback_render_s`)."""
         for upload in self.rendering:  # a restored checkpoint's rounds start rendering now
             if upload.job is None and self.render_clips is not None:
-                upload.job = self.render_clips(upload.trajectories)
+                upload.job = self.render_clips(upload.trajectories, upload.ids)
         while self.rendering:
             upload = self.rendering[0]
             if (len(self.rendering) <= behind and upload.job is not None
                     and not upload.job.done()):
                 return
             t = time.monotonic()
-            clips = upload.job.result() if upload.job is not None else []
+            if upload.job is not None:
+                upload.job.result()
             self.last_round["render_s"] = (self.last_round.get("render_s", 0.0)
                                            + time.monotonic() - t)
-            for traj_id, clip in zip(upload.ids, clips):
-                self.client.upload_clip(traj_id, clip, name=f"{traj_id}.mp4")
             self.rendering.pop(0)
 
     def round_metrics(self) -> dict[str, float]:
@@ -170,7 +171,8 @@ class HttpFeedbackSource:
         started = time.monotonic()
         trajectories = [tau for p in pairs for tau in (p.tau0, p.tau1)]
         keys = [f"{p.pair_key}/{side}" for p in pairs for side in (0, 1)]
-        records = [self._register(tau, key, iteration) for tau, key in zip(trajectories, keys)]
+        records = self.client.register_trajectories(
+            [self._registration(tau, key, iteration) for tau, key in zip(trajectories, keys)])
         t_register = time.monotonic()
         self._start_clips(records, trajectories)
         t_clips = time.monotonic()

@@ -135,6 +135,33 @@ def test_registering_twice_is_a_no_op_and_a_conflict_says_so(service: Service):
     assert r.status_code == 422 and "rewards has 1 values but length is 2" in r.json()["detail"]
 
 
+def test_a_batch_registers_like_single_calls_and_all_or_none(service: Service):
+    exp = service.experiment()
+
+    def body(key: str, seed: int = 7) -> dict:
+        return {"experiment_id": exp, "key": key, "policy_version": 0, "iteration": 1,
+                "seed": seed, "length": 1, "reward_return": 1.0, "cost_return": 0.0}
+
+    single = service.ok("POST", "/trajectories", expect=201, json=body("a"))
+    rows = service.ok("POST", "/trajectories/batch", expect=201,
+                      json={"trajectories": [body("a"), body("b"), body("c"), body("b")]})
+    assert [r["key"] for r in rows] == ["a", "b", "c", "b"]
+    assert rows[0]["id"] == single["id"] and rows[1]["id"] == rows[3]["id"]
+    assert len({r["id"] for r in rows}) == 3
+    again = service.ok("POST", "/trajectories/batch", expect=201,
+                       json={"trajectories": [body("c"), body("a")]})
+    assert [r["id"] for r in again] == [rows[2]["id"], rows[0]["id"]]
+    # one conflicting member refuses the batch, and the new members with it
+    r = service.http.post("/api/v1/trajectories/batch", headers=service.admin,
+                          json={"trajectories": [body("d"), body("a", seed=8)]})
+    assert r.status_code == 409 and "'a'" in r.json()["detail"]
+    r = service.http.post("/api/v1/trajectories/batch", headers=service.admin,
+                          json={"trajectories": [body("d")]})
+    assert r.status_code == 201 and r.json()[0]["id"] > rows[2]["id"]
+    assert service.http.post("/api/v1/trajectories/batch", headers=service.admin,
+                             json={"trajectories": []}).status_code == 422
+
+
 def test_clip_upload_checks_and_range_requests(service: Service):
     exp = service.experiment()
     q = service.queries(exp, 1)[0]
@@ -216,6 +243,34 @@ def test_several_labels_per_query_and_release(service: Service):
     r = service.label(b, q["id"], expect=409)
     assert "already has the 2 label(s)" in r["detail"]
     assert service.ok("GET", f"/queries?experiment={exp}")[0]["status"] == "complete"
+
+
+def test_a_lease_of_many_hands_out_what_next_would_one_by_one(service: Service):
+    exp = service.experiment()
+    qs = service.queries(exp, 5, wanted=2)
+    ids = [q["id"] for q in qs]
+    a, b = (service.person(n, "oracle", experiments=[exp]) for n in "ab")
+    one = service.ok("GET", "/queries/next", a)["query"]
+    assert one["query_id"] == ids[0]
+    many = service.ok("POST", "/queries/lease", a, json={"count": 3, "experiment": exp})
+    # its own live lease first (renewed), then the oldest it holds no lease on, each once
+    assert [q["query_id"] for q in many["queries"]] == ids[:3]
+    assert many["queries"][0]["lease_expires_at"] >= one["lease_expires_at"]
+    assert many["iteration_remaining"] == 10 and many["retry_after_s"] == 0
+    truth = many["queries"][1]["ground_truth"]  # as /queries/next shows an oracle
+    assert [t["reward_return"] for t in truth] == [2.0, 2.0]
+    assert many["queries"][1]["batch_truth"]["mean_reward_return"] == 2.5  # (3 + mean i) / 2
+    # b may take a second answer of each: two wanted, one lease each
+    other = service.ok("POST", "/queries/lease", b, json={"count": 100})
+    assert [q["query_id"] for q in other["queries"]] == ids
+    rest = service.ok("POST", "/queries/lease", a, json={"count": 100, "experiment": exp})
+    assert [q["query_id"] for q in rest["queries"]] == ids
+    full = service.ok("POST", "/queries/lease", service.person("c", "oracle", [exp]),
+                      json={"count": 2})
+    assert full["queries"] == [] and full["retry_after_s"] > 0
+    for body in ({"count": 0}, {"count": 101}, {"count": 1, "experiment": -1}):
+        r = service.http.post("/api/v1/queries/lease", headers=a, json=body)
+        assert r.status_code == 422, (body, r.text)
 
 
 def test_cancelled_queries_are_not_handed_out(service: Service):

@@ -30,18 +30,20 @@ class HeldRender:
         self.queries_when_waited: list[int] = []
         self.rendered = 0
 
-    def __call__(self, trajectories):
+    def __call__(self, trajectories, ids):
         render = self
 
         class Job:
             def done(self) -> bool:
                 return render.says_done and render.release.is_set()
 
-            def result(self) -> list[bytes]:
+            def result(self) -> None:
                 render.queries_when_waited.append(len(render.admin.queries(render.exp)))
                 assert render.release.wait(10), "the test never released the clips"
+                for traj_id in ids:  # as a clip worker uploads what it rendered
+                    render.admin.upload_clip(traj_id, b"\x00\x00\x00\x18ftypmp42" + bytes(16),
+                                             name=f"{traj_id}.mp4")
                 render.rendered += len(trajectories)
-                return [b"\x00\x00\x00\x18ftypmp42" + bytes(16) for _ in trajectories]
 
         return Job()
 
@@ -54,8 +56,9 @@ def _setup(url: str, name: str):
 
 
 def _has_clip(source: HttpFeedbackSource, pairs, iteration: int) -> list[bool]:
-    return [source._register(tau, f"{p.pair_key}/{side}", iteration)["has_clip"]
-            for p in pairs for side, tau in enumerate((p.tau0, p.tau1))]
+    return [rec["has_clip"] for rec in source.client.register_trajectories(
+        [source._registration(tau, f"{p.pair_key}/{side}", iteration)
+         for p in pairs for side, tau in enumerate((p.tau0, p.tau1))])]
 
 
 def test_the_oracles_queries_go_out_before_their_clips_which_follow(server):

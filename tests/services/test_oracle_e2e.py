@@ -107,20 +107,21 @@ def test_trainer_over_http_matches_the_in_process_run(server):
     assert stored[(2, "lagrange/lambda")] == pytest.approx(history[-1]["lagrange/lambda"])
 
 
-def test_concurrent_annotators_never_share_a_query(server):
+@pytest.mark.parametrize("batch", [1, 8])  # leased one at a time, or several per request
+def test_concurrent_annotators_never_share_a_query(server, batch):
     admin = LabelingClient(server, ADMIN_TOKEN)
-    exp = admin.create_experiment("crowd", "Swimmer", "parl")["id"]
+    exp = admin.create_experiment(f"crowd-{batch}", "Swimmer", "parl")["id"]
     trainer = LabelingClient(server, admin.create_account("trainer", "trainer")["token"])
     n = 80
     pairs = random_pairs(n, 1, np.random.default_rng(1))
     _ask(trainer, exp, pairs)
-    clients = [LabelingClient(server, admin.create_account(f"o{i}", "oracle")["token"])
+    clients = [LabelingClient(server, admin.create_account(f"o{i}-{batch}", "oracle")["token"])
                for i in range(12)]
     counts = [0] * len(clients)
 
     def work(i):
         counts[i] = run_oracle(clients[i], teacher_from_names(["rational"]), idle_exit_s=0.5,
-                               poll_s=0.05)
+                               poll_s=0.05, batch=batch)
     threads = [threading.Thread(target=work, args=(i,)) for i in range(len(clients))]
     for t in threads:
         t.start()
@@ -163,9 +164,9 @@ def test_an_idle_oracle_backs_off_and_still_answers_a_new_burst(server):
     class CountingClient(LabelingClient):  # the real client, counting its asks
         asks = 0
 
-        def next_query(self, experiment_id=None):
+        def lease_queries(self, count, experiment_id=None):
             CountingClient.asks += 1
-            return super().next_query(experiment_id)
+            return super().lease_queries(count, experiment_id)
 
     oracle = CountingClient(server, admin.create_account("oracle-b", "oracle")["token"])
     done = threading.Event()

@@ -178,6 +178,9 @@ def test_cbrlhf_run_end_to_end(tmp_path):
     assert con.execute("select status from experiment").fetchone()[0] == "finished"
     names = {r[0] for r in con.execute("select distinct name from metric")}
     assert {"eval/return", "lagrange/lambda", "upper/L_r"} <= names
+    # every queried trajectory's clip, uploaded by the clip workers before the run ended
+    assert con.execute("select count(*) from trajectory").fetchone()[0] == 24
+    assert con.execute("select count(*) from trajectory where clip_file is null").fetchone()[0] == 0
     clip = con.execute("select clip_file, length from trajectory limit 1").fetchone()
     from cbrlhf.rollout.render import count_frames
 

@@ -23,8 +23,11 @@ CHECKS = ("not_a_server_error,status_code_conformance,content_type_conformance,"
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     root = tmp_path_factory.mktemp("schemathesis")
+    # the fuzzer sends bad tokens to every operation by design: the throttle that answers
+    # them 429 has its own tests (test_hardening_round2.py), so here it does not bind
     env = {"CBRLHF_ADMIN_TOKEN": ADMIN_TOKEN,
-           "CBRLHF_DATABASE_URL": f"sqlite:///{root / 'labels.db'}"}
+           "CBRLHF_DATABASE_URL": f"sqlite:///{root / 'labels.db'}",
+           "CBRLHF_AUTH_FAILURE_BURST": "100000"}
     with serving(root / "data", env) as url:
         admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
         exp = httpx.post(url + "/api/v1/experiments", headers=admin,
@@ -42,7 +45,7 @@ def test_every_operation_answers_within_its_schema(served, who):
                           "--max-examples", "10", "--seed", "1",
                           "--phases", "examples,coverage,fuzzing", *headers],
                          capture_output=True, text=True, timeout=600)
-    assert "Operations:" in run.stdout and "29 selected" in run.stdout.replace("  ", " "), \
+    assert "Operations:" in run.stdout and "31 selected" in run.stdout.replace("  ", " "), \
         run.stdout[-3000:]
     assert run.returncode == 0, run.stdout[-6000:]
     if os.environ.get("CBRLHF_ARTIFACTS"):  # the run's summary: operations, cases, warnings

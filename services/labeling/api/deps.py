@@ -23,16 +23,12 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from cbrlhf.labeling import identity
-from cbrlhf.labeling.core.config import Settings
+from cbrlhf.labeling.core.config import AUTH_FAILURE_BURST, AUTH_FAILURES_PER_S, Settings
 from cbrlhf.labeling.core.security import BAD_TOKEN, NO_TOKEN, bearer_token, hash_token
 from cbrlhf.labeling.errors import ServiceError
 from cbrlhf.labeling.principal import Principal
 
 M = TypeVar("M", bound=BaseModel)
-AUTH_FAILURE_BURST = 20
-"""Failed authentications one client address may make at once..."""
-AUTH_FAILURES_PER_S = 1.0
-"""...and how fast it gets them back (docs/reliability.md)."""
 UNKNOWN_TTL_S = 30.0
 MAX_UNKNOWN = 10_000
 """Unknown tokens are remembered this long, this many at most, so that asking again costs no

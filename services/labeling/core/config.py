@@ -18,6 +18,10 @@ MIN_ADMIN_TOKEN_CHARS = 16
 # this API (a bearer token and a few headers: < 2 KiB) and stops the parser's quadratic growth
 # of long values long before it costs the event loop anything.
 MAX_HEAD_BYTES = 64 * 1024
+AUTH_FAILURE_BURST = 20
+"""Failed authentications one client address may make at once..."""
+AUTH_FAILURES_PER_S = 1.0
+"""...and how fast it gets them back (docs/reliability.md)."""
 MAX_HEADERS = 100
 # A body has as long between two reads as a head has in all (header_timeout_s); in total 120 s
 # lets a 50 MiB clip upload on a 4 Mbit/s link finish, and no trickle hold a connection longer.
@@ -96,6 +100,11 @@ class Settings(BaseSettings):
     max_json_bytes: int = Field(8 * 1024 * 1024, gt=0)
     """The largest JSON request body (a batch of trajectories with per-step values is the
     largest kind); clip uploads have max_clip_bytes."""
+    auth_failure_burst: int = Field(AUTH_FAILURE_BURST, ge=1)
+    """Failed authentications (401) one client address may make at once before it is
+    answered 429..."""
+    auth_failures_per_s: float = Field(AUTH_FAILURES_PER_S, gt=0)
+    """...and how many it gets back a second."""
     sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL|EXTRA)$")
     """FULL: a label answered 2xx survives power loss, not only a crash of the process."""
 

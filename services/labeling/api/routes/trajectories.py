@@ -36,6 +36,15 @@ def register_trajectory(body: schemas.TrajectoryCreate, session: SessionDep, res
     return experiments.trajectory_view(rec, private=True)
 
 
+@router.post("/trajectories/batch", response_model=list[schemas.TrajectoryPrivate],
+             status_code=status.HTTP_201_CREATED)
+def register_trajectories(body: schemas.TrajectoryBatch, session: SessionDep, who: Trainer):
+    """Several trajectories in one request and one transaction (a feedback round's), each as
+    `POST /trajectories` would register it: idempotent by (experiment, key), all or none."""
+    rows = experiments.register_trajectories(session, body.trajectories, who)
+    return [experiments.trajectory_view(rec, private=True) for rec, _created in rows]
+
+
 @router.get("/trajectories/{trajectory_id}",
             response_model=schemas.TrajectoryPrivate | schemas.TrajectoryPublic)
 def get_trajectory(trajectory_id: IdPath, session: SessionDep, who: Anyone):
