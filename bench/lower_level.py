@@ -145,29 +145,44 @@ def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(ENVS), figsize=(4 * len(ENVS), 6), squeeze=False)
+    fig, axes = plt.subplots(2, len(ENVS), figsize=(4.5 * len(ENVS), 7), squeeze=False)
+    colours = dict(zip(variants, plt.get_cmap("tab20").colors))  # one per variant, everywhere
     for j, env in enumerate(ENVS):
         for variant in variants:
             runs = [r for s in seeds if (r := finished(out, variant, env, s))]
             if not runs:
                 continue
+            style = {"marker": "o", "ms": 3, "label": variant, "color": colours[variant]}
             steps = [m["env_steps"] for m in runs[0]]
             lam = np.mean([[m["lagrange/lambda"] for m in r] for r in runs], 0)
-            axes[0][j].plot(steps, lam, marker="o", ms=3, label=variant)
+            axes[0][j].plot(steps, lam, **style)
             evals = [[m for m in r if "eval/violation_rate" in m] for r in runs]
             axes[1][j].plot([m["env_steps"] for m in evals[0]],
                             np.mean([[m["eval/violation_rate"] for m in e] for e in evals], 0),
-                            marker="o", ms=3, label=variant)
-        axes[0][j].set_title(f"{env}: lambda", fontsize=10)
+                            **style)
+        axes[0][j].set_title(f"{env}: lambda (log)", fontsize=10)
+        axes[0][j].set_yscale("symlog", linthresh=0.01)  # from 0.01 to 60: none flattens the rest
         axes[1][j].set_title(f"{env}: violation rate (deterministic)", fontsize=10)
         axes[1][j].set_ylim(-0.05, 1.05)
         for ax in axes[:, j]:
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
+    handles = {h.get_label(): h for ax in axes.flat for h in ax.get_lines()}
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=4, fontsize=8,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.05 + 0.025 * (len(handles) // 4), 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+READING = "\n## Reading\n"
+
+
+def kept_reading(doc: Path) -> str:
+    """The report's hand-written "Reading" section (what the diagnostics say, why a lever
+    works or not), carried over when the tables are made again."""
+    text = doc.read_text() if doc.is_file() else ""
+    return text[text.index(READING):] if READING in text else ""
 
 
 def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) -> str:
@@ -223,7 +238,7 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                     lines.append(f"| {variant} | {env} s{seed} | {m['eval/violation_rate']:.2f} "
                                  f"| {m['eval/cost_return']:.2f} | {m['eval/reward_return']:.0f} "
                                  f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
-    doc.write_text("\n".join(lines) + "\n")
+    doc.write_text("\n".join(lines) + "\n" + kept_reading(doc))
     return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best})"
 
 
@@ -348,7 +363,8 @@ def main() -> None:
         with ThreadPoolExecutor(args.jobs) as pool:
             for line in pool.map(lambda j: one_run(args.out, *j), jobs):
                 print(line, flush=True)
-    print(report(args.out, args.variants, seeds, ROOT / "docs/results/lower-level-tuning.md"))
+    # every variant, whichever this call ran: the report is the whole screen's
+    print(report(args.out, list(VARIANTS), seeds, ROOT / "docs/results/lower-level-tuning.md"))
 
 
 if __name__ == "__main__":
