@@ -239,7 +239,7 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                                  f"| {m['eval/cost_return']:.2f} | {m['eval/reward_return']:.0f} "
                                  f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
     doc.write_text("\n".join(lines) + "\n" + kept_reading(doc))
-    return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best})"
+    return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best if best_held else 'none'})"
 
 
 def reported_report(out: Path, doc: Path) -> str:

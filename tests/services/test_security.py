@@ -22,9 +22,11 @@ WRITES = {
     ("POST", "/api/v1/queries"): TRAINER,
     ("POST", "/api/v1/queries/cancel"): TRAINER,
     ("POST", "/api/v1/trajectories"): TRAINER,
+    ("POST", "/api/v1/trajectories/batch"): TRAINER,
     ("PUT", "/api/v1/trajectories/{trajectory_id}/clip"): TRAINER,
     ("POST", "/api/v1/labels"): LABELLER,
     ("DELETE", "/api/v1/queries/{query_id}/lease"): LABELLER,
+    ("POST", "/api/v1/queries/lease"): LABELLER,
 }
 
 
