@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.machine import cpu_model  # noqa: E402
 from cbrlhf.results import (  # noqa: E402
+    BOOTSTRAP_REPS,
     SPREAD,
     aggregate_intervals,
     mean_std,
@@ -186,10 +187,10 @@ class Cell:
 
 
 def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float,
-                 commit: str) -> tuple[str, dict]:
+                 commit: str, reps: int = BOOTSTRAP_REPS) -> tuple[str, dict]:
     """The report's Markdown (without the kept discussion) and its figures beside `doc`;
     returns (markdown, the claim on the deterministic policy, with the sampled policy's under
-    "sampled")."""
+    "sampled"). `reps`: bootstrap resamples of the across-task statistics."""
     finals = final_evaluations(sweep, out)
     by_policy = {policy: {key: c for key, v in finals.items() if (c := Cell(v, policy)).seeds}
                  for policy in POLICIES}
@@ -277,7 +278,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     plot_headline(cells, columns, sweep.envs, headline)
     lines += ["", f"![return and violation rate per task, mean and 95 % t-interval over seeds, "
               f"the ground-truth bound as a line]({headline.name})"]
-    across, improvement = across_tasks(cells, algos, sweep, doc)
+    across, improvement = across_tasks(cells, algos, sweep, doc, reps)
     lines += across
     lines += ["", "## The paper's claim, cell by cell", "",
               f"CB-RLHF has the lowest or near-lowest (within {NEAR}) violation rate of the four, "
@@ -322,8 +323,8 @@ def complete_tasks(cells: dict, algos: list[str], sweep: Sweep) -> list[str]:
                    for a in algos)]
 
 
-def across_tasks(cells: dict, algos: list[str], sweep: Sweep, doc: Path
-                 ) -> tuple[list[str], dict]:
+def across_tasks(cells: dict, algos: list[str], sweep: Sweep, doc: Path,
+                 reps: int = BOOTSTRAP_REPS) -> tuple[list[str], dict]:
     """Across tasks, with rliable's stratified bootstrap: the mean and IQM of the return as a
     share of the ground-truth bound's mean return, CB-RLHF's probability of improvement over
     each baseline (on return, and on violation rate, lower better), and the performance
@@ -339,7 +340,7 @@ def across_tasks(cells: dict, algos: list[str], sweep: Sweep, doc: Path
 
     scores = {a: normalised(runs(a), 0.0, np.array([bound[e] for e in envs]))
               for a in algos + [UPPER_BOUND]}
-    agg = aggregate_intervals(scores)
+    agg = aggregate_intervals(scores, reps)
     lines = ["", "## Across tasks", "",
              f"Over {', '.join(envs)} ({len(sweep.seeds)} seeds each): the return as a share of "
              f"{NAMES[UPPER_BOUND]}'s mean return on the same task, its mean and interquartile "
@@ -359,22 +360,22 @@ def across_tasks(cells: dict, algos: list[str], sweep: Sweep, doc: Path
     for a in algos:
         if a == "cb-rlhf":
             continue
-        on_return = probability_of_improvement(runs("cb-rlhf"), runs(a))
+        on_return = probability_of_improvement(runs("cb-rlhf"), runs(a), reps)
         on_violation = probability_of_improvement(-runs("cb-rlhf", "violations"),
-                                                  -runs(a, "violations"))
+                                                  -runs(a, "violations"), reps)
         improvement[a] = on_return
         lines.append(f"| {NAMES.get(a, a)} | {on_return[0]:.2f} [{on_return[1]:.2f}, "
                      f"{on_return[2]:.2f}] | {on_violation[0]:.2f} [{on_violation[1]:.2f}, "
                      f"{on_violation[2]:.2f}] |")
     profile = doc.with_name(doc.stem + "-profiles.png")
-    plot_profiles(scores, profile)
+    plot_profiles(scores, profile, min(reps, 2_000))
     lines += ["", "The share of runs whose normalised return exceeds each value (performance "
               "profiles, with stratified-bootstrap bands):", "",
               f"![performance profiles of the normalised return]({profile.name})"]
     return lines, improvement
 
 
-def plot_profiles(scores: dict[str, np.ndarray], path: Path) -> None:
+def plot_profiles(scores: dict[str, np.ndarray], path: Path, reps: int = 2_000) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -382,7 +383,7 @@ def plot_profiles(scores: dict[str, np.ndarray], path: Path) -> None:
 
     every = np.concatenate([v.ravel() for v in scores.values()])
     thresholds = np.linspace(min(0.0, every.min()), max(1.0, every.max()), 81)
-    profiles, bands = performance_profile(scores, thresholds)
+    profiles, bands = performance_profile(scores, thresholds, reps)
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     for algo, profile in profiles.items():
         colour = algorithm_color(algo)

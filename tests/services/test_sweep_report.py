@@ -17,6 +17,8 @@ from cbrlhf.sweep import load_sweep, sweep_wall_seconds
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bench.table1 import build_report, claim, seed_band, separation  # noqa: E402
 
+REPS = 500  # bootstrap resamples: the checks here read the statistics, not their last digit
+
 
 def test_wall_time_counts_every_session_and_skips_pauses(tmp_path):
     run = tmp_path / "Swimmer-cb-rlhf-s0"
@@ -82,7 +84,8 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     (out / "sessions.log").write_text("start x 0 commit 1234abc\nend x 3600\n")
     doc = tmp_path / "doc" / "report.md"
     doc.parent.mkdir()
-    text, checks = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc")
+    text, checks = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc",
+                                reps=REPS)
     assert checks["held"] == 1 and checks["checked"] == 2
     assert checks["envs"]["Swimmer"]["lowest_violation"] is True
     assert checks["envs"]["Hopper"]["lowest_violation"] is False
@@ -123,7 +126,7 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     # a run still going counts for the throughput, not in the table; its cell is not checked
     metrics = out / "Hopper-parl-s1" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().splitlines()[0] + "\n")
-    text, partial = build_report(sweep, out, "tiny.yaml", doc, 3600.0, "abc")
+    text, partial = build_report(sweep, out, "tiny.yaml", doc, 3600.0, "abc", reps=REPS)
     assert partial["checked"] == 1 and "Hopper" not in partial["envs"]
     assert "Incomplete: 19 of 20 runs have finished" in text
     assert "19 runs: 19.0 runs per hour" in text and f"{(19 * 400 + 200) / 3600:.0f} env steps/s" in text
@@ -138,7 +141,7 @@ def test_a_task_where_every_method_violates_alike_is_a_tie(tmp_path):
         for seed in (0, 1):
             _write_run(out, "Walker2d", algo, seed, ret + seed, 1.0 - 0.01 * seed, 1.0)
     doc = tmp_path / "report.md"
-    text, checks = build_report(sweep, out, "tie.yaml", doc, 0.0, "abc")
+    text, checks = build_report(sweep, out, "tie.yaml", doc, 0.0, "abc", reps=REPS)
     # every violation rate is 0.99-1.00: the claim holds, but only as a tie
     assert checks["held"] == 1 and checks["ties"] == 1 and checks["held_without_ties"] == 0
     assert "| Walker2d | tie |" in text
