@@ -35,6 +35,7 @@ import machine  # bench/machine.py, beside this script
 import numpy as np
 
 from runs import finished as runs_finished  # bench/runs.py
+from runs import kept_section
 from runs import train as train_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -176,13 +177,7 @@ def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Pa
 
 
 READING = "\n## Reading\n"
-
-
-def kept_reading(doc: Path) -> str:
-    """The report's hand-written "Reading" section (what the diagnostics say, why a lever
-    works or not), carried over when the tables are made again."""
-    text = doc.read_text() if doc.is_file() else ""
-    return text[text.index(READING):] if READING in text else ""
+"""The report's hand-written section: what the diagnostics say, why a lever works or not."""
 
 
 def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) -> str:
@@ -238,7 +233,7 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                     lines.append(f"| {variant} | {env} s{seed} | {m['eval/violation_rate']:.2f} "
                                  f"| {m['eval/cost_return']:.2f} | {m['eval/reward_return']:.0f} "
                                  f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
-    doc.write_text("\n".join(lines) + "\n" + kept_reading(doc))
+    doc.write_text("\n".join(lines) + "\n" + kept_section(doc, READING))
     return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best if best_held else 'none'})"
 
 

@@ -52,3 +52,10 @@ def train(path: Path, preset: str, env: str, algorithm: str, seed: int,
         rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
                             env={**os.environ, "OMP_NUM_THREADS": "1"}).returncode
     return f"{path.name}: {'finished' if rc == 0 else f'failed (exit {rc}, see {command}.log)'}"
+
+
+def kept_section(doc: Path, heading: str) -> str:
+    """A report's hand-written section, from `heading` to the end ("" where it has none): what
+    a report made again from its runs carries over."""
+    text = doc.read_text() if doc.is_file() else ""
+    return text[text.index(heading):] if heading in text else ""

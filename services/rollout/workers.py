@@ -173,21 +173,22 @@ class RolloutPool:
     def render_clips_async(self, trajectories: Sequence[Trajectory]) -> RenderJob:
         """Start rendering the clips on the clip workers; returns at once. Rollouts do not
         wait for them: they run on the rollout workers."""
-        if not self.clip_workers:
-            raise RenderError("this worker pool was started without rendering")
-        chunks = _split(list(trajectories), len(self.clip_workers))
-        return RenderJob([w.render.remote(c) for w, c in zip(self.clip_workers, chunks) if c])
+        return self._on_clip_workers(trajectories, lambda w, part: w.render.remote(part))
 
     def upload_clips_async(self, service: ClipService, trajectories: Sequence[Trajectory],
                            ids: Sequence[int]) -> RenderJob:
         """Start rendering the clips on the clip workers, each worker uploading its own to
         the service as the clip of the trajectory id beside it; returns at once."""
+        return self._on_clip_workers(
+            list(zip(trajectories, ids)), lambda w, part: w.render_and_upload.remote(
+                [t for t, _ in part], [i for _, i in part], service))
+
+    def _on_clip_workers(self, items: Sequence, call) -> RenderJob:
+        """`call(worker, part)` on each clip worker with its contiguous share of the items."""
         if not self.clip_workers:
             raise RenderError("this worker pool was started without rendering")
-        parts = _split(list(zip(trajectories, ids)), len(self.clip_workers))
-        return RenderJob([w.render_and_upload.remote([t for t, _ in part], [i for _, i in part],
-                                                     service)
-                          for w, part in zip(self.clip_workers, parts) if part])
+        parts = _split(list(items), len(self.clip_workers))
+        return RenderJob([call(w, part) for w, part in zip(self.clip_workers, parts) if part])
 
     def render_clips(self, trajectories: Sequence[Trajectory]) -> list[bytes]:
         return self.render_clips_async(trajectories).result()
