@@ -289,6 +289,9 @@ def main() -> None:
                         help="where the report goes (.md, with .json and .png beside it)")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
+    # its runs were made on Algorithm 1's dual ascent, the default lower level until
+    # docs/results/lower-level-tuning.md chose another; a --set of the kind still wins
+    args.overrides = ["lagrange.kind=dual-ascent", *args.overrides]
     if not args.report_only:
         cells = [(env, algo, seed) for env in args.envs for seed in args.seeds
                  for algo in args.algos]

@@ -73,12 +73,25 @@ class SACConfig:
     ~20 % slower (docs/benchmarks.md); their value is far below anything SAC can resolve."""
 
 
+# Algorithm 1's lower level: its dual step on whole episodes
+_ALGORITHM_1 = {"lr": 0.05, "terminate_on_violation": False, "termination_penalty": 0.0}
+KIND_SETTINGS: dict[str, dict[str, Any]] = {
+    "dual-ascent": _ALGORITHM_1,
+    "pid": _ALGORITHM_1,
+    # chosen on tuning seeds 100-102 (docs/results/lower-level-tuning.md)
+    "early-termination": {"lr": 0.15, "terminate_on_violation": True,
+                          "termination_penalty": 10.0},
+}
+"""What each lower-level strategy (`lagrange.kind`) brings with it, where not given too."""
+DEFAULT_KIND = "early-termination"
+
+
 @dataclass
 class LagrangeConfig:
     """Projected dual steps lambda <- clip(lambda + omega * J_c_hat, 0, lambda_max) (alg. 1 l.5)."""
 
     init: float = 0.0
-    lr: float = 0.05
+    lr: float = KIND_SETTINGS[DEFAULT_KIND]["lr"]
     """omega: the dual step size, per unit of per-step cost: the step is omega * J_c_hat /
     sum_{h<L} gamma^h (J_c_hat of an L-step clip over its discount mass), so that omega means
     the same for every clip length and for the learned and the simulator's cost."""
@@ -99,9 +112,14 @@ class LagrangeConfig:
     blind to costs incurred after the first ~1/(1-gamma) steps and lagging every cost relabel)."""
     window_steps: int = 2000
     """Recent env steps read by the "clips-*" estimators."""
-    kind: str = "dual-ascent"
-    """How lambda follows the constraint (cbrlhf_core/lower/dual.py): "dual-ascent" is
-    Algorithm 1's projected step; "pid" the PID Lagrangian of Stooke et al. (2020)."""
+    kind: str = DEFAULT_KIND
+    """The lower level's strategy (cbrlhf_core/lower/dual.py): "dual-ascent" is Algorithm 1 as
+    written, its projected dual step on whole episodes; "pid" the PID Lagrangian of Stooke et
+    al. (2020); "early-termination" dual ascent at a 3x step whose training episodes end at
+    their first violating step, with a penalty, where the cost is the simulator's (the
+    learned-cost algorithms end none: learned_termination; docs/results/lower-level.md).
+    Setting the kind also sets lr, terminate_on_violation and termination_penalty to the
+    kind's values (KIND_SETTINGS) unless they are given too."""
     margin: float = 0.0
     """Train against J_c <= -margin (per-step cost units) instead of J_c <= 0: a buffer from
     the boundary, for a signed cost such as the learned c_psi. On a cost that is never
@@ -126,11 +144,17 @@ class LagrangeConfig:
     """k of the conservative cost the actor is penalised by (and the "critic" estimator
     reads): mean + k * std over the cost critics, as CAL (Wu et al. 2024: k = 0.5, 4 critics).
     Needs cost_critics >= 2."""
-    terminate_on_violation: bool = False
-    """End a training episode at its first violating step, on the algorithm's own cost
-    signal: the simulator's cost for the ground-truth bound, the learned cost's sign (once
-    fitted) for the others; algorithms without a constraint never terminate."""
-    termination_penalty: float = 0.0
+    terminate_on_violation: bool = KIND_SETTINGS[DEFAULT_KIND]["terminate_on_violation"]
+    """End a training episode at its first violating step, on the simulator's cost (the
+    ground-truth bound); with learned_termination, also on the learned cost's sign for the
+    algorithms that learn their cost. Algorithms without a constraint never terminate."""
+    learned_termination: bool = False
+    """With terminate_on_violation: end episodes where the learned c_psi(s, a) > 0 (once a
+    label has fitted it). Off by default: a cost fitted while every labelled clip violates is
+    positive on every step, so every episode ends at its first step and the policy never
+    learns (CB-RLHF on Swimmer: 5,000 terminations in 5,000 steps, every iteration;
+    docs/results/lower-level-tuning.md)."""
+    termination_penalty: float = KIND_SETTINGS[DEFAULT_KIND]["termination_penalty"]
     """With terminate_on_violation: subtracted from the reward of the terminating step."""
 
 
@@ -492,8 +516,23 @@ SCORE_ESTIMATORS = ("lambda-only", "mc", "successor", "rollout")
 SUCCESSOR_HEADS = ("full", "next", "dueling")
 """What the successor critic's network learns (cbrlhf_core.upper.successor)."""
 DUAL_ESTIMATORS = ("clips-worst", "clips-mean", "critic")
-DUAL_KINDS = ("dual-ascent", "pid")
-"""How lambda follows the constraint (cbrlhf_core.lower.dual)."""
+DUAL_KINDS = tuple(KIND_SETTINGS)
+"""The lower level's strategies (cbrlhf_core.lower.dual)."""
+
+
+def _paths(value: Any, prefix: str) -> set[str]:
+    """The dotted settings a value given at `prefix` sets: {prefix}, or each field of a
+    section given as a mapping (`lagrange={"kind": "pid"}` sets `lagrange.kind`)."""
+    if isinstance(value, dict):
+        return {p for k, v in value.items() for p in _paths(v, f"{prefix}.{k}")}
+    return {prefix}
+
+
+def _kind_settings(lagrange: LagrangeConfig, given: set[str]) -> None:
+    """Set the settings that come with lagrange.kind, except those given beside it."""
+    for name, value in KIND_SETTINGS.get(lagrange.kind, {}).items():
+        if name not in given:
+            setattr(lagrange, name, value)
 PRESETS = ("paper", "medium", "demo", "test")
 
 
@@ -534,6 +573,8 @@ def preset(name: str) -> ExperimentConfig:
         cfg.total_steps = 1_000_000
         cfg.steps_per_iter = 10_000
         cfg.sac.target_update_every = 10
+        cfg.lagrange.kind = "dual-ascent"  # Algorithm 1's lower level, as written
+        _kind_settings(cfg.lagrange, set())
     elif name == "medium":
         # One run of any algorithm in ~15 minutes on one core of a laptop-class CPU, long
         # enough that learning shows (ground-truth SAC passes 2,000 on HalfCheetah by 20k
@@ -636,8 +677,22 @@ def from_dict(data: dict) -> ExperimentConfig:
         where = data if section is None else data.get(section)
         if isinstance(where, dict) and old in where and new not in where:
             where[new] = where.pop(old)
+    lagrange = data.get("lagrange")
+    if isinstance(lagrange, dict):
+        # a config from before the lower level had strategies ran Algorithm 1's dual ascent
+        lagrange.setdefault("kind", "dual-ascent")
+        # before learned_termination, terminate_on_violation also read the learned cost (of
+        # the algorithms that learn one; an unknown algorithm is taken to)
+        if "terminate_on_violation" in lagrange:
+            from cbrlhf_core.algorithms import ALGORITHMS
+
+            spec = ALGORITHMS.get(data.get("algorithm"))
+            lagrange.setdefault("learned_termination", bool(lagrange["terminate_on_violation"])
+                                and (spec is None or spec.learns_cost))
     cfg = ExperimentConfig()
     _fill(cfg, data, prefix="")
+    if isinstance(lagrange, dict):
+        _kind_settings(cfg.lagrange, set(lagrange) - {"kind"})
     load_plugins(cfg.plugins)  # a worker building from the dict registers what it names
     return cfg
 
@@ -725,7 +780,10 @@ def _did_you_mean(name: str) -> str:
 
 
 def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentConfig:
-    """Apply ``section.field=value`` strings, e.g. ``["sac.lr=3e-4", "feedback.teacher.mistake=0.1"]``."""
+    """Apply ``section.field=value`` strings, e.g. ``["sac.lr=3e-4", "feedback.teacher.mistake=0.1"]``.
+    `lagrange.kind` brings its own settings (KIND_SETTINGS) except those given too, in any
+    order."""
+    given = set()
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} must look like key=value (e.g. sac.lr=3e-4)")
@@ -736,7 +794,11 @@ def apply_overrides(cfg: ExperimentConfig, overrides: list[str]) -> ExperimentCo
             nested = json.loads(raw)
         except json.JSONDecodeError:
             pass
+        given |= _paths(nested, key.strip())  # a section given whole names its fields
         for part in reversed(parts):
             nested = {part: nested}
         _fill(cfg, nested, prefix="")
+    if "lagrange.kind" in given:
+        _kind_settings(cfg.lagrange, {k.split(".", 1)[1] for k in given
+                                      if k.startswith("lagrange.")} - {"kind"})
     return cfg

@@ -274,11 +274,15 @@ class Trainer:
 
     def _ends_for_violation(self, cost: float) -> bool:
         """`lagrange.terminate_on_violation`: whether this step ends its episode, on the
-        algorithm's own cost signal (`cost`: the simulator's for the ground-truth bound, the
-        learned model's, once a label has fitted it, for the others)."""
-        if not (self.cfg.lagrange.terminate_on_violation and self.spec.lagrangian):
+        algorithm's own cost signal (`cost`: the simulator's for the ground-truth bound; the
+        learned model's, once a label has fitted it, for the others, with
+        `lagrange.learned_termination` only)."""
+        lc = self.cfg.lagrange
+        if not (lc.terminate_on_violation and self.spec.lagrangian):
             return False
-        return cost > 0 and (self.spec.ground_truth or self.labels is not None)
+        if self.spec.ground_truth:
+            return cost > 0
+        return lc.learned_termination and self.labels is not None and cost > 0
 
     @property
     def _reward_unfitted(self) -> bool:

@@ -12,7 +12,9 @@ preset: medium
 algorithms: [pebble, safe-rlhf, parl, cb-rlhf, sac-lag]
 envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
 seeds: [0, 1, 2, 3, 4]
-overrides: ["torch_threads=1", "eval.final_episodes=100"]
+# the lower level these runs were reported on, Algorithm 1's dual ascent (the default
+# lower level changed since: docs/results/lower-level-tuning.md)
+overrides: ["lagrange.kind=dual-ascent", "torch_threads=1", "eval.final_episodes=100"]
 concurrency: 2
 pipeline:
   workers: 1

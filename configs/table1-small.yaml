@@ -10,7 +10,9 @@ seeds: [0, 1, 2]
 steps: 12000
 steps_per_iter: 4000
 pairs_per_iter: 40
-overrides: ["eval.episodes=10"]
+# the lower level these runs were reported on, Algorithm 1's dual ascent (the default
+# lower level changed since: docs/results/lower-level-tuning.md)
+overrides: ["lagrange.kind=dual-ascent", "eval.episodes=10"]
 concurrency: 2
 pipeline:
   workers: 1

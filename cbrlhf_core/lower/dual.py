@@ -61,7 +61,10 @@ class PIDLagrangian:
         self.smoothed = state["smoothed"]
 
 
-DUAL_STRATEGIES = {"dual-ascent": DualAscent, "pid": PIDLagrangian}
+# early termination keeps dual ascent's lambda; what it adds is in the rollout (the episode
+# ends at its first violating step) and in the reward (the termination penalty)
+DUAL_STRATEGIES = {"dual-ascent": DualAscent, "pid": PIDLagrangian,
+                   "early-termination": DualAscent}
 
 
 def make_dual(cfg: LagrangeConfig) -> DualAscent | PIDLagrangian:

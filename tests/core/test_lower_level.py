@@ -4,7 +4,17 @@ early termination): their mechanics by hand, and today's dual ascent unchanged."
 import numpy as np
 import pytest
 
-from cbrlhf_core.config import ConfigError, LagrangeConfig, SACConfig, preset
+from cbrlhf_core.config import (
+    KIND_SETTINGS,
+    ConfigError,
+    LagrangeConfig,
+    SACConfig,
+    build_config,
+    config_text,
+    from_dict,
+    preset,
+    to_dict,
+)
 from cbrlhf_core.feedback import SyntheticOracle
 from cbrlhf_core.lower.sac import LagrangianSAC
 from cbrlhf_core.trainer import Trainer
@@ -67,6 +77,49 @@ def test_bad_lower_level_settings_are_refused():
             setattr(cfg.lagrange, k, v)
         with pytest.raises(ConfigError, match=needle):
             cfg.validate()
+
+
+def _lagrange(*overrides: str, preset_name: str = "test") -> LagrangeConfig:
+    return build_config(preset_name, "Swimmer", "sac-lag", 0,
+                        overrides=list(overrides)).lagrange
+
+
+def test_a_kind_brings_its_settings_except_those_given_beside_it_in_any_order():
+    # one setting gives Algorithm 1 as written, whatever the defaults are
+    paper = _lagrange("lagrange.kind=early-termination", "lagrange.kind=dual-ascent")
+    assert (paper.lr, paper.terminate_on_violation, paper.termination_penalty) == \
+        (0.05, False, 0.0)
+    # from the paper preset's dual ascent, the kind brings its own (not the defaults' luck)
+    assert _lagrange(preset_name="paper").terminate_on_violation is False
+    held = _lagrange("lagrange.kind=early-termination", preset_name="paper")
+    assert (held.lr, held.terminate_on_violation, held.termination_penalty) == (0.15, True, 10.0)
+    nested = _lagrange('lagrange={"kind": "early-termination"}', preset_name="paper")
+    assert (nested.lr, nested.terminate_on_violation) == (0.15, True)
+    # a setting given beside the kind wins, before it or after it
+    for order in (("lagrange.lr=0.3", "lagrange.kind=early-termination"),
+                  ("lagrange.kind=early-termination", "lagrange.lr=0.3")):
+        mixed = _lagrange(*order, preset_name="paper")
+        assert (mixed.lr, mixed.terminate_on_violation, mixed.termination_penalty) == \
+            (0.3, True, 10.0)
+    # a saved config keeps its values; one from before the strategies ran dual ascent
+    saved = to_dict(build_config("test", "Swimmer", "sac-lag", 0,
+                                 overrides=["lagrange.kind=early-termination",
+                                            "lagrange.termination_penalty=3"]))
+    again = from_dict(saved).lagrange
+    assert (again.kind, again.termination_penalty, again.lr) == ("early-termination", 3.0, 0.15)
+    for name in ("kind", "terminate_on_violation", "termination_penalty"):
+        del saved["lagrange"][name]
+    saved["lagrange"]["lr"] = 0.2
+    old = from_dict(saved).lagrange
+    assert (old.kind, old.terminate_on_violation, old.termination_penalty, old.lr) == \
+        ("dual-ascent", False, 0.0, 0.2)
+    assert "kind: dual-ascent" in config_text(from_dict(saved))
+    # before learned_termination, termination also read a learned cost: such a config keeps
+    # doing so; for the ground-truth bound, which learns none, the setting stays off
+    for algorithm, learned in (("cb-rlhf", True), ("sac-lag", False)):
+        older = to_dict(build_config("test", "Swimmer", algorithm, 0))
+        del older["lagrange"]["learned_termination"]
+        assert from_dict(older).lagrange.learned_termination is learned
 
 
 def _trainer(algorithm: str, **lagrange) -> Trainer:
@@ -135,7 +188,8 @@ def test_sac_optimises_the_reward_less_the_termination_penalty_through_relabels(
 
 
 def test_early_termination_reads_the_learned_cost_only_once_fitted_and_never_without_one():
-    safe = _trainer("safe-rlhf", terminate_on_violation=True, termination_penalty=1.0)
+    safe = _trainer("safe-rlhf", terminate_on_violation=True, termination_penalty=1.0,
+                    learned_termination=True)
     first = safe.outer_iteration(1)  # no label yet: the cost model is unfitted
     assert first["lagrange/violation_terminations"] == 0
     second = safe.outer_iteration(2)  # fitted to Swimmer's mostly violating clips
@@ -144,14 +198,20 @@ def test_early_termination_reads_the_learned_cost_only_once_fitted_and_never_wit
     steps = safe.cfg.steps_per_iter
     assert not ended[:steps].any() and second["lagrange/violation_terminations"] > 0
     assert ended[steps:].sum() == second["lagrange/violation_terminations"]
-    unconstrained = _trainer("pebble", terminate_on_violation=True)
+    unconstrained = _trainer("pebble", terminate_on_violation=True, learned_termination=True)
     assert unconstrained.outer_iteration(1).get("lagrange/violation_terminations", 0) == 0
     unconstrained.close()
+    # by default the learned cost ends no episode: only the simulator's does (the bound's)
+    learned = _trainer("safe-rlhf", terminate_on_violation=True, termination_penalty=1.0)
+    learned.outer_iteration(1)
+    assert learned.outer_iteration(2)["lagrange/violation_terminations"] == 0
+    assert not (learned.buffer.data["penalty"][: learned.buffer.size] > 0).any()
+    learned.close()
 
 
 def test_dual_ascent_gives_the_numbers_of_the_step_it_replaced():
-    """`lagrange.kind=dual-ascent` (the default) is Algorithm 1's step as it was written
-    before the strategies: lambda + omega * J_c_hat, projected; the runs agree bit for bit."""
+    """`lagrange.kind=dual-ascent` is Algorithm 1's step as it was written before the
+    strategies: lambda + omega * J_c_hat, projected; the runs agree bit for bit."""
 
     class Written:  # the dual step before lower/dual.py
         def __init__(self, cfg):
@@ -165,7 +225,7 @@ def test_dual_ascent_gives_the_numbers_of_the_step_it_replaced():
 
     histories = []
     for replace in (False, True):
-        trainer = _trainer("cb-rlhf")
+        trainer = _trainer("cb-rlhf", **KIND_SETTINGS["dual-ascent"], kind="dual-ascent")
         if replace:
             trainer.sac.dual = Written(trainer.cfg.lagrange)
         histories.append([{k: v for k, v in m.items() if not k.startswith("time/")}
