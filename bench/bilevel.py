@@ -24,6 +24,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import lower_level  # bench/lower_level.py
 import machine  # bench/machine.py, beside this script
 import numpy as np
 
@@ -179,6 +180,13 @@ def report() -> str:
 
 
 def main() -> None:
+    try:
+        _main()
+    except runs.StaleRun as e:  # a message, not a traceback
+        raise SystemExit(f"bilevel.py: error: {e}") from None
+
+
+def _main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bound", action="store_true", help="The bound, on tuning seeds.")
     parser.add_argument("--rollout", action="store_true", help="The rollout estimator on Ray.")
@@ -186,9 +194,8 @@ def main() -> None:
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
     if not args.report_only:
-        if not (ROOT / "docs/results/lower-level.md").exists():
-            parser.error("the ablation runs on the lower level chosen by `make "
-                         "bench-lower-level` (docs/results/lower-level.md): run that first")
+        if why := lower_level.learned_cost_unready():
+            parser.error(f"the ablation runs on the lower level chosen on the tuning seeds: {why}")
         if args.rollout:
             jobs = [lambda s=s, w=w: rollout_run(s, w) for w in (1, 2) for s in ROLLOUT_SEEDS]
         elif args.bound:

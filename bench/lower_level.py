@@ -4,6 +4,7 @@ combined, against today's dual ascent.
 
     python bench/lower_level.py --tune [--variants dual-ascent pid ...] [--seeds 100] [--jobs 2]
     python bench/lower_level.py --report-only --tune
+    python bench/lower_level.py --tune --learned   # the learned cost's range, on the default
     python bench/lower_level.py [--jobs 2]          # the reported seeds: make bench-lower-level
 
 `--tune` runs the levers on the tuning seeds (100, 101, 102): the default is chosen from
@@ -28,13 +29,15 @@ is docs/results/lower-level.md and its last line `lower_level_tasks_held=<n>/4`.
 from __future__ import annotations
 
 import argparse
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import machine  # bench/machine.py, beside this script
 import numpy as np
 
-from runs import finished as runs_finished  # bench/runs.py
+import runs  # bench/runs.py
+from runs import finished as runs_finished
 from runs import kept_section
 from runs import train as train_run
 
@@ -53,6 +56,9 @@ COMMON = ["eval.final_episodes=100"]  # as Table 1 at the medium budget evaluate
 # today's sac-lag mean GT reward per task (docs/results/table1-medium.md) and the targets
 TABLE1_REWARD = {"Walker2d": 437, "HalfCheetah": 3551, "Hopper": 646, "Swimmer": 31}
 VIOLATION_HELD, REWARD_SHARE = 0.2, 0.7
+# rates are hundredths of 100 episodes: means over seeds are compared with a float tolerance,
+# else three runs at 0.20 average to 0.2000...04 and miss the bar they meet
+TOLERANCE = 1e-9
 # Each lever alone, then combinations; a variant is its overrides of the lagrange settings.
 # Algorithm 1's dual ascent with every lever off, spelled out so that it stays today's lower
 # level whatever the defaults become
@@ -95,6 +101,23 @@ VARIANTS: dict[str, list[str]] = {
 
 
 REPORTED_VARIANTS: dict[str, list[str]] = {"dual-ascent": DUAL_ASCENT, "default": []}
+# The learned cost's range, screened for the learned-cost methods on the chosen default
+# (`--tune --learned`, CB-RLHF, seed 100): the tanh output caps a violating step's penalty
+# at lambda x 1 where the true hinge gives lambda x ~7 (docs/studies/learning.md section 7).
+LEARNED_VARIANTS: dict[str, list[str]] = {
+    "cost-tanh": ["cost_model.output=tanh"],
+    "cost-linear": ["cost_model.output=linear"],
+    # the first screen, before lagrange.learned_termination existed: episodes also ended on the
+    # learned cost's sign, which ended every Swimmer episode at its first step
+    "sign-termination-tanh": ["lagrange.learned_termination=true", "cost_model.output=tanh"],
+    "sign-termination-linear": ["lagrange.learned_termination=true",
+                                "cost_model.output=linear"],
+}
+LEARNED_CHOICE = ("cost-tanh", "cost-linear")  # what the screen chooses between
+LEARNED_SCREEN_SEEDS = (100,)
+# linear replaces tanh only if it lowers the mean violation rate over the tasks by more than
+# this, at no lower mean reward (fixed before the screen ran)
+LEARNED_SCREEN_MARGIN = 0.05
 
 
 def shown(path: Path) -> Path:
@@ -106,20 +129,27 @@ def run_path(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac
     return out / variant / f"{env}-{algorithm}-s{seed}"
 
 
-def one_run(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag",
-            overrides: list[str] | None = None) -> str:
+def settings(variant: str) -> list[str]:
+    """A variant's overrides: a tuning lever on top of dual ascent's settings (so that a lever
+    stays itself whatever the defaults become); the reported and the learned-cost variants as
+    they are ("default" and "cost-tanh" are the defaults)."""
+    if variant in VARIANTS:
+        return COMMON + DUAL_ASCENT + VARIANTS[variant]
+    return COMMON + {**REPORTED_VARIANTS, **LEARNED_VARIANTS}[variant]
+
+
+def one_run(out: Path, variant: str, env: str, seed: int, algorithm: str = "sac-lag") -> str:
     """One resumable `cbrlhf train` (bench/runs.py) of the variant's settings."""
     path = run_path(out, variant, env, seed, algorithm)
-    own = VARIANTS[variant] if overrides is None else overrides
-    return f"{variant}/" + train_run(path, PRESET, env, algorithm, seed, COMMON + own)
+    return f"{variant}/" + train_run(path, PRESET, env, algorithm, seed, settings(variant))
 
 
 def finished(out: Path, variant: str, env: str, seed: int,
              algorithm: str = "sac-lag") -> list[dict]:
-    """The run's history if it logged its last iteration (bench/runs.py), else []."""
-    own = VARIANTS.get(variant, REPORTED_VARIANTS.get(variant, []))
+    """The run's history if it logged its last iteration (bench/runs.py), else []; a run made
+    with other settings stops the report (runs.StaleRun)."""
     return runs_finished(run_path(out, variant, env, seed, algorithm), PRESET, env, algorithm,
-                         COMMON + own)
+                         settings(variant))
 
 
 def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:
@@ -136,7 +166,7 @@ def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:
 
 
 def held(env: str, c: dict) -> bool:
-    return (c["violation"][0] <= VIOLATION_HELD
+    return (c["violation"][0] <= VIOLATION_HELD + TOLERANCE
             and c["reward"][0] >= REWARD_SHARE * TABLE1_REWARD[env])
 
 
@@ -188,7 +218,8 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
              f"(60,000 env steps), tuning seeds {', '.join(map(str, seeds))}, final evaluation "
              "over 100 episodes. A task is held when the deterministic violation rate is <= "
              f"{VIOLATION_HELD} and the GT reward >= {REWARD_SHARE:.0%} of today's `sac-lag` "
-             "mean (docs/results/table1-medium.md). Each variant's settings:", ""]
+             "mean (docs/results/table1-medium.md). Each variant's settings, on top of "
+             "dual ascent's:", ""]
     lines += [f"- **{v}**: {', '.join(f'`{o}`' for o in VARIANTS[v]) or 'the defaults'}"
               for v in variants]
     info = machine.describe()
@@ -198,9 +229,9 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
               "wall-time comparison, which the reported seeds make.", "",
               "| variant | task | seeds | violation (det.) | violation (sampled) | GT cost | "
               "GT reward | median wall (s) | held |", "| --- |" + " --- |" * 8]
-    best, best_held = None, -1
+    ranks = {}  # variant -> (tasks held, -mean violation, mean reward share), complete ones
     for variant in variants:
-        count = 0
+        count, violations, shares = 0, [], []
         for env in ENVS:
             runs = [r for s in seeds if (r := finished(out, variant, env, s))]
             if not runs:
@@ -209,6 +240,9 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
             c = cell(runs)
             ok = held(env, c) and len(runs) == len(seeds)
             count += ok
+            if len(runs) == len(seeds):
+                violations.append(c["violation"][0])
+                shares.append(c["reward"][0] / TABLE1_REWARD[env])
             # a screen on fewer seeds says so: held on the seeds run, not yet on all of them
             verdict = "yes" if ok else (f"on {len(runs)} of {len(seeds)} seeds"
                                         if held(env, c) else "no")
@@ -218,12 +252,17 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                 f"{c['violation_sampled'][1]:.2f} | {c['cost'][0]:.1f} ± {c['cost'][1]:.1f} | "
                 f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | {c['wall_s'][0]:.0f} | "
                 f"{verdict} |")
-        if count > best_held:
-            best, best_held = variant, count
+        if len(violations) == len(ENVS):
+            ranks[variant] = (count, -float(np.mean(violations)), float(np.mean(shares)))
+    # the rule fixed before the last tuning runs: most tasks held, then the lower mean
+    # violation rate, then the higher mean reward share; among variants run on every seed
+    best = max(ranks, key=ranks.get) if ranks else None
+    best_held = ranks[best][0] if best else 0
     plot = doc.with_suffix(".png")
     plot_lambda(out, variants, seeds, plot)
-    lines += ["", f"![lambda and the violation rate over training]({plot.name})", "",
-              "## Every run", "", "| variant | run | violation | GT cost | GT reward | wall (s) |",
+    lines += ["", f"![lambda and the violation rate over training]({plot.name})", ""]
+    lines += learned_screen(out)
+    lines += ["## Every run", "", "| variant | run | violation | GT cost | GT reward | wall (s) |",
               "| --- | --- | --- | --- | --- | --- |"]
     for variant in variants:
         for env in ENVS:
@@ -233,8 +272,98 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                     lines.append(f"| {variant} | {env} s{seed} | {m['eval/violation_rate']:.2f} "
                                  f"| {m['eval/cost_return']:.2f} | {m['eval/reward_return']:.0f} "
                                  f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
+    for variant in LEARNED_VARIANTS:
+        for env in LEARNED_COST_ENVS:
+            for seed in LEARNED_SCREEN_SEEDS:
+                if r := finished(out, variant, env, seed, LEARNED_COST[0]):
+                    m = r[-1]
+                    lines.append(f"| {variant} | {env}-{LEARNED_COST[0]} s{seed} | "
+                                 f"{m['eval/violation_rate']:.2f} | {m['eval/cost_return']:.2f} "
+                                 f"| {m['eval/reward_return']:.0f} "
+                                 f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
     doc.write_text("\n".join(lines) + "\n" + kept_section(doc, READING))
-    return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best if best_held else 'none'})"
+    return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best or 'none'})"
+
+
+def learned_cost_choice(out: Path = TUNING_OUT) -> tuple[str | None, dict]:
+    """The learned cost's output the screen chooses ("tanh" or "linear"; None until it has
+    run on every task), and each variant's (mean violation, mean reward share) over the tasks:
+    the reward as a share of the `sac-lag` mean of Table 1, so that HalfCheetah's thousands
+    do not drown Swimmer's tens."""
+    means = {}
+    for variant in LEARNED_CHOICE:
+        cells = {env: cell(runs) for env in LEARNED_COST_ENVS
+                 if (runs := [r for s in LEARNED_SCREEN_SEEDS
+                              if (r := finished(out, variant, env, s, LEARNED_COST[0]))])}
+        if len(cells) == len(LEARNED_COST_ENVS):
+            means[variant] = (
+                float(np.mean([c["violation"][0] for c in cells.values()])),
+                float(np.mean([c["reward"][0] / TABLE1_REWARD[e] for e, c in cells.items()])))
+    if len(means) < len(LEARNED_CHOICE):
+        return None, means
+    (v_tanh, r_tanh), (v_lin, r_lin) = means["cost-tanh"], means["cost-linear"]
+    linear = v_lin < v_tanh - LEARNED_SCREEN_MARGIN - TOLERANCE and r_lin >= r_tanh
+    return ("linear" if linear else "tanh"), means
+
+
+def learned_cost_unready() -> str | None:
+    """Why the learned-cost runs on the default cannot start yet, or None: the screen must
+    have chosen, and the default must be its choice."""
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import ModelConfig
+
+    chosen, _ = learned_cost_choice()
+    if chosen is None:
+        return ("the learned cost's range is screened on the tuning seeds first: "
+                "python bench/lower_level.py --tune --learned")
+    if chosen != ModelConfig().output:
+        return (f"the screen chose cost_model.output={chosen}, the default is "
+                f"{ModelConfig().output!r}: make it the default first")
+    return None
+
+
+def learned_screen(out: Path) -> list[str]:
+    """The tuning report's section on the learned cost's range, with the choice it makes."""
+    algorithm = LEARNED_COST[0]
+    lines = ["## The learned cost's range", "",
+             f"`{algorithm}` on the chosen default lower level, seed(s) "
+             f"{', '.join(map(str, LEARNED_SCREEN_SEEDS))}: the cost model's tanh output "
+             "against a linear one (`cost_model.output=linear`). The linear output replaces "
+             f"tanh only if it lowers the mean violation rate over the tasks by more than "
+             f"{LEARNED_SCREEN_MARGIN} at no lower mean reward share (of the `sac-lag` mean of "
+             "Table 1). The `sign-termination` rows are "
+             "the first screen, where episodes also ended on the learned cost's sign "
+             "(`lagrange.learned_termination=true`, off in the default since).", "",
+             "| variant | task | seeds | violation (det.) | violation (sampled) | GT cost | "
+             "GT reward | median wall (s) |", "| --- |" + " --- |" * 7]
+    for variant in LEARNED_VARIANTS:
+        for env in LEARNED_COST_ENVS:
+            runs = [r for s in LEARNED_SCREEN_SEEDS
+                    if (r := finished(out, variant, env, s, algorithm))]
+            if not runs:
+                lines.append(f"| {variant} | {env} | 0 | - | - | - | - | - |")
+                continue
+            c = cell(runs)
+            lines.append(
+                f"| {variant} | {env} | {len(runs)} | {c['violation'][0]:.2f} | "
+                f"{c['violation_sampled'][0]:.2f} | {c['cost'][0]:.1f} | {c['reward'][0]:.0f} "
+                f"| {c['wall_s'][0]:.0f} |")
+    chosen, means = learned_cost_choice(out)
+    if chosen:
+        (v_tanh, r_tanh), (v_lin, r_lin) = means["cost-tanh"], means["cost-linear"]
+        lines += ["", f"Chosen: **{chosen}** (mean violation {v_tanh:.2f} with tanh, "
+                  f"{v_lin:.2f} linear; mean reward share {r_tanh:.2f} and {r_lin:.2f})."]
+    return lines + [""]
+
+
+def default_settings() -> str:
+    """The default lower level as the reports name it: its kind and what the kind brings."""
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import KIND_SETTINGS, LagrangeConfig
+
+    kind = LagrangeConfig().kind
+    brings = ", ".join(f"`lagrange.{k}={v}`" for k, v in KIND_SETTINGS[kind].items())
+    return f"`lagrange.kind={kind}`, which brings {brings}"
 
 
 def reported_report(out: Path, doc: Path) -> str:
@@ -251,10 +380,18 @@ def reported_report(out: Path, doc: Path) -> str:
              "(lower-level-tuning.md) before these seeds ran. A task is held when the default's "
              f"deterministic violation rate is <= {VIOLATION_HELD} and its GT reward >= "
              f"{REWARD_SHARE:.0%} of the `sac-lag` mean of docs/results/table1-medium.md.", "",
-             f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}. Dual ascent's "
-             f"settings: {', '.join(f'`{o}`' for o in DUAL_ASCENT)}.", "",
+             f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}. The default: "
+             f"{default_settings()}. Dual ascent's settings: "
+             f"{', '.join(f'`{o}`' for o in DUAL_ASCENT)}.", "",
              "| task | lower level | seeds | violation (det.) | violation (sampled) | GT cost | "
              "GT reward | median wall (s) | held |", "| --- |" + " --- |" * 8]
+    expected = [(v, e, s_, "sac-lag") for v in REPORTED_VARIANTS for e in ENVS for s_ in seeds]
+    expected += [("default", e, s_, a) for a in LEARNED_COST for e in LEARNED_COST_ENVS
+                 for s_ in seeds]
+    done = sum(bool(finished(out, *job)) for job in expected)
+    if done < len(expected):
+        lines[-2:-2] = [f"**Incomplete: {done} of {len(expected)} runs have finished.** A "
+                        "task's verdict counts only when all its seeds have.", ""]
     held_count, walls, bound = 0, {v: [] for v in REPORTED_VARIANTS}, {}
     for env in ENVS:
         for variant in REPORTED_VARIANTS:
@@ -295,7 +432,7 @@ def reported_report(out: Path, doc: Path) -> str:
                 lines.append(f"| {algorithm} | {env} | {len(runs)} | - | - | - | - | - | - |")
                 continue
             c, b = cell(runs), bound[env]
-            ok = (c["violation"][0] <= b["violation"][0] + LEARNED_VIOLATION_SLACK
+            ok = (c["violation"][0] <= b["violation"][0] + LEARNED_VIOLATION_SLACK + TOLERANCE
                   and c["reward"][0] >= LEARNED_REWARD_SHARE * b["reward"][0]
                   and len(runs) == len(seeds))
             lines.append(f"| {algorithm} | {env} | {len(runs)} | {c['violation'][0]:.2f} ± "
@@ -323,6 +460,13 @@ def reported_report(out: Path, doc: Path) -> str:
 
 
 def main() -> None:
+    try:
+        _main()
+    except runs.StaleRun as e:  # a message, not a traceback
+        raise SystemExit(f"lower_level.py: error: {e}") from None
+
+
+def _main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tune", action="store_true", help="The tuning seeds 100-102.")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -334,15 +478,22 @@ def main() -> None:
                         help="Default: bench/results/lower-level-tuning with --tune, else "
                         "bench/results/lower-level.")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--learned", action="store_true",
+                        help="With --tune: the learned cost's range, CB-RLHF on the default.")
     args = parser.parse_args()
     args.out = args.out.resolve()
+    if args.learned and not args.tune:
+        parser.error("--learned screens on the tuning seeds: give --tune with it")
     if not args.tune:
         out = ROOT / "bench/results/lower-level" if args.out == TUNING_OUT else args.out
         if not args.report_only:
-            jobs = [(v, e, s_, "sac-lag", o) for s_ in REPORTED_SEEDS
-                    for v, o in REPORTED_VARIANTS.items() for e in args.envs]
-            jobs += [("default", e, s_, a, []) for s_ in REPORTED_SEEDS for a in LEARNED_COST
-                     for e in LEARNED_COST_ENVS if e in args.envs]
+            jobs = [(v, e, s_, "sac-lag") for s_ in REPORTED_SEEDS
+                    for v in REPORTED_VARIANTS for e in args.envs]
+            if (why := learned_cost_unready()) is None:
+                jobs += [("default", e, s_, a) for s_ in REPORTED_SEEDS for a in LEARNED_COST
+                         for e in LEARNED_COST_ENVS if e in args.envs]
+            else:
+                print(f"the learned-cost runs wait: {why}", flush=True)
             with ThreadPoolExecutor(args.jobs) as pool:
                 for line in pool.map(lambda j: one_run(out, *j), jobs):
                     print(line, flush=True)
@@ -351,7 +502,13 @@ def main() -> None:
     seeds = TUNING_SEEDS
     if args.seeds and not set(args.seeds) <= set(seeds):
         parser.error(f"--seeds: the tuning seeds are {', '.join(map(str, seeds))}")
-    if not args.report_only:
+    if args.learned and not args.report_only:
+        jobs = [(v, e, s, LEARNED_COST[0]) for s in LEARNED_SCREEN_SEEDS
+                for v in LEARNED_CHOICE for e in LEARNED_COST_ENVS if e in args.envs]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            for line in pool.map(lambda j: one_run(args.out, *j), jobs):
+                print(line, flush=True)
+    elif not args.report_only:
         # seed by seed: every variant on the first seed is a screen of its own
         jobs = [(v, e, s) for s in (args.seeds or seeds) for v in args.variants
                 for e in args.envs]

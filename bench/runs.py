@@ -26,9 +26,51 @@ def iterations(preset: str, env: str, algorithm: str, overrides: list[str]) -> i
     return build_config(preset, env, algorithm, 0, overrides=overrides).iterations
 
 
+class StaleRun(RuntimeError):
+    """A run directory made with other settings than the benchmark now asks for (a default
+    changed since, or a variant's settings did): reading it, or resuming it, would report one
+    configuration under another's name."""
+
+
+def _differences(stored: dict, expected: dict, prefix: str = "") -> list[str]:
+    """The settings whose values differ (both are whole configs, as to_dict gives them)."""
+    out = []
+    for key, value in stored.items():
+        want = expected[key]
+        if isinstance(value, dict):
+            out += _differences(value, want, f"{prefix}{key}.")
+        elif value != want:
+            out.append(f"{prefix}{key}={value!r} (now {want!r})")
+    return out
+
+
+def check_settings(path: Path, preset: str, env: str, algorithm: str,
+                   overrides: list[str]) -> None:
+    """Raise StaleRun if the run's config.yaml differs from the settings it would get now."""
+    import yaml
+
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import ConfigError, build_config, from_dict, to_dict
+
+    saved = path / "config.yaml"
+    if not saved.is_file():
+        return
+    try:  # read as a resume reads it: a setting added since takes what the run had
+        stored = to_dict(from_dict(yaml.safe_load(saved.read_text()) or {}))
+    except ConfigError as e:
+        raise StaleRun(f"{saved} no longer reads as a config: {e}") from None
+    expected = to_dict(build_config(preset, env, algorithm, int(stored.get("seed", 0)),
+                                    overrides=overrides))
+    if differ := _differences(stored, expected):
+        raise StaleRun(f"{path} was made with other settings than this benchmark now gives "
+                       f"it: {', '.join(differ)}. Move the directory away to keep it, or "
+                       "delete it to run it again.")
+
+
 def finished(path: Path, preset: str, env: str, algorithm: str, overrides: list[str]) -> list[dict]:
     """The run's history if it logged its last outer iteration, else [] (services/results.py:
-    the one rule for "final")."""
+    the one rule for "final"). A run made with other settings is a StaleRun, never read."""
+    check_settings(path, preset, env, algorithm, overrides)
     h = history(path)
     return h if h and h[-1]["iteration"] >= iterations(preset, env, algorithm, overrides) else []
 

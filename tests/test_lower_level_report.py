@@ -1,0 +1,117 @@
+"""The lower-level benchmark's bookkeeping on synthetic run directories: a run made with
+other settings is refused, never read; the tuning report picks the default by the rule fixed
+before the last tuning runs; the learned cost's screen makes the choice it states."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from cbrlhf_core.config import build_config, config_text
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import lower_level as ll  # noqa: E402  bench/lower_level.py
+
+import runs  # noqa: E402  bench/runs.py
+
+ITERATIONS = runs.iterations(ll.PRESET, "Swimmer", "sac-lag", [])
+
+
+def _write_run(out: Path, variant: str, env: str, seed: int, violation: float, reward: float,
+               algorithm: str = "sac-lag") -> Path:
+    path = ll.run_path(out, variant, env, seed, algorithm)
+    path.mkdir(parents=True)
+    cfg = build_config(ll.PRESET, env, algorithm, seed, overrides=ll.settings(variant))
+    (path / "config.yaml").write_text(config_text(cfg))
+    history = [{"iteration": k, "env_steps": 5000 * k, "lagrange/lambda": 0.1 * k,
+                "time/iteration_s": 10.0, "eval/violation_rate": violation,
+                "eval_sampled/violation_rate": violation, "eval/cost_return": violation,
+                "eval/reward_return": reward} for k in range(1, ITERATIONS + 1)]
+    (path / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in history))
+    return path
+
+
+def test_a_run_made_with_other_settings_is_refused_not_read(tmp_path, monkeypatch):
+    path = _write_run(tmp_path, "early-termination", "Swimmer", 100, 0.1, 30)
+    assert len(ll.finished(tmp_path, "early-termination", "Swimmer", 100)) == ITERATIONS
+    saved = path / "config.yaml"
+    text = saved.read_text()
+    # a lever's setting that differs from what the variant now gives the run
+    saved.write_text(text.replace("terminate_on_violation: true",
+                                  "terminate_on_violation: false"))
+    with pytest.raises(runs.StaleRun, match="lagrange.terminate_on_violation=False"):
+        ll.finished(tmp_path, "early-termination", "Swimmer", 100)
+    # and the same run read as another variant is refused too
+    saved.write_text(text)
+    (tmp_path / "pid").mkdir()
+    path.rename(ll.run_path(tmp_path, "pid", "Swimmer", 100))
+    with pytest.raises(runs.StaleRun, match="lagrange.kind='dual-ascent'"):
+        ll.finished(tmp_path, "pid", "Swimmer", 100)
+    # a setting added after the run was made is not in its config.yaml: it reads as a resume
+    # reads it, with the value such a run had (here the default), and that is no difference
+    moved = ll.run_path(tmp_path, "pid", "Swimmer", 100) / "config.yaml"
+    moved.write_text(text.replace("kind: dual-ascent", "kind: pid").replace(
+        "terminate_on_violation: true", "terminate_on_violation: false").replace(
+        "  cost_ucb: 0.0\n", ""))
+    assert len(ll.finished(tmp_path, "pid", "Swimmer", 100)) == ITERATIONS
+    # a benchmark meeting a stale run stops with a message, not a traceback
+    moved.write_text(text)
+    monkeypatch.setattr(ll, "ROOT", tmp_path)  # where the report would go
+    monkeypatch.setattr(sys, "argv", ["lower_level.py", "--tune", "--report-only", "--out",
+                                      str(tmp_path)])
+    with pytest.raises(SystemExit, match="^lower_level.py: error: .* was made with other"):
+        ll.main()
+
+
+def test_the_tuning_report_picks_the_default_by_its_rule(tmp_path):
+    doc = tmp_path / "tuning.md"
+    a, b, screen = "early-termination", "early-termination-penalty-mid-dual", "pid"
+    # a and b each hold Swimmer only; b violates less on average, so b is chosen
+    cells = {a: {"Walker2d": (0.6, 700), "HalfCheetah": (1.0, 300), "Hopper": (0.0, 340),
+                 "Swimmer": (0.2, 31)},
+             b: {"Walker2d": (0.7, 700), "HalfCheetah": (0.5, 600), "Hopper": (0.0, 200),
+                 "Swimmer": (0.02, 27)}}
+    for variant, row in cells.items():
+        for env, (violation, reward) in row.items():
+            for seed in ll.TUNING_SEEDS:
+                _write_run(tmp_path, variant, env, seed, violation, reward)
+    # a screen on one seed that holds every task is not a candidate: not every seed ran
+    for env in ll.ENVS:
+        _write_run(tmp_path, screen, env, 100, 0.0, 10_000)
+    last = ll.report(tmp_path, [a, b, screen], ll.TUNING_SEEDS, doc)
+    assert last == f"lower_level_tune_best_held=1/4 ({b})"
+    assert f"| {screen} | Hopper | 1 | 0.00 ± 0.00 |" in doc.read_text()
+    assert "on 1 of 3 seeds |" in doc.read_text()
+    # one more task held outweighs any mean violation rate
+    for seed in ll.TUNING_SEEDS:
+        path = ll.run_path(tmp_path, a, "Hopper", seed)
+        (path / "metrics.jsonl").write_text((path / "metrics.jsonl").read_text().replace(
+            '"eval/reward_return": 340', '"eval/reward_return": 600'))
+    assert ll.report(tmp_path, [a, b, screen], ll.TUNING_SEEDS, doc).endswith(f"2/4 ({a})")
+    # equal on tasks held and on the mean violation, the higher mean reward share wins
+    c = "early-termination-penalty"
+    for env, (violation, reward) in cells[a].items():
+        for seed in ll.TUNING_SEEDS:
+            _write_run(tmp_path, c, env, seed, violation,
+                       600 if env == "Hopper" else reward + 1)
+    assert ll.report(tmp_path, [a, c], ll.TUNING_SEEDS, doc).endswith(f"2/4 ({c})")
+    assert ll.report(tmp_path, [c, a], ll.TUNING_SEEDS, doc).endswith(f"2/4 ({c})")
+    # the kept hand-written section survives the report made again
+    doc.write_text(doc.read_text() + ll.READING + "\nwhat the diagnostics say\n")
+    ll.report(tmp_path, [a, b], ll.TUNING_SEEDS, doc)
+    assert doc.read_text().endswith("## Reading\n\nwhat the diagnostics say\n")
+
+
+@pytest.mark.parametrize("linear, chosen", [((0.10, 500), "linear"), ((0.16, 500), "tanh"),
+                                            ((0.0, 499), "tanh")])
+def test_the_learned_cost_screen_states_its_choice(tmp_path, linear, chosen):
+    algorithm = ll.LEARNED_COST[0]
+    for env in ll.LEARNED_COST_ENVS:
+        _write_run(tmp_path, "cost-tanh", env, 100, 0.2, 500, algorithm)
+        _write_run(tmp_path, "cost-linear", env, 100, *linear, algorithm)
+    text = "\n".join(ll.learned_screen(tmp_path))
+    assert f"Chosen: **{chosen}**" in text
+    assert f"| cost-linear | Swimmer | 1 | {linear[0]:.2f} |" in text
