@@ -313,8 +313,9 @@ def evaluate(
         env.close()
     table = Table(title=f"{cfg.algorithm} on {cfg.env} (seed {cfg.seed}) after iteration "
                         f"{iteration} of {cfg.iterations}, {count} episodes")
-    for col in ("policy", "return", "reward return", "cost return", "violation rate", "length"):
-        table.add_column(col, justify="right", no_wrap=col == "policy")
+    # short headers, so that no value has to wrap in an 80-column terminal
+    for col in ("policy", "return", "GT reward", "GT cost", "violation", "length"):
+        table.add_column(col, justify="right", no_wrap=True)
     for policy, prefix in (("deterministic", "eval/"), ("sampled", "eval_sampled/")):
         if f"{prefix}return" in metrics:
             m = {k.removeprefix(prefix): v for k, v in metrics.items() if k.startswith(prefix)}
