@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-sac-learning bench-learning bench-lower-level bench-lower-level-tune bench-bilevel lint clean
+.PHONY: install system test test-fast compose-test demo bench bench-sac bench-api bench-render bench-hypergrad bench-table1 bench-table1-medium bench-table1-medium-dual-ascent bench-sac-learning bench-learning bench-lower-level bench-lower-level-tune bench-bilevel lint clean
 
 RUN_STAMP := $(VENV)/.installed-run
 
@@ -98,11 +98,19 @@ bench-bilevel: install
 bench-table1: install
 	$(PY) bench/table1.py
 
-# Table 1 at the medium budget: configs/table1-medium.yaml, 100 runs (hours on 2 cores; run it
-# again after an interruption and it resumes), report in docs/results/table1-medium.md
+# Table 1 at the medium budget on the default lower level: configs/table1-medium.yaml, 100 runs
+# (hours on 2 cores; run it again after an interruption and it resumes; the runs that
+# bench-lower-level and bench-bilevel made with the same settings are reused), report in
+# docs/results/table1-medium-early-termination.md
 bench-table1-medium: install
-	$(PY) bench/table1.py --config configs/table1-medium.yaml --out bench/results/table1-medium \
-		--doc docs/results/table1-medium.md
+	$(PY) bench/table1.py --config configs/table1-medium.yaml \
+		--out bench/results/table1-medium-early-termination \
+		--doc docs/results/table1-medium-early-termination.md
+
+# The same grid on Algorithm 1's dual ascent, the lower level before (docs/results/table1-medium.md)
+bench-table1-medium-dual-ascent: install
+	$(PY) bench/table1.py --config configs/table1-medium-dual-ascent.yaml \
+		--out bench/results/table1-medium --doc docs/results/table1-medium.md
 
 lint: install
 	$(VENV)/bin/ruff check cbrlhf_core services tests bench

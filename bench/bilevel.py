@@ -27,7 +27,6 @@ from pathlib import Path
 import lower_level  # bench/lower_level.py
 import machine  # bench/machine.py, beside this script
 import numpy as np
-
 import runs  # bench/runs.py
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -200,11 +199,13 @@ def _main() -> None:
             jobs = [lambda s=s, w=w: rollout_run(s, w) for w in (1, 2) for s in ROLLOUT_SEEDS]
         elif args.bound:
             jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, "cb-rlhf", s), PRESET, e,
-                                                    "cb-rlhf", s, COMMON + BOUNDS[r])
+                                                    "cb-rlhf", s, COMMON + BOUNDS[r],
+                                                    reuse=lower_level.LEARNED_RUNS)
                     for s in TUNING_SEEDS for r in BOUNDS for e in ENVS]
         else:
             jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, ROWS[r][0], s), PRESET, e,
-                                                    ROWS[r][0], s, COMMON + ROWS[r][1])
+                                                    ROWS[r][0], s, COMMON + ROWS[r][1],
+                                                    reuse=lower_level.LEARNED_RUNS)
                     for s in SEEDS for e in ENVS for r in ROWS]
         with ThreadPoolExecutor(1 if args.rollout else args.jobs) as pool:
             for line in pool.map(lambda job: job(), jobs):

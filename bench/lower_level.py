@@ -35,7 +35,6 @@ from pathlib import Path
 
 import machine  # bench/machine.py, beside this script
 import numpy as np
-
 import runs  # bench/runs.py
 from runs import finished as runs_finished
 from runs import kept_section
@@ -52,6 +51,7 @@ LEARNED_COST_ENVS = ("HalfCheetah", "Swimmer")
 LEARNED_VIOLATION_SLACK, LEARNED_REWARD_SHARE = 0.15, 0.5
 WALL_RATIO_MAX = 1.15
 TUNING_OUT = ROOT / "bench/results/lower-level-tuning"
+REPORTED_OUT = ROOT / "bench/results/lower-level"
 COMMON = ["eval.final_episodes=100"]  # as Table 1 at the medium budget evaluates
 # today's sac-lag mean GT reward per task (docs/results/table1-medium.md) and the targets
 TABLE1_REWARD = {"Walker2d": 437, "HalfCheetah": 3551, "Hopper": 646, "Swimmer": 31}
@@ -114,6 +114,9 @@ LEARNED_VARIANTS: dict[str, list[str]] = {
                                 "cost_model.output=linear"],
 }
 LEARNED_CHOICE = ("cost-tanh", "cost-linear")  # what the screen chooses between
+# where the learned-cost methods ran on the default, for other benchmarks to reuse
+# (bench/runs.py train): the reported seeds, and the screen's tanh runs (tanh is the default)
+LEARNED_RUNS = (REPORTED_OUT / "default", TUNING_OUT / "cost-tanh")
 LEARNED_SCREEN_SEEDS = (100,)
 # linear replaces tanh only if it lowers the mean violation rate over the tasks by more than
 # this, at no lower mean reward (fixed before the screen ran)
@@ -485,7 +488,7 @@ def _main() -> None:
     if args.learned and not args.tune:
         parser.error("--learned screens on the tuning seeds: give --tune with it")
     if not args.tune:
-        out = ROOT / "bench/results/lower-level" if args.out == TUNING_OUT else args.out
+        out = REPORTED_OUT if args.out == TUNING_OUT else args.out
         if not args.report_only:
             jobs = [(v, e, s_, "sac-lag") for s_ in REPORTED_SEEDS
                     for v in REPORTED_VARIANTS for e in args.envs]

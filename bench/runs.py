@@ -32,39 +32,28 @@ class StaleRun(RuntimeError):
     configuration under another's name."""
 
 
-def _differences(stored: dict, expected: dict, prefix: str = "") -> list[str]:
-    """The settings whose values differ (both are whole configs, as to_dict gives them)."""
-    out = []
-    for key, value in stored.items():
-        want = expected[key]
-        if isinstance(value, dict):
-            out += _differences(value, want, f"{prefix}{key}.")
-        elif value != want:
-            out.append(f"{prefix}{key}={value!r} (now {want!r})")
-    return out
-
-
 def check_settings(path: Path, preset: str, env: str, algorithm: str,
                    overrides: list[str]) -> None:
     """Raise StaleRun if the run's config.yaml differs from the settings it would get now."""
-    import yaml
 
     sys.path.insert(0, str(ROOT))
-    from cbrlhf_core.config import ConfigError, build_config, from_dict, to_dict
+    from cbrlhf_core.checkpoint import differing_settings, flat_settings
+    from cbrlhf_core.config import ConfigError, build_config, stored_config
 
     saved = path / "config.yaml"
     if not saved.is_file():
         return
-    try:  # read as a resume reads it: a setting added since takes what the run had
-        stored = to_dict(from_dict(yaml.safe_load(saved.read_text()) or {}))
+    try:
+        stored = stored_config(saved)
     except ConfigError as e:
         raise StaleRun(f"{saved} no longer reads as a config: {e}") from None
-    expected = to_dict(build_config(preset, env, algorithm, int(stored.get("seed", 0)),
-                                    overrides=overrides))
-    if differ := _differences(stored, expected):
+    expected = build_config(preset, env, algorithm, stored.seed, overrides=overrides)
+    if differ := differing_settings(stored, expected):
+        was, now = flat_settings(stored), flat_settings(expected)
+        listing = ", ".join(f"{n}={was[n]!r} (now {now[n]!r})" for n in differ)
         raise StaleRun(f"{path} was made with other settings than this benchmark now gives "
-                       f"it: {', '.join(differ)}. Move the directory away to keep it, or "
-                       "delete it to run it again.")
+                       f"it: {listing}. Move the directory away to keep it, or delete it to "
+                       "run it again.")
 
 
 def finished(path: Path, preset: str, env: str, algorithm: str, overrides: list[str]) -> list[dict]:
@@ -76,9 +65,20 @@ def finished(path: Path, preset: str, env: str, algorithm: str, overrides: list[
 
 
 def train(path: Path, preset: str, env: str, algorithm: str, seed: int,
-          overrides: list[str], command: str = "train", extra: tuple[str, ...] = ()) -> str:
+          overrides: list[str], command: str = "train", extra: tuple[str, ...] = (),
+          reuse: tuple[Path, ...] = ()) -> str:
     """Run (or resume, or skip) one `cbrlhf <command>` (train, or run on a local Ray with
-    `extra` flags) into `path`, its output in <command>.log."""
+    `extra` flags) into `path`, its output in <command>.log. Where `path` holds nothing and a
+    folder of `reuse` holds this run, finished with the same settings, `path` becomes a link
+    to it instead (one config, one run; cbrlhf/sweep.py)."""
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf.sweep import link_run, reusable_run
+    from cbrlhf_core.config import build_config
+
+    if not path.exists() and (source := reusable_run(
+            build_config(preset, env, algorithm, seed, overrides=overrides), list(reuse))):
+        link_run(path, source)
+        return f"{path.name}: reused, {os.path.relpath(source, ROOT)}"
     if finished(path, preset, env, algorithm, overrides):
         return f"{path.name}: finished before"
     if history(path) and not (path / "checkpoint.pt").exists():  # partial, no checkpoint

@@ -124,6 +124,20 @@ def separation(a: tuple[float, float], b: tuple[float, float]) -> str:
     return "overlap"
 
 
+def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
+    """The report's line on the cells that are runs of other benchmarks (`reuse:` in the sweep
+    file), linked in rather than run again."""
+    links = [out / cfg.run_name for cfg in sweep.configs() if (out / cfg.run_name).is_symlink()]
+    if not links:
+        return []
+    folders = {link.resolve().parent for link in links}
+    shown = sorted(f"`{f.relative_to(ROOT) if f.is_relative_to(ROOT) else f}`" for f in folders)
+    return [f"- {len(links)} of the {runs_done} runs were made by other benchmarks with the "
+            "same settings and are reused, not run again (one config, one run: "
+            f"{', '.join(shown)}); the sweep's wall time leaves them out, the time per run "
+            "below counts them;"]
+
+
 def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:
     """The report's line on how long one finished run (a key of `finals`) takes: the sum of its
     iterations' `time/iteration_s`, whose median and range say what the wall time's mean hides
@@ -242,6 +256,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
          f"{runs_done / (seconds / 3600):.1f} runs per hour, "
          f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
          if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
+        *reused_line(sweep, out, runs_done),
         *run_times(finals, out, columns),
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "

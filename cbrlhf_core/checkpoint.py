@@ -50,6 +50,13 @@ def _same(a, b) -> bool:
     return a == b or (isinstance(a, float) and isinstance(b, float) and a != a and b != b)
 
 
+def differing_settings(a, b) -> list[str]:
+    """The dotted names of the settings whose values differ between configs a and b ([] for
+    one run's settings: what decides whether a stored run is the run a config asks for)."""
+    old, new = flat_settings(a), flat_settings(b)
+    return [n for n in old if not _same(old[n], new[n])]
+
+
 def holds_run(out_dir: str | Path) -> bool:
     out_dir = Path(out_dir)
     return (out_dir / "checkpoint.pt").is_file() or (out_dir / "metrics.jsonl").is_file()
@@ -82,7 +89,7 @@ def open_run_dir(out_dir: str | Path, requested, resume: bool, resume_hint: str 
         except ValueError as exc:  # ConfigError too
             raise ConfigError(f"{resume_hint}: {exc}") from None
     old, new = flat_settings(saved), flat_settings(requested)
-    changed = [n for n in old if not _same(old[n], new[n])]
+    changed = differing_settings(saved, requested)
     refused = [n for n in changed if n not in RESUMABLE]
     if refused:
         listing = "; ".join(f"{n} {old[n]!r} (asked {new[n]!r})" for n in refused)

@@ -13,6 +13,7 @@ import json
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 
@@ -646,6 +647,20 @@ def config_text(cfg: ExperimentConfig) -> str:
     Dumper.add_representer(tuple, lambda d, v: d.represent_sequence(
         "tag:yaml.org,2002:seq", v, flow_style=True))
     return yaml.dump(to_dict(cfg), Dumper=Dumper, sort_keys=False, default_flow_style=False)
+
+
+def stored_config(path) -> ExperimentConfig:
+    """A run directory's config.yaml read back as a resume reads it: a setting added since the
+    run was made takes the value the run had. ConfigError where it no longer reads."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path} cannot be read: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} holds no settings")
+    return from_dict(data)
 
 
 # settings renamed since checkpoints were first written: (section, old, new)

@@ -703,6 +703,8 @@ def sweep(
     cells = len(spec.configs())
     console.print(f"sweep {spec.name}: {len(spec.algorithms)} algorithms x {len(spec.envs)} envs x "
                   f"{len(spec.seeds)} seeds = {cells} runs, {spec.concurrency} at a time, in {out_dir}")
+    for folder in spec.missing_reuse():
+        err_console.print(f"[yellow]reuse:[/] {folder} does not exist: no run is reused from it")
     progress = Progress("runs", cells, quiet=quiet)
 
     def on_update(state: dict) -> None:
@@ -719,6 +721,9 @@ def sweep(
         _fail(f"interrupted: finished runs are kept and the others resume from their last "
               f"checkpoint when you run `cbrlhf sweep {config} --out {out_dir}` again", code=130)
     console.print(summary["markdown"])
+    if summary["reused"]:
+        console.print(f"{len(summary['reused'])} of {cells} runs reused from "
+                      f"{', '.join(sorted({str(Path(p).parent) for p in summary['reused'].values()}))}")
     console.print(f"{out_dir / 'table.md'}  {out_dir / 'table.csv'}  {out_dir / 'table.png'}  "
                   f"(wall time {time.monotonic() - started:.0f} s)")
     for name, error in summary["failed"].items():

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -20,8 +21,8 @@ from pydantic import ValidationError
 from cbrlhf.results import SPREAD, mean_std, t_interval
 from cbrlhf.run_options import ExperimentOptions, PipelineOptions
 from cbrlhf_core.algorithms import ALGORITHMS
-from cbrlhf_core.checkpoint import open_run_dir
-from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name
+from cbrlhf_core.checkpoint import differing_settings, open_run_dir
+from cbrlhf_core.config import ConfigError, ExperimentConfig, run_name, stored_config
 from cbrlhf_core.envs import get_task
 from cbrlhf_core.reporting import algorithm_color, algorithm_name, clipped_band, readable_limits
 
@@ -48,6 +49,15 @@ class Sweep:
     concurrency: int = 2
     pipeline: PipelineOptions = field(default_factory=lambda: PipelineOptions(**SWEEP_PIPELINE))
     """How each run uses the cluster: the file's `pipeline:` mapping, over SWEEP_PIPELINE."""
+    reuse: list[Path] = field(default_factory=list)
+    """Folders of runs made elsewhere (`cbrlhf train`, `cbrlhf run`, another sweep) that count
+    as cells: a cell the sweep lacks takes the finished run of its name and its settings from
+    the first that has it (reusable_run, link_reused), instead of running it again. The file's paths are
+    relative to the file's own folder."""
+
+    def missing_reuse(self) -> list[Path]:
+        """The folders of `reuse` that do not exist (yet: another benchmark makes them)."""
+        return [folder for folder in self.reuse if not folder.exists()]
 
     def configs(self) -> list[ExperimentConfig]:
         """Every cell, seed by seed: a sweep cut short holds whole seeds of the grid."""
@@ -94,6 +104,13 @@ def load_sweep(path: str | Path) -> Sweep:
         where = ".".join(str(p) for p in first["loc"])
         raise SweepError(f"{path}: {where}: {first['msg'].removeprefix('Value error, ')}") from None
     raw.setdefault("name", path.stem)
+    if not isinstance(raw.get("reuse", []), list):
+        raise SweepError(f"{path}: reuse must be a list of folders of runs")
+    raw["reuse"] = [(path.parent / str(folder)).resolve() for folder in raw.get("reuse", [])]
+    for folder in raw["reuse"]:
+        if folder.exists() and not folder.is_dir():
+            raise SweepError(f"{path}: reuse: {folder} is not a folder (paths are relative to "
+                             f"the sweep file's folder, {path.parent.resolve()})")
     for key in ("algorithms", "envs", "seeds"):
         if not isinstance(raw.get(key), list) or not raw[key]:
             raise SweepError(f"{path}: {key} must be a non-empty list")
@@ -132,11 +149,21 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
     try:
         cells = sweep.configs()
         state["total"] = len(cells)
+        state["reused"] = {name: str(source) for name, source in link_reused(sweep, out_dir).items()}
 
         def one(cfg: ExperimentConfig) -> None:
             name = cfg.run_name
             run_dir = out_dir / name
             if stopping.is_set():
+                return
+            if run_dir.is_symlink() and name not in state["reused"]:
+                # never train into another benchmark's run
+                with lock:
+                    state["failed"][name] = (
+                        f"{run_dir} links to {run_dir.resolve()}, which is not a finished run "
+                        "with this cell's settings; remove the link to run the cell here")
+                    state["done"] += 1
+                on_update(dict(state))
                 return
             if _finished(run_dir, cfg):
                 with lock:
@@ -192,7 +219,37 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
         log_session(out_dir, "end")
     summary = aggregate(sweep, out_dir)
     summary["failed"] = state["failed"]
+    summary["reused"] = state["reused"]
     return summary
+
+
+def reusable_run(cfg: ExperimentConfig, folders: list[Path]) -> Path | None:
+    """The finished run named as `cfg`'s in the first of `folders` that holds one made with
+    exactly its settings; a run with other settings, or unfinished, is passed over."""
+    for folder in folders:
+        run_dir = folder / cfg.run_name
+        if _finished(run_dir, cfg) and _made_with(run_dir, cfg):
+            return run_dir
+    return None
+
+
+def link_run(run_dir: Path, source: Path) -> bool:
+    """Make `run_dir`, where nothing is yet, a relative symbolic link to the run `source`: one
+    run, read from both places. Whether `run_dir` is now that link."""
+    if not run_dir.exists() and not run_dir.is_symlink():
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        run_dir.symlink_to(os.path.relpath(source, run_dir.parent), target_is_directory=True)
+    return run_dir.is_symlink() and run_dir.resolve() == source.resolve()
+
+
+def link_reused(sweep: Sweep, out_dir: Path) -> dict[str, Path]:
+    """`reuse:`: link each cell the sweep lacks to the run that can stand for it
+    (reusable_run). Returns every cell that is such a link, new and old, and its run."""
+    linked = {}
+    for cfg in sweep.configs():
+        if (source := reusable_run(cfg, sweep.reuse)) and link_run(out_dir / cfg.run_name, source):
+            linked[cfg.run_name] = source
+    return linked
 
 
 SESSIONS = "sessions.log"
@@ -267,7 +324,9 @@ def sweep_wall_seconds(out_dir: Path) -> float:
     path = out_dir / SESSIONS
     if not path.is_file():
         return 0.0
-    metrics = [m.stat().st_mtime for m in out_dir.glob("*/metrics.jsonl")]
+    # a reused run (a link, `reuse:`) was timed where it ran, not in the sweep's sessions
+    metrics = [m.stat().st_mtime for m in out_dir.glob("*/metrics.jsonl")
+               if not m.parent.is_symlink()]
     total, begun = 0.0, None
     for line in path.read_text().splitlines():
         parts = line.split()
@@ -307,11 +366,23 @@ def env_steps_done(sweep: Sweep, out_dir: Path) -> int:
 
 
 def _finished(run_dir: Path, cfg: ExperimentConfig) -> bool:
+    """Whether `run_dir` holds the cell's run, finished. A link (`reuse:`) counts only where
+    the run behind it has the cell's settings: a link made by hand to another run does not."""
     path = run_dir / "metrics.jsonl"
     if not path.is_file():
         return False
     lines = path.read_text().splitlines()
-    return bool(lines) and json.loads(lines[-1])["iteration"] >= cfg.iterations
+    done = bool(lines) and json.loads(lines[-1])["iteration"] >= cfg.iterations
+    return done and (not run_dir.is_symlink() or _made_with(run_dir, cfg))
+
+
+def _made_with(run_dir: Path, cfg: ExperimentConfig) -> bool:
+    """Whether the run in `run_dir` was made with exactly `cfg`'s settings."""
+    try:
+        return (run_dir / "config.yaml").is_file() and not differing_settings(
+            stored_config(run_dir / "config.yaml"), cfg)
+    except ConfigError:  # a config this code no longer reads is not this run's
+        return False
 
 
 def run_history(run_dir: Path) -> list[dict]:

@@ -1,0 +1,80 @@
+"""One config, one run: a finished run that another benchmark made with exactly a cell's
+settings stands for that cell (a sweep's `reuse:`, bench/runs.py's `reuse`), linked in rather
+than run again; a run with other settings, or unfinished, never does."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from cbrlhf.sweep import SweepError, link_run, load_sweep, reusable_run
+from cbrlhf_core.config import build_config, config_text
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import runs  # noqa: E402  bench/runs.py
+
+PRESET = "test"
+
+
+def _finished_run(folder: Path, env: str, algorithm: str, seed: int,
+                  overrides: list[str] = (), iterations: int | None = None) -> Path:
+    cfg = build_config(PRESET, env, algorithm, seed, overrides=list(overrides))
+    path = folder / cfg.run_name
+    path.mkdir(parents=True)
+    (path / "config.yaml").write_text(config_text(cfg))
+    done = cfg.iterations if iterations is None else iterations
+    (path / "metrics.jsonl").write_text("".join(
+        json.dumps({"iteration": k, "eval/return": float(k)}) + "\n" for k in range(1, done + 1)))
+    return path
+
+
+def test_only_a_finished_run_with_the_cells_settings_is_reused(tmp_path):
+    cell = build_config(PRESET, "Swimmer", "cb-rlhf", 0)
+    other, half, same = tmp_path / "other", tmp_path / "half", tmp_path / "same"
+    _finished_run(other, "Swimmer", "cb-rlhf", 0, ["lagrange.kind=dual-ascent"])
+    _finished_run(half, "Swimmer", "cb-rlhf", 0, iterations=cell.iterations - 1)
+    assert reusable_run(cell, [other, half]) is None
+    source = _finished_run(same, "Swimmer", "cb-rlhf", 0)
+    # the first folder that holds this very run wins; the others are passed over
+    assert reusable_run(cell, [other, half, same]) == source
+    assert reusable_run(build_config(PRESET, "Swimmer", "cb-rlhf", 1), [same]) is None
+    # a config this code cannot read is not the cell's run
+    (source / "config.yaml").write_text("sac: [1, 2\n")
+    assert reusable_run(cell, [same]) is None
+
+
+def test_a_benchmark_links_the_run_instead_of_training_it_again(tmp_path):
+    source = _finished_run(tmp_path / "lower-level" / "default", "Swimmer", "safe-rlhf", 2)
+    before = (source / "metrics.jsonl").read_bytes()
+    path = tmp_path / "bilevel" / "safe-rlhf" / source.name
+    line = runs.train(path, PRESET, "Swimmer", "safe-rlhf", 2, [],
+                      reuse=(tmp_path / "lower-level" / "default",))
+    assert "reused" in line
+    assert path.is_symlink() and path.resolve() == source.resolve()
+    assert not Path(path.readlink()).is_absolute()  # the repository can move
+    assert runs.finished(path, PRESET, "Swimmer", "safe-rlhf", [])  # read like its own run
+    assert (source / "metrics.jsonl").read_bytes() == before
+    assert runs.train(path, PRESET, "Swimmer", "safe-rlhf", 2, []).endswith("finished before")
+    # a folder of its own is never replaced by a link
+    own = tmp_path / "own" / source.name
+    own.mkdir(parents=True)
+    assert not link_run(own, source) and not own.is_symlink()
+
+
+def test_a_sweep_files_reuse_folders_are_relative_to_the_file(tmp_path):
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "runs" / "a").mkdir(parents=True)
+    spec = tmp_path / "configs" / "grid.yaml"
+    grid = "preset: test\nalgorithms: [pebble]\nenvs: [Swimmer]\nseeds: [0]\n"
+    spec.write_text(grid + "reuse: [../runs/a, ../runs/not-yet]\n")
+    sweep = load_sweep(spec)
+    assert sweep.reuse == [tmp_path / "runs" / "a", tmp_path / "runs" / "not-yet"]
+    assert sweep.missing_reuse() == [tmp_path / "runs" / "not-yet"]  # the CLI warns of it
+    (tmp_path / "runs" / "file").write_text("")
+    for reuse, words in (("../runs/file", "is not a folder"), ("a-folder", "must be a list")):
+        spec.write_text(grid + f"reuse: {'[' + reuse + ']' if '/' in reuse else reuse}\n")
+        with pytest.raises(SweepError, match=words):
+            load_sweep(spec)
