@@ -14,7 +14,6 @@ from cbrlhf_core.config import build_config, config_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 import lower_level as ll  # noqa: E402  bench/lower_level.py
-
 import runs  # noqa: E402  bench/runs.py
 
 ITERATIONS = runs.iterations(ll.PRESET, "Swimmer", "sac-lag", [])
