@@ -33,6 +33,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from cbrlhf.results import seed_band  # noqa: E402
 from cbrlhf_core.reporting import algorithm_color, algorithm_name, clipped_band  # noqa: E402
 
 PRESET = "medium"
@@ -132,19 +133,14 @@ def plot_curves(report_path: Path, out: Path, envs: list[str], algos: list[str],
     for row, env in zip(axes, envs):
         for ax, (key, title) in zip(row, CURVES):
             for algo in algos:
-                runs = [[(m["env_steps"], m[key]) for m in finished(out, env, algo, s, overrides)
-                         if key in m] for s in seeds]
-                runs = [r for r in runs if r]
-                if not runs:
+                runs = [h for s in seeds if (h := finished(out, env, algo, s, overrides))]
+                x, mean, std = seed_band(runs, "env_steps", key)
+                if not len(x):
                     continue
-                n = min(len(r) for r in runs)
-                x = np.array([p[0] for p in runs[0][:n]])
-                y = np.array([[p[1] for p in r[:n]] for r in runs])
                 color = algorithm_color(algo)
-                std = y.std(0, ddof=1) if len(runs) > 1 else 0 * y[0]  # services/results.py
-                ax.plot(x, y.mean(0), marker="o", ms=3, color=color,
+                ax.plot(x, mean, marker="o", ms=3, color=color,
                         label=f"{algorithm_name(algo)} ({len(runs)})")
-                ax.fill_between(x, *clipped_band(key, y.mean(0) - std, y.mean(0) + std),
+                ax.fill_between(x, *clipped_band(key, mean - std, mean + std),
                                 alpha=0.15, color=color)
             ax.set_title(f"{env}: {title}", fontsize=10)
             ax.set_xlabel("env steps")

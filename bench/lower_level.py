@@ -41,6 +41,9 @@ from runs import kept_section
 from runs import train as train_run
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from cbrlhf.results import mean_std  # noqa: E402
+
 PRESET = "medium"
 ENVS = ("Walker2d", "HalfCheetah", "Hopper", "Swimmer")
 TUNING_SEEDS = (100, 101, 102)
@@ -161,8 +164,7 @@ def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:
             "cost": "eval/cost_return", "reward": "eval/reward_return"}
     out = {}
     for name, key in keys.items():
-        values = np.array([r[-1][key] for r in runs], float)
-        out[name] = (values.mean(), values.std(ddof=1) if len(values) > 1 else 0.0)
+        out[name] = mean_std([r[-1][key] for r in runs])
     wall = np.array([sum(m["time/iteration_s"] for m in r) for r in runs], float)
     out["wall_s"] = (float(np.median(wall)), 0.0)
     return out

@@ -45,6 +45,7 @@ from cbrlhf.results import (  # noqa: E402
     normalised,
     performance_profile,
     probability_of_improvement,
+    seed_band,
     t_interval,
 )
 from cbrlhf.sweep import (  # noqa: E402
@@ -609,24 +610,6 @@ DIAGNOSTIC_ROWS = (
     ("iteration", "diag/acc_z", "cost model: accuracy on new z"),
     ("iteration", "lagrange/lambda", "lambda"),
 )
-
-
-def seed_band(histories: list[list[dict]], x_key: str, y_key: str
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x, and the mean and std of y over the runs that logged it at that x. Runs are matched
-    by x, not by position: an accuracy is missing where no new label decides it, so one run's
-    series can skip iterations that another's has."""
-    series = [{m[x_key]: m[y_key] for m in h if y_key in m and x_key in m} for h in histories]
-    series = [s for s in series if s]
-    if not series:
-        return np.array([]), np.array([]), np.array([])
-    x = np.array(sorted(set().union(*series)), float)
-    y = np.array([[s.get(v, np.nan) for v in x] for s in series], float)
-    # the sample std (ddof 1) as every report's; 0 where one run has the value
-    counts = np.sum(~np.isnan(y), 0)
-    sq = np.nansum((y - np.nanmean(y, 0)) ** 2, 0)
-    std = np.sqrt(np.divide(sq, counts - 1, out=np.zeros_like(sq), where=counts > 1))
-    return x, np.nanmean(y, 0), std
 
 
 def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> None:

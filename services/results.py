@@ -2,8 +2,9 @@
 report, the lower-level and bi-level benchmarks and their plots.
 
 - A run counts once it has logged its last outer iteration; its final evaluation is that
-  iteration's (every run evaluates at its last iteration). Curves over training are compared
-  at matched iterations: the iterations every counted seed has logged.
+  iteration's (every run evaluates at its last iteration). Curves over training match the
+  seeds by iteration (or env step), never by position: at each x, the mean and spread over
+  the seeds that logged the value there (seed_band).
 - The spread over seeds is the sample std (ddof 1).
 - A cell's interval is the 95 % Student-t interval of its mean over seeds: at n = 5 the
   percentile bootstrap undercovers (it cannot be wider than the seeds' range), and t holds
@@ -102,3 +103,21 @@ def performance_profile(scores: dict[str, np.ndarray], thresholds: np.ndarray,
 
     np.random.seed(seed)
     return rly.create_performance_profile(scores, thresholds, reps=reps)
+
+
+def seed_band(histories: list[list[dict]], x_key: str, y_key: str
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, and the mean and std of y over the runs that logged it at that x. Runs are matched
+    by x, not by position: an accuracy is missing where no new label decides it, so one run's
+    series can skip iterations that another's has."""
+    series = [{m[x_key]: m[y_key] for m in h if y_key in m and x_key in m} for h in histories]
+    series = [s for s in series if s]
+    if not series:
+        return np.array([]), np.array([]), np.array([])
+    x = np.array(sorted(set().union(*series)), float)
+    y = np.array([[s.get(v, np.nan) for v in x] for s in series], float)
+    # the sample std (ddof 1) as every report's; 0 where one run has the value
+    counts = np.sum(~np.isnan(y), 0)
+    sq = np.nansum((y - np.nanmean(y, 0)) ** 2, 0)
+    std = np.sqrt(np.divide(sq, counts - 1, out=np.zeros_like(sq), where=counts > 1))
+    return x, np.nanmean(y, 0), std

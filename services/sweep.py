@@ -14,11 +14,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import yaml
 from pydantic import ValidationError
 
-from cbrlhf.results import SPREAD, mean_std, t_interval
+from cbrlhf.results import SPREAD, mean_std, seed_band, t_interval
 from cbrlhf.run_options import ExperimentOptions, PipelineOptions
 from cbrlhf_core.algorithms import ALGORITHMS
 from cbrlhf_core.checkpoint import differing_settings, open_run_dir
@@ -458,14 +457,9 @@ def _plot(curves, sweep: Sweep, algos: list[str], path: Path) -> None:
             ax = axes[row][j]
             plotted = []
             for algo in algos:
-                runs = curves.get((algo, env))
-                if not runs:
+                steps, mean, std = seed_band(curves.get((algo, env), []), "env_steps", key)
+                if not len(steps):
                     continue
-                n = min(len(r) for r in runs)
-                steps = [runs[0][i]["env_steps"] for i in range(n)]
-                values = np.array([[r[i][key] for i in range(n)] for r in runs])
-                # the table's spread: the sample std over seeds
-                mean, std = values.mean(0), values.std(0, ddof=1) if len(runs) > 1 else 0 * values[0]
                 low, high = clipped_band(key, mean - std, mean + std)
                 color = algorithm_color(algo)
                 ax.plot(steps, mean, marker="o", ms=3, color=color, label=algorithm_name(algo))

@@ -15,7 +15,8 @@ import pytest
 from cbrlhf.sweep import load_sweep, sweep_wall_seconds
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from bench.table1 import build_report, claim, seed_band, separation  # noqa: E402
+from bench.table1 import build_report, claim, separation  # noqa: E402
+from cbrlhf.results import seed_band  # noqa: E402
 
 REPS = 500  # bootstrap resamples: the checks here read the statistics, not their last digit
 
