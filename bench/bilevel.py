@@ -3,12 +3,13 @@ losses on CB-RLHF's current-policy queries), Safe RLHF, and PARL with and withou
 at the `medium` preset on HalfCheetah and Swimmer; the bound on the path through lambda*
 measured on tuning seeds; the counterfactual rollout estimator on the Ray workers.
 
-    python bench/bilevel.py --bound [--jobs 2]     # tuning seeds 100-102: fixes the bound
+    python bench/bilevel.py --bound [--jobs 2]     # tuning seeds 100-102: chooses the bound
     python bench/bilevel.py [--jobs 2]             # the ablation, seeds 0-4 (make bench-bilevel)
     python bench/bilevel.py --rollout              # the rollout estimator on Ray, HalfCheetah
     python bench/bilevel.py --report-only
 
-Every run is a resumable `cbrlhf train` (bench/runs.py) into
+The bound is chosen by a rule fixed before its runs (BOUND_MARGIN): the ablation and the
+rollout runs wait until that choice is the default. Every run is a resumable `cbrlhf train` (bench/runs.py) into
 bench/results/bilevel/<row>/<env>-<algorithm>-s<seed>; the rollout runs are `cbrlhf run` on a
 local Ray with the rollout workers doing the counterfactual rollouts. The report,
 docs/results/bilevel-ablation.md, is made from the run directories alone, with the
@@ -61,6 +62,11 @@ BOUNDS: dict[str, list[str]] = {
     "bound-unbounded": ["upper.indirect_ratio_max=inf"],
 }
 ROLLOUT = ["upper.score_estimator=rollout"]
+# The bound's choice, fixed before its runs: of the bounds run on every task and tuning seed,
+# those within BOUND_MARGIN of the lowest mean deterministic violation rate, and of these the
+# highest mean reward share (GT reward over Table 1's sac-lag mean, as the lower level's
+# choice, so that HalfCheetah's thousands do not drown Swimmer's tens)
+BOUND_MARGIN = 0.05
 
 
 def run_path(row: str, env: str, algorithm: str, seed: int) -> Path:
@@ -86,7 +92,7 @@ def summary(histories: list[list[dict]]) -> dict:
     finals = [h[-1] for h in histories]
     out = {}
     for name, key in (("return", "eval/return"), ("cost", "eval/cost_return"),
-                      ("violation", "eval/violation_rate")):
+                      ("violation", "eval/violation_rate"), ("reward", "eval/reward_return")):
         values = [m[key] for m in finals]
         out[name] = (*mean_std(values), *t_interval(values))
     # the upper step's terms, over every iteration of every seed
@@ -100,6 +106,55 @@ def summary(histories: list[list[dict]]) -> dict:
     out["upper_s"] = float(np.median([m["time/upper_s"] for h in histories for m in h]))
     out["seeds"] = len(finals)
     return out
+
+
+def bound_settings(row: str) -> tuple[bool, float]:
+    """(upper.lambda_path, upper.indirect_ratio_max) of a row of BOUNDS."""
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import build_config
+
+    upper = build_config(PRESET, ENVS[0], "cb-rlhf", 0, overrides=BOUNDS[row]).upper
+    return upper.lambda_path, upper.indirect_ratio_max
+
+
+def bound_choice() -> tuple[str | None, dict[str, tuple[float, float]]]:
+    """The bound the tuning seeds choose (BOUND_MARGIN's rule; None until every bound has
+    run on every task and seed), and each finished bound's (mean violation, mean reward
+    share) over tasks and seeds."""
+    means = {}
+    for row in BOUNDS:
+        cells = {env: cell(row, env, TUNING_SEEDS, BOUNDS[row]) for env in ENVS}
+        if all(len(hs) == len(TUNING_SEEDS) for hs in cells.values()):
+            finals = [(env, h[-1]) for env, hs in cells.items() for h in hs]
+            means[row] = (
+                float(np.mean([m["eval/violation_rate"] for _, m in finals])),
+                float(np.mean([m["eval/reward_return"] / lower_level.TABLE1_REWARD[env]
+                               for env, m in finals])))
+    if len(means) < len(BOUNDS):
+        return None, means
+    lowest = min(v for v, _ in means.values())
+    near = [row for row, (v, _) in means.items() if v <= lowest + BOUND_MARGIN + 1e-9]
+    return max(near, key=lambda row: means[row][1]), means
+
+
+def ablation_unready() -> str | None:
+    """Why the ablation and the rollout runs cannot start yet, or None: the lower level's
+    learned-cost choice first, then the bound's on the tuning seeds, made the default."""
+    if why := lower_level.learned_cost_unready():
+        return why
+    chosen, _ = bound_choice()
+    if chosen is None:
+        return "the bound is chosen on the tuning seeds first: python bench/bilevel.py --bound"
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import UpperConfig
+
+    path, bound = bound_settings(chosen)
+    default = UpperConfig()
+    # without the path there is no bound to set
+    if path != default.lambda_path or (path and bound != default.indirect_ratio_max):
+        return (f"the tuning seeds chose {chosen} (upper.lambda_path={path}, "
+                f"upper.indirect_ratio_max={bound}); make it the default first")
+    return None
 
 
 def fmt(v: tuple) -> str:
@@ -160,7 +215,17 @@ def report() -> str:
     body, _ = table(list(BOUNDS), TUNING_SEEDS,
                     "The bound on the path through lambda*, tuning seeds 100-102 (CB-RLHF)",
                     overrides=bound_rows)
-    lines += ["", *body, "", "## The rollout estimator on the Ray workers", ""]
+    chosen, means = bound_choice()
+    lines += ["", *body, "", f"The rule, fixed before these runs: of the bounds within "
+              f"{BOUND_MARGIN} of the lowest mean deterministic violation rate over both tasks "
+              "and the three seeds, the one with the highest mean GT reward as a share of "
+              "Table 1's `sac-lag` mean. " + "; ".join(
+                  f"{row}: violation {v:.2f}, reward share {r:.2f}" for row, (v, r) in
+                  means.items()) + ".", "",
+              f"**The bound chosen: {chosen}.**" if chosen else
+              f"**No bound chosen yet**: {len(means)} of {len(BOUNDS)} bounds have finished "
+              "every task and seed.",
+              "", "## The rollout estimator on the Ray workers", ""]
     for workers in (1, 2):
         hs = [h for s in ROLLOUT_SEEDS if (h := runs.finished(
             run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", s), PRESET,
@@ -195,6 +260,8 @@ def _main() -> None:
     if not args.report_only:
         if why := lower_level.learned_cost_unready():
             parser.error(f"the ablation runs on the lower level chosen on the tuning seeds: {why}")
+        if not args.bound and (why := ablation_unready()):
+            parser.error(f"the ablation runs on the bound chosen on the tuning seeds: {why}")
         if args.rollout:
             jobs = [lambda s=s, w=w: rollout_run(s, w) for w in (1, 2) for s in ROLLOUT_SEEDS]
         elif args.bound:

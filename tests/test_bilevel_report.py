@@ -1,0 +1,69 @@
+"""The bi-level benchmark's choice of the bound on the path through lambda*, on synthetic run
+directories: the rule fixed before its runs (the lowest violation, within a margin, then the
+highest reward share), and the ablation waiting until the choice is the default."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from cbrlhf_core.config import build_config, config_text
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import bilevel  # noqa: E402  bench/bilevel.py
+import lower_level  # noqa: E402  bench/lower_level.py
+
+
+def _write(row: str, env: str, seed: int, violation: float, share: float) -> None:
+    path = bilevel.run_path(row, env, "cb-rlhf", seed)
+    path.mkdir(parents=True)
+    cfg = build_config(bilevel.PRESET, env, "cb-rlhf", seed,
+                       overrides=bilevel.COMMON + bilevel.BOUNDS[row])
+    (path / "config.yaml").write_text(config_text(cfg))
+    final = {"eval/violation_rate": violation, "eval/return": 1.0, "eval/cost_return": 0.0,
+             "eval/reward_return": share * lower_level.TABLE1_REWARD[env]}
+    (path / "metrics.jsonl").write_text("".join(
+        json.dumps({"iteration": k, "time/upper_s": 1.0, **final}) + "\n"
+        for k in range(1, cfg.iterations + 1)))
+
+
+@pytest.fixture
+def runs_in(tmp_path, monkeypatch):
+    monkeypatch.setattr(bilevel, "OUT", tmp_path)
+    monkeypatch.setattr(lower_level, "learned_cost_unready", lambda: None)
+
+    def write(scores: dict[str, tuple[float, float]]) -> None:
+        for row, (violation, share) in scores.items():
+            for env in bilevel.ENVS:
+                for seed in bilevel.TUNING_SEEDS:
+                    _write(row, env, seed, violation, share)
+    return write
+
+
+def test_the_bound_is_the_best_reward_among_the_safest(runs_in):
+    runs_in({"bound-0": (0.10, 0.20), "bound-1pct": (0.30, 0.90), "bound-10pct": (0.14, 0.50),
+             "bound-100pct": (0.16, 0.95), "bound-unbounded": (0.80, 1.00)})
+    chosen, means = bilevel.bound_choice()
+    # within 0.05 of the lowest violation (0.10): bound-0 and bound-10pct; the higher reward
+    assert chosen == "bound-10pct"
+    assert means["bound-100pct"] == pytest.approx((0.16, 0.95))
+    assert "chose bound-10pct" in bilevel.ablation_unready()  # not the default (1 %) yet
+
+
+def test_the_ablation_runs_once_the_choice_is_the_default(runs_in):
+    runs_in({"bound-0": (0.50, 0.20), "bound-1pct": (0.20, 0.60), "bound-10pct": (0.21, 0.40),
+             "bound-100pct": (0.40, 0.95), "bound-unbounded": (0.90, 1.00)})
+    assert bilevel.bound_choice()[0] == "bound-1pct"
+    assert bilevel.ablation_unready() is None
+
+
+def test_no_bound_is_chosen_before_every_bound_has_every_seed(runs_in):
+    runs_in({"bound-0": (0.10, 0.20), "bound-1pct": (0.30, 0.90), "bound-10pct": (0.14, 0.50),
+             "bound-100pct": (0.16, 0.95)})
+    chosen, means = bilevel.bound_choice()
+    assert chosen is None and set(means) == {"bound-0", "bound-1pct", "bound-10pct",
+                                             "bound-100pct"}
+    assert "--bound" in bilevel.ablation_unready()
