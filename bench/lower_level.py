@@ -460,7 +460,8 @@ def reported_report(out: Path, doc: Path) -> str:
                             f"{sum(x['time/iteration_s'] for x in r):.0f} |")
     last = f"lower_level_tasks_held={held_count}/{len(ENVS)}"
     lines += ["", last]
-    doc.write_text("\n".join(lines) + "\n")
+    # the hand-written reading below the last line survives a regeneration
+    doc.write_text("\n".join(lines) + "\n" + kept_section(doc, READING))
     return last
 
 

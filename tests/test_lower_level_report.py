@@ -114,3 +114,27 @@ def test_the_learned_cost_screen_states_its_choice(tmp_path, linear, chosen):
     text = "\n".join(ll.learned_screen(tmp_path))
     assert f"Chosen: **{chosen}**" in text
     assert f"| cost-linear | Swimmer | 1 | {linear[0]:.2f} |" in text
+
+
+def test_the_reported_page_counts_held_tasks_and_checks_the_learned_cost_methods(tmp_path):
+    doc = tmp_path / "lower-level.md"
+    bound = {"Walker2d": (1.0, 500), "HalfCheetah": (0.1, 1000), "Hopper": (0.0, 500),
+             "Swimmer": (0.02, 30)}  # held: Hopper (500 >= 0.7 x 646) and Swimmer
+    for env, (violation, reward) in bound.items():
+        for seed in ll.REPORTED_SEEDS:
+            _write_run(tmp_path, "dual-ascent", env, seed, 1.0, 2 * reward)
+            _write_run(tmp_path, "default", env, seed, violation, reward)
+    learned = {"HalfCheetah": (0.25, 500), "Swimmer": (0.2, 30)}  # HC: yes; Swimmer: 0.2 > 0.17
+    for algorithm in ll.LEARNED_COST:
+        for env, (violation, reward) in learned.items():
+            for seed in ll.REPORTED_SEEDS:
+                _write_run(tmp_path, "default", env, seed, violation, reward, algorithm)
+    assert ll.reported_report(tmp_path, doc) == "lower_level_tasks_held=2/4"
+    text = doc.read_text()
+    assert "Incomplete" not in text and "ratio 1.00 (target <= 1.15)" in text
+    assert "| cb-rlhf | HalfCheetah | 3 | 0.25 ± 0.00 | 0.2 | 500 ± 0 | 0.10 | 1000 | yes |" in text
+    assert "| safe-rlhf | Swimmer | 3 | 0.20 ± 0.00 | 0.2 | 30 ± 0 | 0.02 | 30 | no |" in text
+    # the hand-written reading survives the page made again
+    doc.write_text(text + ll.READING + "\nwhy\n")
+    ll.reported_report(tmp_path, doc)
+    assert doc.read_text().endswith("## Reading\n\nwhy\n")
