@@ -9,9 +9,10 @@ measured on tuning seeds; the counterfactual rollout estimator on the Ray worker
     python bench/bilevel.py --report-only
 
 The bound is chosen by a rule fixed before its runs (BOUND_MARGIN): the ablation and the
-rollout runs wait until that choice is the default. Every run is a resumable `cbrlhf train` (bench/runs.py) into
-bench/results/bilevel/<row>/<env>-<algorithm>-s<seed>; the rollout runs are `cbrlhf run` on a
-local Ray with the rollout workers doing the counterfactual rollouts. The report,
+rollout runs wait until that choice is the default. Every run is a resumable `cbrlhf train`
+(bench/runs.py) into bench/results/bilevel/<row>/<env>-<algorithm>-s<seed>; the rollout runs
+are `cbrlhf run` on a local Ray with the rollout workers doing the counterfactual rollouts.
+The report,
 docs/results/bilevel-ablation.md, is made from the run directories alone, with the
 statistics of services/results.py, and its last line is `bilevel_terms_matter_envs=<n>/2`:
 an env counts when CB-RLHF and its ablation have separated 95 % intervals on the GT cost
