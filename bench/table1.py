@@ -125,6 +125,15 @@ def separation(a: tuple[float, float], b: tuple[float, float]) -> str:
     return "overlap"
 
 
+def run_commits(sweep: Sweep, out: Path) -> list[str]:
+    """The commits the sweep's sessions ran and, after them, those that its cells' own
+    sessions.log name (a reused run's, made by another benchmark)."""
+    commits = sweep_commits(out)
+    for cfg in sweep.configs():
+        commits += [c for c in sweep_commits(out / cfg.run_name) if c not in commits]
+    return commits
+
+
 def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
     """The report's line on the cells that are runs of other benchmarks (`reuse:` in the sweep
     file), linked in rather than run again."""
@@ -260,7 +269,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         *reused_line(sweep, out, runs_done),
         *run_times(finals, out, columns),
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
-        f"{', '.join(sweep_commits(out)) or 'unrecorded'}, the report was built at {commit}, "
+        f"{', '.join(run_commits(sweep, out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.", "",
         "## Final return / violation rate", "",
         f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "

@@ -194,6 +194,7 @@ def train(
     """Run one experiment in this process with the synthetic oracle (no Ray, no HTTP)."""
     from pathlib import Path
 
+    from cbrlhf.sweep import log_session
     from cbrlhf_core.config import ConfigError
     from cbrlhf_core.feedback import SyntheticOracle
     from cbrlhf_core.trainer import Trainer
@@ -221,17 +222,20 @@ def train(
                       f"each; device {trainer.device}; run directory {out_dir}")
     _interruptible()
     checkpoint = out_dir / "checkpoint.pt"
+    log_session(out_dir, "start")  # which code, on which processor, worked on the run when
     try:
         with progress:
             progress.update(trainer.iteration, "")
             history = trainer.run()
     except KeyboardInterrupt:
+        log_session(out_dir, "end")
         trainer.close()
         if checkpoint.is_file():  # written at the end of every outer iteration
             _fail(f"interrupted: `cbrlhf train --out {out_dir} --resume` continues the run after "
                   f"its last finished outer iteration", code=130)
         _fail("interrupted before the first outer iteration finished: nothing was saved",
               code=130)
+    log_session(out_dir, "end")
     trainer.close()
     _print_results(history, cfg, out_dir, f"checkpoint: {checkpoint}  "
                                           f"tensorboard: {out_dir / 'tensorboard'}")

@@ -91,8 +91,10 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
     caller has resolved `cfg` against it: checkpoint.open_run_dir)."""
     from cbrlhf.labeling.embedded import EmbeddedService
     from cbrlhf.oracle import run_oracle
+    from cbrlhf.sweep import log_session
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    log_session(out_dir, "start")  # which code, on which processor, worked on the run when
     started_ray = start_ray(target.ray_address)
     service = None
     stop = threading.Event()
@@ -176,6 +178,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: Path, target: RunTarget,
             service.stop()
         if started_ray:
             ray.shutdown()
+        log_session(out_dir, "end")
 
 
 def _reserve(pipeline: PipelineOptions, on_progress: Callable[[dict], None]):

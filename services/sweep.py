@@ -275,6 +275,7 @@ def log_session(out_dir: Path, event: str) -> None:
         line += f" commit {commit}"
     if event == "start":
         line += f" cpu {processor()}"
+    out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / SESSIONS, "a") as f:
         f.write(line + "\n")
 

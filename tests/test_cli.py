@@ -64,6 +64,12 @@ def test_train_writes_metrics_checkpoint_and_plots_and_resumes(tmp_path):
     lines = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["iteration"] for x in lines] == [1, 2, 3]
     assert "total_steps: 600" in (run / "config.yaml").read_text()
+    # each session that worked on the run names its code and processor (sweep_commits reads it)
+    from cbrlhf.sweep import code_commit, sweep_commits
+
+    sessions = [line.split()[0] for line in (run / "sessions.log").read_text().splitlines()]
+    assert sessions == ["start", "end", "start", "end"]
+    assert sweep_commits(run) == ([code_commit()] if code_commit() else [])
 
 
 def test_a_run_directory_with_a_checkpoint_is_refused_without_resume(tmp_path):
