@@ -142,10 +142,13 @@ def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
         return []
     folders = {link.resolve().parent for link in links}
     shown = sorted(f"`{f.relative_to(ROOT) if f.is_relative_to(ROOT) else f}`" for f in folders)
+    # what they took where they ran: the sum of their iterations' times
+    hours = sum(m.get("time/iteration_s", 0.0) for link in links for m in run_history(link)) / 3600
     return [f"- {len(links)} of the {runs_done} runs were made by other benchmarks with the "
             "same settings and are reused, not run again (one config, one run: "
-            f"{', '.join(shown)}); the sweep's wall time leaves them out, the time per run "
-            "below counts them;"]
+            f"{', '.join(shown)}); the sweep's wall time leaves them out. They took "
+            f"{hours:.2f} h of run time where they ran, {hours / sweep.concurrency:.2f} h at "
+            f"{sweep.concurrency} at a time, to add for the grid's whole time;"]
 
 
 def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:

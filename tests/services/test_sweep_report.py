@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cbrlhf.sweep import load_sweep, sweep_wall_seconds
+from cbrlhf_core.config import config_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from bench.table1 import build_report, claim, separation  # noqa: E402
@@ -124,6 +125,21 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     # final, and '-' for what a run does not have (no y_c here; no lambda without a constraint)
     assert "| Swimmer | CB-RLHF | 0.65 | - | - | - | - | 0.20 |" in text
     assert "| Swimmer | PEBBLE | 0.65 | - | - | - | - | - |" in text
+    # a run another benchmark made, linked in (`reuse:`): counted apart in the time, its
+    # session's commit listed after the sweep's, its numbers the same
+    elsewhere = tmp_path / "elsewhere" / "Swimmer-sac-lag-s0"
+    elsewhere.parent.mkdir()
+    (out / "Swimmer-sac-lag-s0").rename(elsewhere)
+    (out / "Swimmer-sac-lag-s0").symlink_to(elsewhere)
+    (elsewhere / "sessions.log").write_text("start x 0 commit 5678def cpu X\nend x 30\n")
+    cell = next(c for c in sweep.configs() if c.run_name == elsewhere.name)
+    (elsewhere / "config.yaml").write_text(config_text(cell))  # a link counts with its settings
+    linked, same = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc",
+                                reps=REPS)
+    assert "1 of the 20 runs were made by other benchmarks" in linked
+    assert "They took 0.01 h of run time where they ran" in linked
+    assert "the runs ran at commit 1234abc, 5678def" in linked
+    assert same["held"] == checks["held"] and same["envs"] == checks["envs"]
     # a run still going counts for the throughput, not in the table; its cell is not checked
     metrics = out / "Hopper-parl-s1" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().splitlines()[0] + "\n")
