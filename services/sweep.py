@@ -51,8 +51,8 @@ class Sweep:
     reuse: list[Path] = field(default_factory=list)
     """Folders of runs made elsewhere (`cbrlhf train`, `cbrlhf run`, another sweep) that count
     as cells: a cell the sweep lacks takes the finished run of its name and its settings from
-    the first that has it (reusable_run, link_reused), instead of running it again. The file's paths are
-    relative to the file's own folder."""
+    the first folder that has it, instead of running it again (reusable_run, link_reused).
+    The file's paths are relative to the file's own folder."""
 
     def missing_reuse(self) -> list[Path]:
         """The folders of `reuse` that do not exist (yet: another benchmark makes them)."""
@@ -252,7 +252,8 @@ def link_reused(sweep: Sweep, out_dir: Path) -> dict[str, Path]:
 
 
 SESSIONS = "sessions.log"
-"""A sweep's spans of work, one line each: "start|end|pause|resume <UTC time> <epoch s>"."""
+"""A sweep's or a run's spans of work, one line each: "start|end|pause|resume <UTC time>
+<epoch s>", a start with the code's commit and the processor."""
 
 
 def code_commit() -> str:
