@@ -42,7 +42,8 @@ from runs import train as train_run
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from cbrlhf.results import mean_std  # noqa: E402
+from cbrlhf.results import mean_std, seed_band  # noqa: E402
+from cbrlhf_core.reporting import clipped_band  # noqa: E402
 
 PRESET = "medium"
 ENVS = ("Walker2d", "HalfCheetah", "Hopper", "Swimmer")
@@ -182,20 +183,20 @@ def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Pa
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, len(ENVS), figsize=(4.5 * len(ENVS), 7), squeeze=False)
-    colours = dict(zip(variants, plt.get_cmap("tab20").colors))  # one per variant, everywhere
+    # one colour per variant, everywhere; tab20's pairs of shades only where ten are too few
+    colours = dict(zip(variants, plt.get_cmap("tab10" if len(variants) <= 10 else "tab20").colors))
     for j, env in enumerate(ENVS):
         for variant in variants:
             runs = [r for s in seeds if (r := finished(out, variant, env, s))]
             if not runs:
                 continue
             style = {"marker": "o", "ms": 3, "label": variant, "color": colours[variant]}
-            steps = [m["env_steps"] for m in runs[0]]
-            lam = np.mean([[m["lagrange/lambda"] for m in r] for r in runs], 0)
-            axes[0][j].plot(steps, lam, **style)
-            evals = [[m for m in r if "eval/violation_rate" in m] for r in runs]
-            axes[1][j].plot([m["env_steps"] for m in evals[0]],
-                            np.mean([[m["eval/violation_rate"] for m in e] for e in evals], 0),
-                            **style)
+            for ax, key in zip(axes[:, j], ("lagrange/lambda", "eval/violation_rate")):
+                # the mean over seeds, matched by env step, with a band of one std
+                steps, mean, std = seed_band(runs, "env_steps", key)
+                ax.plot(steps, mean, **style)
+                ax.fill_between(steps, *clipped_band(key, mean - std, mean + std),
+                                color=colours[variant], alpha=0.15)
         axes[0][j].set_title(f"{env}: lambda (log)", fontsize=10)
         axes[0][j].set_yscale("symlog", linthresh=0.01)  # from 0.01 to 60: none flattens the rest
         axes[1][j].set_title(f"{env}: violation rate (deterministic)", fontsize=10)
