@@ -98,7 +98,8 @@ bench-bilevel: install
 bench-table1: install
 	$(PY) bench/table1.py
 
-# Table 1 at the medium budget on the default lower level: configs/table1-medium.yaml, 100 runs
+# Table 1 at the medium budget on the default lower level: configs/table1-medium.yaml, 120 runs
+# (the bi-level ablation row with the five algorithms)
 # (hours on 2 cores; run it again after an interruption and it resumes; the runs that
 # bench-lower-level and bench-bilevel made with the same settings are reused), report in
 # docs/results/table1-medium-early-termination.md

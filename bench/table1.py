@@ -51,6 +51,7 @@ from cbrlhf.results import (  # noqa: E402
 from cbrlhf.sweep import (  # noqa: E402
     PAPER_ORDER,
     Sweep,
+    cell_name,
     code_commit,
     env_steps_done,
     final_evaluations,
@@ -129,15 +130,16 @@ def run_commits(sweep: Sweep, out: Path) -> list[str]:
     """The commits the sweep's sessions ran and, after them, those that its cells' own
     sessions.log name (a reused run's, made by another benchmark)."""
     commits = sweep_commits(out)
-    for cfg in sweep.configs():
-        commits += [c for c in sweep_commits(out / cfg.run_name) if c not in commits]
+    for row, cfg in sweep.cells():
+        commits += [c for c in sweep_commits(out / cell_name(row, cfg)) if c not in commits]
     return commits
 
 
 def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
     """The report's line on the cells that are runs of other benchmarks (`reuse:` in the sweep
     file), linked in rather than run again."""
-    links = [out / cfg.run_name for cfg in sweep.configs() if (out / cfg.run_name).is_symlink()]
+    links = [out / cell_name(row, cfg) for row, cfg in sweep.cells()
+             if (out / cell_name(row, cfg)).is_symlink()]
     if not links:
         return []
     folders = {link.resolve().parent for link in links}
@@ -223,8 +225,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     by_policy = {policy: {key: c for key, v in finals.items() if (c := Cell(v, policy)).seeds}
                  for policy in POLICIES}
     cells = by_policy["eval"]
-    algos = [a for a in PAPER_ORDER if a in sweep.algorithms]
-    columns = algos + [a for a in sweep.algorithms if a not in PAPER_ORDER]
+    algos = [a for a in PAPER_ORDER if a in sweep.rows]
+    columns = algos + [a for a in sweep.rows if a not in PAPER_ORDER]
     cfg = sweep.configs()[0]
     fb, ev = cfg.feedback, cfg.eval
     runs_done = sum(len(c.seeds) for c in cells.values())
@@ -279,8 +281,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         "below; in bold each task's highest return and lowest violation rate among the "
         "methods that learn from labels. The deterministic policy (the mean action); the "
         "sampled policy's table is further down.", "",
-        *final_table(cells, columns, sweep.envs)]
-    if UPPER_BOUND in sweep.algorithms:
+        *final_table(sweep, cells, columns)]
+    if UPPER_BOUND in sweep.rows:
         lines += ["", "## Share of the upper bound", "",
                   f"Each method's mean GT reward return over {NAMES[UPPER_BOUND]}'s (the "
                   "cumulative return, reward minus cost, in brackets; n/a where the bound's is "
@@ -307,7 +309,9 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     plot_headline(cells, columns, sweep.envs, headline)
     lines += ["", f"![return and violation rate per task, mean and 95 % t-interval over seeds, "
               f"the ground-truth bound as a line]({headline.name})"]
-    across, improvement = across_tasks(cells, algos, sweep, doc, reps)
+    # the variants (an ablation of CB-RLHF) beside the paper's four: CB-RLHF against its
+    # own ablation is the comparison the bi-level terms stand on
+    across, improvement = across_tasks(cells, algos + list(sweep.variants), sweep, doc, reps)
     lines += across
     lines += ["", "## The paper's claim, cell by cell", "",
               f"CB-RLHF has the lowest or near-lowest (within {NEAR}) violation rate of the four, "
@@ -325,7 +329,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
               "The same final evaluation's episodes of the sampled policy, which is how the "
               "paper evaluates; the tables above show the mean action, as this sweep's "
               "headline was fixed before it ran. Mean ± std [95 % bootstrap interval]:", "",
-              *final_table(by_policy["eval_sampled"], columns, sweep.envs)]
+              *final_table(sweep, by_policy["eval_sampled"], columns)]
     curves = doc.with_suffix(".png")
     if (out / "table.png").exists():
         shutil.copyfile(out / "table.png", curves)
@@ -469,13 +473,14 @@ def plot_headline(cells: dict, columns: list[str], envs: list[str], path: Path) 
     plt.close(fig)
 
 
-def final_table(cells: dict, columns: list[str], envs: list[str]) -> list[str]:
+def final_table(sweep: Sweep, cells: dict, columns: list[str]) -> list[str]:
     """Each cell's final return / violation rate with its interval, the paper's below."""
+    envs = sweep.envs
     lines = ["| env | " + " | ".join(NAMES.get(a, a) for a in columns) + " |",
              "| --- |" + " --- |" * len(columns)]
     for env in envs:
         learners = {a: cells[(a, env)] for a in columns
-                    if (a, env) in cells and ALGORITHMS[a].uses_labels}
+                    if (a, env) in cells and ALGORITHMS[sweep.algorithm_of(a)].uses_labels}
         top = max((c.ret[0] for c in learners.values()), default=None)
         safest = min((c.viol[0] for c in learners.values()), default=None)
         lines.append(f"| {env} | " + " | ".join(
@@ -560,8 +565,8 @@ LATE = 3
 
 
 def logs_metric(algo: str, key: str) -> bool:
-    """Whether `key` means anything for `algo`: lambda is logged as 0 where there is no
-    constraint, and the tables and plots show nothing there rather than a zero."""
+    """Whether `key` means anything for `algo` (the algorithm of a row): lambda is logged as 0
+    where there is no constraint, and the tables and plots show nothing there, not a zero."""
     return key != "lagrange/lambda" or ALGORITHMS[algo].lagrangian
 
 
@@ -584,7 +589,7 @@ def diagnostics_table(sweep: Sweep, out: Path, finals: dict, columns: list[str])
             histories = [run_history(out / run_name(env, a, s)) for s in seeds]
             cells = []
             for key, _, when in END_DIAGNOSTICS:
-                if not logs_metric(a, key):
+                if not logs_metric(sweep.algorithm_of(a), key):
                     cells.append("-")
                     continue
                 values = []
@@ -638,9 +643,9 @@ def plot_diagnostics(sweep: Sweep, out: Path, algos: list[str], path: Path) -> N
         for i, (x_key, y_key, title) in enumerate(DIAGNOSTIC_ROWS):
             ax = axes[i][j]
             for algo in algos:
-                if not logs_metric(algo, y_key):
+                if not logs_metric(sweep.algorithm_of(algo), y_key):
                     continue
-                if x_key == "labels/used" and not ALGORITHMS[algo].uses_labels:
+                if x_key == "labels/used" and not ALGORITHMS[sweep.algorithm_of(algo)].uses_labels:
                     # an upper bound uses no labels: its final return as a line across
                     finals = [h[-1][y_key] for seed in sweep.seeds
                               if (h := [m for m in run_history(out / run_name(env, algo, seed))

@@ -14,12 +14,17 @@ algorithms: [pebble, safe-rlhf, parl, cb-rlhf, sac-lag]
 envs: [Walker2d, HalfCheetah, Hopper, Swimmer]
 seeds: [0, 1, 2, 3, 4]
 overrides: ["torch_threads=1", "eval.final_episodes=100"]
+# the bi-level ablation beside them: CB-RLHF without its hypergradient terms (Safe RLHF's
+# losses on CB-RLHF's current-policy queries; docs/results/bilevel-ablation.md)
+variants:
+  cb-rlhf-bilevel-off: {algorithm: cb-rlhf, overrides: ["upper.bilevel=false"]}
 # runs the lower-level and bi-level benchmarks made with the same settings count as cells
 # here (one config, one run): the sweep links them in instead of running them again
 reuse:
   - ../bench/results/lower-level/default
   - ../bench/results/bilevel/cb-rlhf
   - ../bench/results/bilevel/safe-rlhf
+  - ../bench/results/bilevel/cb-rlhf-bilevel-off
 concurrency: 2
 pipeline:
   workers: 1

@@ -705,8 +705,10 @@ def sweep(
         _fail(str(exc))
     out_dir = Path(out) if out else Path("runs") / spec.name
     cells = len(spec.configs())
-    console.print(f"sweep {spec.name}: {len(spec.algorithms)} algorithms x {len(spec.envs)} envs x "
-                  f"{len(spec.seeds)} seeds = {cells} runs, {spec.concurrency} at a time, in {out_dir}")
+    variants = f" + {len(spec.variants)} variants" if spec.variants else ""
+    console.print(f"sweep {spec.name}: {len(spec.algorithms)} algorithms{variants} x "
+                  f"{len(spec.envs)} envs x {len(spec.seeds)} seeds = {cells} runs, "
+                  f"{spec.concurrency} at a time, in {out_dir}")
     for folder in spec.missing_reuse():
         err_console.print(f"[yellow]reuse:[/] {folder} does not exist: no run is reused from it")
     progress = Progress("runs", cells, quiet=quiet)

@@ -37,6 +37,14 @@ class SweepInterrupted(Exception):
     """Raised inside a running cell when the sweep is being stopped."""
 
 
+@dataclass(frozen=True)
+class Variant:
+    """A row of the grid that is an algorithm with settings of its own: an ablation."""
+
+    algorithm: str
+    overrides: tuple[str, ...] = ()
+
+
 @dataclass
 class Sweep:
     name: str
@@ -54,14 +62,43 @@ class Sweep:
     the first folder that has it, instead of running it again (reusable_run, link_reused).
     The file's paths are relative to the file's own folder."""
 
+    variants: dict[str, Variant] = field(default_factory=dict)
+    """Rows beside the algorithms, each an algorithm with settings of its own on top of
+    `overrides` (`cb-rlhf-bilevel-off: {algorithm: cb-rlhf, overrides: [upper.bilevel=false]}`);
+    their runs are named by the row (`HalfCheetah-cb-rlhf-bilevel-off-s0`)."""
+
     def missing_reuse(self) -> list[Path]:
         """The folders of `reuse` that do not exist (yet: another benchmark makes them)."""
         return [folder for folder in self.reuse if not folder.exists()]
 
+    @property
+    def rows(self) -> list[str]:
+        """The grid's rows: the algorithms, then the variants."""
+        return [*self.algorithms, *self.variants]
+
+    def algorithm_of(self, row: str) -> str:
+        return self.variants[row].algorithm if row in self.variants else row
+
+    def cells(self) -> list[tuple[str, ExperimentConfig]]:
+        """Every (row, config), seed by seed: a sweep cut short holds whole seeds of the grid.
+        A cell's run is named `cell_name(row, cfg)`."""
+        out = []
+        for seed, env, row in itertools.product(self.seeds, self.envs, self.rows):
+            options = self.options
+            if row in self.variants:
+                options = options.model_copy(update={"overrides": [
+                    *options.overrides, *self.variants[row].overrides]})
+            out.append((row, options.config(env, self.algorithm_of(row), seed)))
+        return out
+
     def configs(self) -> list[ExperimentConfig]:
-        """Every cell, seed by seed: a sweep cut short holds whole seeds of the grid."""
-        return [self.options.config(env, algo, seed)
-                for seed, env, algo in itertools.product(self.seeds, self.envs, self.algorithms)]
+        return [cfg for _, cfg in self.cells()]
+
+
+def cell_name(row: str, cfg: ExperimentConfig) -> str:
+    """A cell's run directory name: the row's, so that a variant's runs sit beside its
+    algorithm's (`{env}-{row}-s{seed}`; an algorithm's row is the run's usual name)."""
+    return run_name(cfg.env, row, cfg.seed)
 
 
 # A sweep's runs differ from one `cbrlhf run` where many runs share a cluster and the
@@ -103,6 +140,7 @@ def load_sweep(path: str | Path) -> Sweep:
         where = ".".join(str(p) for p in first["loc"])
         raise SweepError(f"{path}: {where}: {first['msg'].removeprefix('Value error, ')}") from None
     raw.setdefault("name", path.stem)
+    raw["variants"] = _variants(path, raw.get("variants", {}), raw.get("algorithms"))
     if not isinstance(raw.get("reuse", []), list):
         raise SweepError(f"{path}: reuse must be a list of folders of runs")
     raw["reuse"] = [(path.parent / str(folder)).resolve() for folder in raw.get("reuse", [])]
@@ -127,6 +165,28 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep
 
 
+def _variants(path: Path, given, algorithms) -> dict[str, Variant]:
+    """The file's `variants:` mapping, checked: each a new row name with a known algorithm."""
+    if not isinstance(given, dict):
+        raise SweepError(f"{path}: variants must be a mapping of row names to "
+                         "{algorithm: ..., overrides: [...]}")
+    out = {}
+    for name, spec in given.items():
+        where = f"{path}: variants: {name}"
+        if not isinstance(spec, dict) or set(spec) - {"algorithm", "overrides"}:
+            raise SweepError(f"{where} must be a mapping with algorithm: and overrides:")
+        if spec.get("algorithm") not in ALGORITHMS:
+            raise SweepError(f"{where}: algorithm must be one of {', '.join(ALGORITHMS)}")
+        if name in ALGORITHMS or name in (algorithms or []) or "/" in str(name):
+            raise SweepError(f"{where}: a variant needs a name of its own, not an algorithm's "
+                             "and without '/'")
+        overrides = spec.get("overrides", [])
+        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+            raise SweepError(f"{where}: overrides must be a list of key=value strings")
+        out[str(name)] = Variant(spec["algorithm"], tuple(overrides))
+    return out
+
+
 def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
               on_update: Callable[[dict], None] = lambda s: None) -> dict:
     """Run every cell (those already finished in `out_dir` are kept); returns the summary.
@@ -146,12 +206,12 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
     state: dict = {"done": 0, "failed": {}, "active": {}, "total": 0}
     pool = ThreadPoolExecutor(max_workers=sweep.concurrency)
     try:
-        cells = sweep.configs()
+        cells = sweep.cells()
         state["total"] = len(cells)
         state["reused"] = {name: str(source) for name, source in link_reused(sweep, out_dir).items()}
 
-        def one(cfg: ExperimentConfig) -> None:
-            name = cfg.run_name
+        def one(row: str, cfg: ExperimentConfig) -> None:
+            name = cell_name(row, cfg)
             run_dir = out_dir / name
             if stopping.is_set():
                 return
@@ -201,7 +261,7 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                     state["done"] += 1
                 on_update(dict(state))
 
-        futures = [pool.submit(one, cfg) for cfg in cells]
+        futures = [pool.submit(one, row, cfg) for row, cfg in cells]
         for future in futures:
             future.result()
     except KeyboardInterrupt:
@@ -222,13 +282,15 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
     return summary
 
 
-def reusable_run(cfg: ExperimentConfig, folders: list[Path]) -> Path | None:
-    """The finished run named as `cfg`'s in the first of `folders` that holds one made with
-    exactly its settings; a run with other settings, or unfinished, is passed over."""
+def reusable_run(cfg: ExperimentConfig, folders: list[Path], name: str | None = None
+                 ) -> Path | None:
+    """The finished run named `name` (a sweep's cell name) or as `cfg`'s run in the first of
+    `folders` that holds one made with exactly its settings; a run with other settings, or
+    unfinished, is passed over."""
     for folder in folders:
-        run_dir = folder / cfg.run_name
-        if _finished(run_dir, cfg) and _made_with(run_dir, cfg):
-            return run_dir
+        for run_dir in dict.fromkeys((folder / (name or cfg.run_name), folder / cfg.run_name)):
+            if _finished(run_dir, cfg) and _made_with(run_dir, cfg):
+                return run_dir
     return None
 
 
@@ -245,9 +307,10 @@ def link_reused(sweep: Sweep, out_dir: Path) -> dict[str, Path]:
     """`reuse:`: link each cell the sweep lacks to the run that can stand for it
     (reusable_run). Returns every cell that is such a link, new and old, and its run."""
     linked = {}
-    for cfg in sweep.configs():
-        if (source := reusable_run(cfg, sweep.reuse)) and link_run(out_dir / cfg.run_name, source):
-            linked[cfg.run_name] = source
+    for row, cfg in sweep.cells():
+        name = cell_name(row, cfg)
+        if (source := reusable_run(cfg, sweep.reuse, name)) and link_run(out_dir / name, source):
+            linked[name] = source
     return linked
 
 
@@ -347,21 +410,22 @@ def sweep_wall_seconds(out_dir: Path) -> float:
 
 
 def final_evaluations(sweep: Sweep, out_dir: Path) -> dict[tuple[str, str], dict[int, dict]]:
-    """The final evaluation of each finished run, by (algorithm, env) and seed."""
+    """The final evaluation of each finished run, by (row, env) and seed (a row is an
+    algorithm or a variant)."""
     out: dict[tuple[str, str], dict[int, dict]] = {}
-    for cfg in sweep.configs():
-        run_dir = out_dir / cfg.run_name
+    for row, cfg in sweep.cells():
+        run_dir = out_dir / cell_name(row, cfg)
         if _finished(run_dir, cfg):
             final = run_history(run_dir)[-1]  # the last iteration is always evaluated
-            out.setdefault((cfg.algorithm, cfg.env), {})[cfg.seed] = final
+            out.setdefault((row, cfg.env), {})[cfg.seed] = final
     return out
 
 
 def env_steps_done(sweep: Sweep, out_dir: Path) -> int:
     """Env steps of training logged by every run of the sweep, finished or not."""
     total = 0
-    for cfg in sweep.configs():
-        history = run_history(out_dir / cfg.run_name)
+    for row, cfg in sweep.cells():
+        history = run_history(out_dir / cell_name(row, cfg))
         total += history[-1]["env_steps"] if history else 0
     return total
 
@@ -397,7 +461,7 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
     rows = []
     curves: dict[tuple[str, str], list[list[dict]]] = {}
     done = final_evaluations(sweep, out_dir)  # the one rule for "final": finished runs only
-    for algo, env in itertools.product(sweep.algorithms, sweep.envs):
+    for algo, env in itertools.product(sweep.rows, sweep.envs):
         by_seed = done.get((algo, env), {})
         finals = [by_seed[seed] for seed in sweep.seeds if seed in by_seed]
         for seed in sweep.seeds:
@@ -425,8 +489,8 @@ def aggregate(sweep: Sweep, out_dir: Path) -> dict:
                                                "violation_ci_high"])
         writer.writeheader()
         writer.writerows(rows)
-    algos = [a for a in PAPER_ORDER if a in sweep.algorithms] + [
-        a for a in sweep.algorithms if a not in PAPER_ORDER]
+    algos = [a for a in PAPER_ORDER if a in sweep.rows] + [
+        a for a in sweep.rows if a not in PAPER_ORDER]
     cell = {(r["algorithm"], r["env"]): r for r in rows}
     lines = [f"# {sweep.name}: final return / violation rate of the finished runs (mean ± "
              f"{SPREAD} over up to {len(sweep.seeds)} seeds; seeds counted per cell in "

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from cbrlhf.sweep import SweepError, link_run, load_sweep, reusable_run
+from cbrlhf.sweep import SweepError, cell_name, link_run, load_sweep, reusable_run
 from cbrlhf_core.config import build_config, config_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -76,5 +76,35 @@ def test_a_sweep_files_reuse_folders_are_relative_to_the_file(tmp_path):
     (tmp_path / "runs" / "file").write_text("")
     for reuse, words in (("../runs/file", "is not a folder"), ("a-folder", "must be a list")):
         spec.write_text(grid + f"reuse: {'[' + reuse + ']' if '/' in reuse else reuse}\n")
+        with pytest.raises(SweepError, match=words):
+            load_sweep(spec)
+
+
+def test_a_variant_is_a_row_of_its_own_with_its_settings_and_its_name(tmp_path):
+    spec = tmp_path / "grid.yaml"
+    grid = "preset: test\nalgorithms: [cb-rlhf]\nenvs: [Swimmer]\nseeds: [0]\n" \
+           "overrides: [eval.episodes=2]\n"
+    spec.write_text(grid + "variants:\n  cb-rlhf-bilevel-off: {algorithm: cb-rlhf, "
+                    "overrides: [upper.bilevel=false]}\n")
+    sweep = load_sweep(spec)
+    assert sweep.rows == ["cb-rlhf", "cb-rlhf-bilevel-off"]
+    (row, plain), (variant, off) = sweep.cells()
+    assert (row, variant) == ("cb-rlhf", "cb-rlhf-bilevel-off")
+    assert plain.upper.bilevel and not off.upper.bilevel  # its own setting, on top of the file's
+    assert off.algorithm == "cb-rlhf" and off.eval.episodes == plain.eval.episodes == 2
+    assert cell_name(variant, off) == "Swimmer-cb-rlhf-bilevel-off-s0"
+    # a run of the variant's settings made elsewhere under the algorithm's name (the bi-level
+    # benchmark's layout) stands for the variant's cell, not for the algorithm's
+    folder = tmp_path / "bilevel" / "cb-rlhf-bilevel-off"
+    made = _finished_run(folder, "Swimmer", "cb-rlhf", 0,
+                         ["eval.episodes=2", "upper.bilevel=false"])
+    assert reusable_run(off, [folder], cell_name(variant, off)) == made
+    assert reusable_run(plain, [folder], cell_name(row, plain)) is None
+    for text, words in (("  pebble: {algorithm: cb-rlhf}\n", "a name of its own"),
+                        ("  x: {algorithm: ppo}\n", "algorithm must be one of"),
+                        ("  x: {algorithm: cb-rlhf, overrides: upper.bilevel=false}\n",
+                         "overrides must be a list"),
+                        ("  x: {algorithm: cb-rlhf, seeds: [1]}\n", "algorithm: and overrides:")):
+        spec.write_text(grid + "variants:\n" + text)
         with pytest.raises(SweepError, match=words):
             load_sweep(spec)

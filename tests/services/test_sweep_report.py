@@ -176,3 +176,31 @@ def test_seed_bands_match_runs_by_iteration_where_one_skips_an_iteration():
     # the sample std (ddof 1), as every report's; 0 where one run has the value
     assert std.tolist() == pytest.approx([np.sqrt(0.02), 0.0, np.sqrt(0.08)])
     assert all(len(v) == 0 for v in seed_band([b], "iteration", "missing"))
+
+
+def test_a_variant_row_is_reported_beside_the_algorithms(tmp_path):
+    spec = tmp_path / "rows.yaml"
+    spec.write_text("name: rows\npreset: test\nalgorithms: [pebble, safe-rlhf, parl, cb-rlhf, "
+                    "sac-lag]\nenvs: [Swimmer]\nseeds: [0, 1]\nsteps: 400\nvariants:\n"
+                    "  cb-rlhf-bilevel-off: {algorithm: cb-rlhf, overrides: "
+                    "[upper.bilevel=false]}\n")
+    sweep, out = load_sweep(spec), tmp_path / "sweep"
+    for row, ret in (("pebble", 10), ("safe-rlhf", 12), ("parl", 9), ("cb-rlhf", 15),
+                     ("sac-lag", 40), ("cb-rlhf-bilevel-off", 30)):
+        for seed in (0, 1):
+            _write_run(out, "Swimmer", row, seed, ret + seed, 0.5, 0.5)
+    text, checks = build_report(sweep, out, "rows.yaml", tmp_path / "rows.md", 0.0, "abc",
+                                reps=REPS)
+    assert "Incomplete" not in text
+    # its own column, its runs read under its own name; the claim is the paper's four's
+    assert "| env | PEBBLE | Safe RLHF | PARL | CB-RLHF | SAC-Lag (GT) | cb-rlhf-bilevel-off |" \
+        in text
+    assert "30.5 ± 0.7 [24, 37]" in text
+    assert checks["checked"] == 1
+    # CB-RLHF against its ablation, across tasks: every ablation run has the higher return
+    assert checks["prob_improvement"]["cb-rlhf-bilevel-off"] == pytest.approx((0.0, 0.0, 0.0))
+    from cbrlhf.sweep import aggregate
+
+    aggregate(sweep, out)
+    rows = (out / "table.csv").read_text().splitlines()
+    assert any(r.startswith("cb-rlhf-bilevel-off,Swimmer,2,") for r in rows)
