@@ -35,7 +35,6 @@ class StaleRun(RuntimeError):
 def check_settings(path: Path, preset: str, env: str, algorithm: str,
                    overrides: list[str]) -> None:
     """Raise StaleRun if the run's config.yaml differs from the settings it would get now."""
-
     sys.path.insert(0, str(ROOT))
     from cbrlhf_core.checkpoint import differing_settings, flat_settings
     from cbrlhf_core.config import ConfigError, build_config, stored_config
