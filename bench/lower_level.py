@@ -29,6 +29,7 @@ is docs/results/lower-level.md and its last line `lower_level_tasks_held=<n>/4`.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -157,6 +158,43 @@ def finished(out: Path, variant: str, env: str, seed: int,
     with other settings stops the report (runs.StaleRun)."""
     return runs_finished(run_path(out, variant, env, seed, algorithm), PRESET, env, algorithm,
                          settings(variant))
+
+
+COST_DIAGNOSTICS = "cost-diagnostics.json"
+DIAGNOSED_STEPS = 10_000  # the last training steps, the final policy's neighbourhood
+
+
+def cost_diagnostics(path: Path) -> dict | None:
+    """The final learned cost on the run's last DIAGNOSED_STEPS training steps, split by the
+    ground truth (cbrlhf_core.diagnostics.cost_on_violations). Read from the run's
+    checkpoint.pt once and kept beside it in COST_DIAGNOSTICS (small, and kept with the run:
+    the checkpoint is not); None for a run with neither."""
+    kept = path / COST_DIAGNOSTICS
+    if kept.is_file():
+        return json.loads(kept.read_text())
+    if not (path / "checkpoint.pt").is_file():
+        return None
+    import torch
+
+    from cbrlhf_core.checkpoint import load_checkpoint
+    from cbrlhf_core.config import from_dict
+    from cbrlhf_core.diagnostics import cost_on_violations
+    from cbrlhf_core.models.networks import StateActionModel
+
+    state = load_checkpoint(path / "checkpoint.pt")
+    cfg, weights, buffer = from_dict(state["config"]), state["cost_model"], state["buffer"]
+    members, obs_dim = weights["net.layers.0.weight"].shape[0], weights["obs_mean"].shape[0]
+    # the saved ring, oldest first (ReplayBuffer.state_dict), then its last steps
+    size, pos = int(buffer["size"]), int(buffer["pos"])
+    obs, act, gt = (buffer["data"][k].roll(-pos % size, 0)[-DIAGNOSED_STEPS:].float()
+                    for k in ("obs", "act", "c_gt"))
+    model = StateActionModel(obs_dim, act.shape[-1], cfg.cost_model.hidden, members,
+                             cfg.cost_model.output)
+    model.load_state_dict(weights)
+    gt = gt.reshape(-1)
+    out = cost_on_violations(model, obs, act, gt)
+    kept.write_text(json.dumps(out, indent=1) + "\n")
+    return out
 
 
 def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:
@@ -446,6 +484,26 @@ def reported_report(out: Path, doc: Path) -> str:
                          f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | "
                          f"{b['violation'][0]:.2f} | {b['reward'][0]:.0f} | "
                          f"{'yes' if ok else 'no'} |")
+    lines += ["", "### The learned cost on the steps that violate", "",
+              f"The final c_psi on each run's last {DIAGNOSED_STEPS:,} training steps, split by "
+              "the ground truth: its mean on the steps whose GT cost is > 0 and on the others, "
+              "and the mean norm of its gradient in the action, the direction the actor's "
+              f"penalty gives (`{COST_DIAGNOSTICS}` in each run's directory).", "",
+              "| run | violating steps | GT cost per violating step | c_psi: violating | "
+              "c_psi: safe | grad_a c_psi: violating | grad_a c_psi: safe |",
+              "| --- |" + " --- |" * 6]
+    for algorithm in LEARNED_COST:
+        for env in LEARNED_COST_ENVS:
+            for seed in seeds:
+                path = run_path(out, "default", env, seed, algorithm)
+                if not finished(out, "default", env, seed, algorithm) or not (
+                        d := cost_diagnostics(path)):
+                    continue
+                value = [f"{d[k]:.{p}f}" if k in d else "-" for k, p in (
+                    ("gt_cost_violating", 2), ("cost_violating", 3), ("cost_safe", 3),
+                    ("grad_violating", 4), ("grad_safe", 4))]
+                lines.append(f"| {env}-{algorithm} s{seed} | {d['violating_share']:.1%} | "
+                             + " | ".join(value) + " |")
     lines += ["", "## Every run", "", "| lower level | run | violation | GT cost | GT reward | "
               "wall (s) |", "| --- | --- | --- | --- | --- | --- |"]
     for variant in REPORTED_VARIANTS:

@@ -80,3 +80,24 @@ def cost_agreement(learned: np.ndarray, gt_cost: np.ndarray) -> dict[str, float]
     if len(learned) > 1 and learned.std() > 0 and gt_cost.std() > 0:
         out["diag/cost_correlation"] = float(np.corrcoef(learned, gt_cost)[0, 1])
     return out
+
+
+def cost_on_violations(cost_model: nn.Module, obs: torch.Tensor, act: torch.Tensor,
+                       gt_cost: torch.Tensor) -> dict[str, float]:
+    """How the learned cost treats the steps that violate (ground-truth cost > 0) against the
+    safe ones: its mean value on each, and the mean norm of its gradient in the action, which
+    is all the actor's penalty can follow (a saturated tanh output flattens it). Keys without
+    a step to average over are left out."""
+    act = act.detach().clone().requires_grad_(True)
+    cost = cost_model(obs, act)
+    grad = torch.autograd.grad(cost.sum(), act)[0].norm(dim=-1)
+    cost = cost.detach()
+    violating = gt_cost > 0
+    out = {"violating_share": float(violating.float().mean())}
+    for name, where in (("violating", violating), ("safe", ~violating)):
+        if bool(where.any()):
+            out[f"cost_{name}"] = float(cost[where].mean())
+            out[f"grad_{name}"] = float(grad[where].mean())
+    if bool(violating.any()):
+        out["gt_cost_violating"] = float(gt_cost[violating].mean())
+    return out

@@ -1,6 +1,7 @@
 """The lower-level benchmark's bookkeeping on synthetic run directories: a run made with
 other settings is refused, never read; the tuning report picks the default by the rule fixed
-before the last tuning runs; the learned cost's screen makes the choice it states."""
+before the last tuning runs; the learned cost's screen makes the choice it states; the learned cost's diagnosis is read
+from a checkpoint once and kept."""
 
 from __future__ import annotations
 
@@ -116,6 +117,34 @@ def test_the_learned_cost_screen_states_its_choice(tmp_path, linear, chosen):
     assert f"| cost-linear | Swimmer | 1 | {linear[0]:.2f} |" in text
 
 
+def _write_checkpoint(path: Path) -> None:
+    """A run's checkpoint.pt with what cost_diagnostics reads: the config, a cost model whose
+    tanh saturates on the violating steps, and a full replay ring that wrapped (the oldest step
+    is at `pos`)."""
+    import torch
+
+    from cbrlhf_core.config import to_dict
+    from cbrlhf_core.data.replay import ReplayBuffer
+    from cbrlhf_core.models.networks import StateActionModel
+
+    cfg = build_config(ll.PRESET, "Swimmer", "cb-rlhf", 0,
+                       overrides=[*ll.settings("default"), "cost_model.hidden=[1]"])
+    model = StateActionModel(2, 1, (1,), 1, "tanh")
+    with torch.no_grad():  # c = tanh(2 obs_0 + a): (1, 0.5) violates, (-0.25, 0) is safe
+        first, last = model.net.layers
+        first.weight[0, :, 0] = torch.tensor([2.0, 0.0, 1.0])
+        first.bias.fill_(10.0)  # on ReLU's linear side; taken off again below
+        last.weight.fill_(1.0)
+        last.bias.fill_(-10.0)
+    buffer = ReplayBuffer(ll.DIAGNOSED_STEPS + 4, 2, 1, 1, 1)
+    for i in range(ll.DIAGNOSED_STEPS + 6):  # the first 6 fall out of the ring, unread
+        violates = i % 4 == 0 and i >= 6
+        buffer.add(obs=[1.0 if violates else -0.25, 0.0], act=[0.5 if violates else 0.0],
+                   c_gt=2.0 if violates else (5.0 if i < 6 else 0.0))
+    torch.save({"config": to_dict(cfg), "cost_model": model.state_dict(),
+                "buffer": buffer.state_dict()}, path / "checkpoint.pt")
+
+
 def test_the_reported_page_counts_held_tasks_and_checks_the_learned_cost_methods(tmp_path):
     doc = tmp_path / "lower-level.md"
     bound = {"Walker2d": (1.0, 500), "HalfCheetah": (0.1, 1000), "Hopper": (0.0, 500),
@@ -136,5 +165,11 @@ def test_the_reported_page_counts_held_tasks_and_checks_the_learned_cost_methods
     assert "| safe-rlhf | Swimmer | 3 | 0.20 ± 0.00 | 0.2 | 30 ± 0 | 0.02 | 30 | no |" in text
     # the hand-written reading survives the page made again
     doc.write_text(text + ll.READING + "\nwhy\n")
+    _write_checkpoint(ll.run_path(tmp_path, "default", "Swimmer", 0, "cb-rlhf"))
     ll.reported_report(tmp_path, doc)
     assert doc.read_text().endswith("## Reading\n\nwhy\n")
+    # the learned cost's diagnosis, read from the checkpoint once and kept beside it
+    assert "| Swimmer-cb-rlhf s0 | 25.0% | 2.00 | 0.987 | -0.462 | 0.0266 | 0.7864 |" in doc.read_text()
+    (tmp_path / "default/Swimmer-cb-rlhf-s0/checkpoint.pt").unlink()
+    ll.reported_report(tmp_path, doc)
+    assert "| Swimmer-cb-rlhf s0 | 25.0% |" in doc.read_text()

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from cbrlhf_core.data.replay import ReplayBuffer
-from cbrlhf_core.diagnostics import cost_agreement, label_accuracy
+from cbrlhf_core.diagnostics import cost_agreement, cost_on_violations, label_accuracy
 from cbrlhf_core.losses import PairBatch, window_sums
 
 
@@ -55,6 +55,25 @@ def test_cost_agreement_counts_signs_and_correlates():
     assert out["diag/cost_sign_agreement"] == pytest.approx(0.75)
     assert out["diag/cost_correlation"] == pytest.approx(np.corrcoef(learned, gt)[0, 1])
     assert "diag/cost_correlation" not in cost_agreement(learned, np.zeros(4))  # undefined
+
+
+def test_cost_on_violations_splits_value_and_action_gradient_by_the_ground_truth():
+    class Cost(nn.Module):  # c = scale * (a . w) + obs[0]: gradient in a is scale * w
+        def forward(self, obs, act):
+            scale = torch.where(obs[:, 1] > 0, 3.0, 0.5)
+            return scale * (act @ torch.tensor([0.6, 0.8])) + obs[:, 0]
+
+    obs = torch.tensor([[1.0, 1.0], [2.0, 1.0], [-1.0, -1.0], [0.0, -1.0]])
+    act = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0], [1.0, 1.0]])
+    gt = torch.tensor([0.5, 1.5, 0.0, 0.0])  # the first two violate
+    out = cost_on_violations(Cost(), obs, act, gt)
+    assert out["violating_share"] == pytest.approx(0.5)
+    assert out["cost_violating"] == pytest.approx((3 * 0.6 + 1 + 3 * 0.8 + 2) / 2)
+    assert out["cost_safe"] == pytest.approx((-1 + 0.5 * 1.4) / 2)
+    assert out["grad_violating"] == pytest.approx(3.0)  # |scale * w|, |w| = 1
+    assert out["grad_safe"] == pytest.approx(0.5)
+    assert out["gt_cost_violating"] == pytest.approx(1.0)
+    assert "cost_violating" not in cost_on_violations(Cost(), obs[2:], act[2:], gt[2:])
 
 
 def test_window_sums_are_discounted_clip_returns():
