@@ -174,8 +174,6 @@ def cost_diagnostics(path: Path) -> dict | None:
         return json.loads(kept.read_text())
     if not (path / "checkpoint.pt").is_file():
         return None
-    import torch
-
     from cbrlhf_core.checkpoint import load_checkpoint
     from cbrlhf_core.config import from_dict
     from cbrlhf_core.diagnostics import cost_on_violations

@@ -1,7 +1,7 @@
 """The lower-level benchmark's bookkeeping on synthetic run directories: a run made with
 other settings is refused, never read; the tuning report picks the default by the rule fixed
-before the last tuning runs; the learned cost's screen makes the choice it states; the learned cost's diagnosis is read
-from a checkpoint once and kept."""
+before the last tuning runs; the learned cost's screen makes the choice it states; the learned
+cost's diagnosis is read from a checkpoint once and kept."""
 
 from __future__ import annotations
 
