@@ -39,7 +39,9 @@ PRESET = "medium"
 ENVS = ("HalfCheetah", "Swimmer")
 SEEDS = (0, 1, 2, 3, 4)
 TUNING_SEEDS = (100, 101, 102)
-ROLLOUT_SEEDS = (0, 1, 2)
+# (workers, seed): the three seeds on two workers; the scaling from seed 0 on one worker too
+ROLLOUT_RUNS = ((2, 0), (2, 1), (2, 2), (1, 0))
+CLUSTER_WORKERS = 32  # what the scaling is extrapolated to
 OUT = ROOT / "bench/results/bilevel"
 REPORT = ROOT / "docs/results/bilevel-ablation.md"
 COMMON = ["eval.final_episodes=100"]  # as Table 1 at the medium budget evaluates
@@ -227,21 +229,55 @@ def report() -> str:
               f"**No bound chosen yet**: {len(means)} of {len(BOUNDS)} bounds have finished "
               "every task and seed.",
               "", "## The rollout estimator on the Ray workers", ""]
-    for workers in (1, 2):
-        hs = [h for s in ROLLOUT_SEEDS if (h := runs.finished(
-            run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", s), PRESET,
-            "HalfCheetah", "cb-rlhf", COMMON + ROLLOUT))]
-        if hs:
-            c = summary(hs)
-            lines.append(f"- {workers} worker(s): {c['seeds']} seeds, return {fmt(c['return'])}, "
-                         f"GT cost {fmt(c['cost'])}, upper step {c['upper_s']:.0f} s a "
-                         "iteration (median)")
-        else:
-            lines.append(f"- {workers} worker(s): no finished run")
+    lines += rollout_lines()
     last = f"bilevel_terms_matter_envs={matter}/{len(ENVS)}"
     lines += ["", last]
     REPORT.write_text("\n".join(lines) + "\n")
     return last
+
+
+def rollout_history(workers: int, seed: int) -> list[dict]:
+    return runs.finished(run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", seed),
+                         PRESET, "HalfCheetah", "cb-rlhf", COMMON + ROLLOUT)
+
+
+def extrapolated_upper_s(t1: float, t2: float, workers: int) -> tuple[float, float]:
+    """Amdahl's law through the upper step's times on one and two workers, t(w) = serial +
+    parallel / w: (serial, t(workers)). Two points fix both parts; a serial part below 0 (a
+    superlinear measurement) is taken as 0."""
+    parallel = 2 * (t1 - t2)
+    serial = max(0.0, t1 - parallel)
+    return serial, serial + parallel / workers
+
+
+def rollout_lines() -> list[str]:
+    """The rollout runs: the learning on two workers over seeds, and the upper step's time per
+    iteration on one and two workers (seed 0), extrapolated to a CLUSTER_WORKERS cluster."""
+    lines = [f"CB-RLHF with `{ROLLOUT[0]}` through `cbrlhf run --oracle --workers <n>` on "
+             "HalfCheetah: the rollout workers simulate the counterfactual rollouts.", ""]
+    hs = [h for w, s in ROLLOUT_RUNS if w == 2 and (h := rollout_history(w, s))]
+    if hs:
+        c = summary(hs)
+        wall = np.median([sum(m["time/iteration_s"] for m in h) for h in hs])
+        lines.append(f"- 2 workers: {c['seeds']} seeds, return {fmt(c['return'])}, GT cost "
+                     f"{fmt(c['cost'])}, violation {fmt(c['violation'])}; {wall / 3600:.2f} h "
+                     "a run (median)")
+    else:
+        lines.append("- 2 workers: no finished run")
+    one, two = rollout_history(1, 0), rollout_history(2, 0)
+    if one and two:
+        t1, t2 = (float(np.median([m["time/upper_s"] for m in h])) for h in (one, two))
+        serial, cluster = extrapolated_upper_s(t1, t2, CLUSTER_WORKERS)
+        lines += [f"- The upper step, seed 0, median over iterations: {t1:.0f} s on 1 worker, "
+                  f"{t2:.0f} s on 2 (speed-up {t1 / t2:.2f}). Through Amdahl's law, "
+                  f"{serial:.0f} s of it does not spread over workers; on "
+                  f"{CLUSTER_WORKERS} workers it would take {cluster:.0f} s an iteration. "
+                  "This machine has 2 cores for the trainer and the workers together, so the "
+                  "2-worker time is an upper bound on what a second machine's worker would "
+                  "give."]
+    else:
+        lines.append("- The scaling (seed 0 on 1 and 2 workers): not both finished")
+    return lines
 
 
 def main() -> None:
@@ -264,7 +300,7 @@ def _main() -> None:
         if not args.bound and (why := ablation_unready()):
             parser.error(f"the ablation runs on the bound chosen on the tuning seeds: {why}")
         if args.rollout:
-            jobs = [lambda s=s, w=w: rollout_run(s, w) for w in (1, 2) for s in ROLLOUT_SEEDS]
+            jobs = [lambda s=s, w=w: rollout_run(s, w) for w, s in ROLLOUT_RUNS]
         elif args.bound:
             jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, "cb-rlhf", s), PRESET, e,
                                                     "cb-rlhf", s, COMMON + BOUNDS[r],

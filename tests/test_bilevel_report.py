@@ -67,3 +67,13 @@ def test_no_bound_is_chosen_before_every_bound_has_every_seed(runs_in):
     assert chosen is None and set(means) == {"bound-0", "bound-1pct", "bound-10pct",
                                              "bound-100pct"}
     assert "--bound" in bilevel.ablation_unready()
+
+
+def test_the_cluster_time_follows_amdahls_law_through_one_and_two_workers():
+    # t(w) = 20 + 280 / w: 300 s on one worker, 160 on two
+    assert bilevel.extrapolated_upper_s(300.0, 160.0, 32) == pytest.approx((20.0, 28.75))
+    assert bilevel.extrapolated_upper_s(300.0, 160.0, 1) == pytest.approx((20.0, 300.0))
+    # two workers no faster: nothing spreads
+    assert bilevel.extrapolated_upper_s(300.0, 300.0, 32) == pytest.approx((300.0, 300.0))
+    # superlinear (t2 < t1 / 2): no negative serial part
+    assert bilevel.extrapolated_upper_s(300.0, 100.0, 32)[0] == 0.0
