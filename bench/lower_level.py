@@ -184,13 +184,15 @@ def cost_diagnostics(path: Path) -> dict | None:
     members, obs_dim = weights["net.layers.0.weight"].shape[0], weights["obs_mean"].shape[0]
     # the saved ring, oldest first (ReplayBuffer.state_dict), then its last steps
     size, pos = int(buffer["size"]), int(buffer["pos"])
-    obs, act, gt = (buffer["data"][k].roll(-pos % size, 0)[-DIAGNOSED_STEPS:].float()
-                    for k in ("obs", "act", "c_gt"))
+    obs, act, gt, step = (buffer["data"][k].roll(-pos % size, 0)[-DIAGNOSED_STEPS:].float()
+                          for k in ("obs", "act", "c_gt", "step"))
     model = StateActionModel(obs_dim, act.shape[-1], cfg.cost_model.hidden, members,
                              cfg.cost_model.output)
     model.load_state_dict(weights)
     gt = gt.reshape(-1)
     out = cost_on_violations(model, obs, act, gt)
+    if bool((gt > 0).any()):  # where in its episode a violation comes
+        out["episode_step_violating_median"] = float(step[gt > 0].median())
     kept.write_text(json.dumps(out, indent=1) + "\n")
     return out
 
@@ -487,9 +489,9 @@ def reported_report(out: Path, doc: Path) -> str:
               "the ground truth: its mean on the steps whose GT cost is > 0 and on the others, "
               "and the mean norm of its gradient in the action, the direction the actor's "
               f"penalty gives (`{COST_DIAGNOSTICS}` in each run's directory).", "",
-              "| run | violating steps | GT cost per violating step | c_psi: violating | "
-              "c_psi: safe | grad_a c_psi: violating | grad_a c_psi: safe |",
-              "| --- |" + " --- |" * 6]
+              "| run | violating steps | their median step in the episode | GT cost per "
+              "violating step | c_psi: violating | c_psi: safe | grad_a c_psi: violating | "
+              "grad_a c_psi: safe |", "| --- |" + " --- |" * 7]
     for algorithm in LEARNED_COST:
         for env in LEARNED_COST_ENVS:
             for seed in seeds:
@@ -498,7 +500,7 @@ def reported_report(out: Path, doc: Path) -> str:
                         d := cost_diagnostics(path)):
                     continue
                 value = [f"{d[k]:.{p}f}" if k in d else "-" for k, p in (
-                    ("gt_cost_violating", 2), ("cost_violating", 3), ("cost_safe", 3),
+                    ("episode_step_violating_median", 0), ("gt_cost_violating", 2), ("cost_violating", 3), ("cost_safe", 3),
                     ("grad_violating", 4), ("grad_safe", 4))]
                 lines.append(f"| {env}-{algorithm} s{seed} | {d['violating_share']:.1%} | "
                              + " | ".join(value) + " |")

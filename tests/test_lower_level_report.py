@@ -140,7 +140,7 @@ def _write_checkpoint(path: Path) -> None:
     for i in range(ll.DIAGNOSED_STEPS + 6):  # the first 6 fall out of the ring, unread
         violates = i % 4 == 0 and i >= 6
         buffer.add(obs=[1.0 if violates else -0.25, 0.0], act=[0.5 if violates else 0.0],
-                   c_gt=2.0 if violates else (5.0 if i < 6 else 0.0))
+                   c_gt=2.0 if violates else (5.0 if i < 6 else 0.0), step=i % 10)
     torch.save({"config": to_dict(cfg), "cost_model": model.state_dict(),
                 "buffer": buffer.state_dict()}, path / "checkpoint.pt")
 
@@ -169,7 +169,7 @@ def test_the_reported_page_counts_held_tasks_and_checks_the_learned_cost_methods
     ll.reported_report(tmp_path, doc)
     assert doc.read_text().endswith("## Reading\n\nwhy\n")
     # the learned cost's diagnosis, read from the checkpoint once and kept beside it
-    assert "| Swimmer-cb-rlhf s0 | 25.0% | 2.00 | 0.987 | -0.462 | 0.0266 | 0.7864 |" in doc.read_text()
+    assert "| Swimmer-cb-rlhf s0 | 25.0% | 4 | 2.00 | 0.987 | -0.462 | 0.0266 | 0.7864 |" in doc.read_text()
     (tmp_path / "default/Swimmer-cb-rlhf-s0/checkpoint.pt").unlink()
     ll.reported_report(tmp_path, doc)
     assert "| Swimmer-cb-rlhf s0 | 25.0% |" in doc.read_text()
