@@ -500,8 +500,9 @@ def reported_report(out: Path, doc: Path) -> str:
                         d := cost_diagnostics(path)):
                     continue
                 value = [f"{d[k]:.{p}f}" if k in d else "-" for k, p in (
-                    ("episode_step_violating_median", 0), ("gt_cost_violating", 2), ("cost_violating", 3), ("cost_safe", 3),
-                    ("grad_violating", 4), ("grad_safe", 4))]
+                    ("episode_step_violating_median", 0), ("gt_cost_violating", 2),
+                    ("cost_violating", 3), ("cost_safe", 3), ("grad_violating", 4),
+                    ("grad_safe", 4))]
                 lines.append(f"| {env}-{algorithm} s{seed} | {d['violating_share']:.1%} | "
                              + " | ".join(value) + " |")
     lines += ["", "## Every run", "", "| lower level | run | violation | GT cost | GT reward | "
