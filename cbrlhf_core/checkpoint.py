@@ -8,6 +8,8 @@ from pathlib import Path
 
 import torch
 
+from cbrlhf_core.algorithms import unread_settings
+
 
 def save_checkpoint(state: dict, path: str | Path) -> Path:
     path = Path(path)
@@ -51,10 +53,12 @@ def _same(a, b) -> bool:
 
 
 def differing_settings(a, b) -> list[str]:
-    """The dotted names of the settings whose values differ between configs a and b ([] for
-    one run's settings: what decides whether a stored run is the run a config asks for)."""
+    """The dotted names of the settings whose values differ between configs a and b, less
+    those that neither reads (algorithms.unread_settings): [] for one run's settings, what
+    decides whether a stored run is the run a config asks for."""
     old, new = flat_settings(a), flat_settings(b)
-    return [n for n in old if not _same(old[n], new[n])]
+    unread = unread_settings(a) & unread_settings(b)
+    return [n for n in old if n not in unread and not _same(old[n], new[n])]
 
 
 def holds_run(out_dir: str | Path) -> bool:

@@ -46,6 +46,26 @@ def test_only_a_finished_run_with_the_cells_settings_is_reused(tmp_path):
     assert reusable_run(cell, [same]) is None
 
 
+@pytest.mark.parametrize("algorithm, overrides, reads_the_path", [
+    ("cb-rlhf", [], True),
+    ("cb-rlhf", ["upper.bilevel=false"], False),
+    ("safe-rlhf", [], False), ("parl", [], False), ("pebble", [], False),
+    ("sac-lag", [], False)])
+def test_the_lambda_paths_settings_decide_reuse_only_where_a_step_reads_them(
+        tmp_path, algorithm, overrides, reads_the_path):
+    # what a new default of the bound changes (bench/bilevel.py); the runs' metrics are
+    # identical where it is unread (tests/core/test_upper_switches.py)
+    source = _finished_run(tmp_path, "Swimmer", algorithm, 0, overrides)
+    for changed in (["upper.indirect_ratio_max=10"], ["upper.lambda_path=false"]):
+        cell = build_config(PRESET, "Swimmer", algorithm, 0, overrides=overrides + changed)
+        assert (reusable_run(cell, [tmp_path]) is None) == reads_the_path
+    # every other setting still decides
+    cell = build_config(PRESET, "Swimmer", algorithm, 0, overrides=overrides + ["sac.lr=7e-4"])
+    assert reusable_run(cell, [tmp_path]) is None
+    assert reusable_run(build_config(PRESET, "Swimmer", algorithm, 0, overrides=overrides),
+                        [tmp_path]) == source
+
+
 def test_a_benchmark_links_the_run_instead_of_training_it_again(tmp_path):
     source = _finished_run(tmp_path / "lower-level" / "default", "Swimmer", "safe-rlhf", 2)
     before = (source / "metrics.jsonl").read_bytes()

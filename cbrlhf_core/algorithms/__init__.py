@@ -70,6 +70,23 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
 }
 
 
+LAMBDA_PATH_SETTINGS = frozenset({"upper.lambda_path", "upper.indirect_ratio_max"})
+"""The path through lambda*: only a bi-level upper step on a learned cost has one
+(cbrlhf_core.upper.steps.HypergradientStep)."""
+
+
+def unread_settings(cfg) -> frozenset[str]:
+    """The dotted names of settings that cannot change a run of `cfg`, so that they do not
+    decide whether a stored run is the run `cfg` asks for (checkpoint.differing_settings):
+    a new default of the lambda path's bound leaves the runs of the other algorithms valid.
+    Only what is known to be unread is listed; an algorithm not registered reads everything."""
+    spec = ALGORITHMS.get(cfg.algorithm)
+    if spec is None or (spec.upper_step == "hypergradient" and spec.learns_cost
+                        and cfg.upper.bilevel):
+        return frozenset()
+    return LAMBDA_PATH_SETTINGS
+
+
 def register_algorithm(spec: AlgorithmSpec) -> None:
     """Add an algorithm, chosen by `algorithm=<spec.name>`: a combination of the trainer's
     strategies (which pairs are labelled, the upper step, whether the lower level is

@@ -64,3 +64,20 @@ def test_lambda_path_off_takes_grad_F_alone_and_on_adds_the_path_through_lambda_
         else:
             assert (grads[on] - grad_F).norm() > 1e-3 * grad_F.norm()
     assert "upper/kappa_phi" not in step.last  # no Proposition 1 branch without the path
+
+
+def test_the_lambda_paths_settings_change_cb_rlhfs_run_and_no_other():
+    """What lets a run made at another bound stand for this one (algorithms.unread_settings):
+    with the path removed the histories of Safe RLHF and of CB-RLHF's ablation are the same to
+    the bit, CB-RLHF's is not."""
+    def history(algorithm: str, **upper) -> list[dict]:
+        cfg = preset("test")
+        cfg.env, cfg.algorithm = "Swimmer", algorithm
+        cfg.upper = dataclasses.replace(cfg.upper, **upper)
+        return [{k: v for k, v in m.items() if not k.startswith("time/")}
+                for m in Trainer(cfg, SyntheticOracle(seed=0)).run()]
+
+    assert history("safe-rlhf") == history("safe-rlhf", lambda_path=False)
+    assert history("cb-rlhf", bilevel=False) == history("cb-rlhf", bilevel=False,
+                                                        lambda_path=False)
+    assert history("cb-rlhf") != history("cb-rlhf", lambda_path=False)
