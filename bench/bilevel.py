@@ -160,7 +160,10 @@ def ablation_unready() -> str | None:
     return None
 
 
-def fmt(v: tuple) -> str:
+def fmt(v: tuple, seeds: int) -> str:
+    """mean ± spread [interval]; one seed has neither, and shows none."""
+    if seeds < 2:
+        return f"{v[0]:.2f}"
     return f"{v[0]:.2f} ± {v[1]:.2f} [{v[2]:.2f}, {v[3]:.2f}]"
 
 
@@ -177,8 +180,9 @@ def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str]
                 lines.append(f"| {env} | {row} | 0 |" + " - |" * 7)
                 continue
             c = cells[(env, row)] = summary(hs)
-            lines.append(f"| {env} | {row} | {c['seeds']} | {fmt(c['return'])} | {fmt(c['cost'])} "
-                         f"| {fmt(c['violation'])} | {c.get('direct', float('nan')):.3g} | "
+            n = c["seeds"]
+            lines.append(f"| {env} | {row} | {n} | {fmt(c['return'], n)} | {fmt(c['cost'], n)} | "
+                         f"{fmt(c['violation'], n)} | {c.get('direct', float('nan')):.3g} | "
                          f"{c.get('path', float('nan')):.3g} | "
                          f"{c.get('bound_binds', float('nan')):.2f} | {c['upper_s']:.1f} |")
     return lines, cells
@@ -222,9 +226,9 @@ def report() -> str:
     lines += ["", *body, "", f"The rule, fixed before these runs: of the bounds within "
               f"{BOUND_MARGIN} of the lowest mean deterministic violation rate over both tasks "
               "and the three seeds, the one with the highest mean GT reward as a share of "
-              "Table 1's `sac-lag` mean. " + "; ".join(
-                  f"{row}: violation {v:.2f}, reward share {r:.2f}" for row, (v, r) in
-                  means.items()) + ".", "",
+              "Table 1's `sac-lag` mean." + "".join(
+                  f" {row}: violation {v:.2f}, reward share {r:.2f}." for row, (v, r) in
+                  means.items()), "",
               f"**The bound chosen: {chosen}.**" if chosen else
               f"**No bound chosen yet**: {len(means)} of {len(BOUNDS)} bounds have finished "
               "every task and seed.",
@@ -259,8 +263,9 @@ def rollout_lines() -> list[str]:
     if hs:
         c = summary(hs)
         wall = np.median([sum(m["time/iteration_s"] for m in h) for h in hs])
-        lines.append(f"- 2 workers: {c['seeds']} seeds, return {fmt(c['return'])}, GT cost "
-                     f"{fmt(c['cost'])}, violation {fmt(c['violation'])}; {wall / 3600:.2f} h "
+        lines.append(f"- 2 workers: {c['seeds']} seeds, return {fmt(c['return'], c['seeds'])}, "
+                     f"GT cost {fmt(c['cost'], c['seeds'])}, violation "
+                     f"{fmt(c['violation'], c['seeds'])}; {wall / 3600:.2f} h "
                      "a run (median)")
     else:
         lines.append("- 2 workers: no finished run")
