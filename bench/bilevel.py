@@ -247,11 +247,11 @@ def rollout_history(workers: int, seed: int) -> list[dict]:
 
 def extrapolated_upper_s(t1: float, t2: float, workers: int) -> tuple[float, float]:
     """Amdahl's law through the upper step's times on one and two workers, t(w) = serial +
-    parallel / w: (serial, t(workers)). Two points fix both parts; a serial part below 0 (a
-    superlinear measurement) is taken as 0."""
-    parallel = 2 * (t1 - t2)
-    serial = max(0.0, t1 - parallel)
-    return serial, serial + parallel / workers
+    parallel / w: (serial, t(workers)). Two points fix both parts (serial = 2 t2 - t1); it is
+    kept within [0, t1], so that t(1) = t1 still: a superlinear measurement spreads all of
+    the step, a second worker that slows it spreads none."""
+    serial = min(t1, max(0.0, 2 * t2 - t1))
+    return serial, serial + (t1 - serial) / workers
 
 
 def rollout_lines() -> list[str]:
@@ -277,9 +277,9 @@ def rollout_lines() -> list[str]:
                   f"{t2:.0f} s on 2 (speed-up {t1 / t2:.2f}). Through Amdahl's law, "
                   f"{serial:.0f} s of it does not spread over workers; on "
                   f"{CLUSTER_WORKERS} workers it would take {cluster:.0f} s an iteration. "
-                  "This machine has 2 cores for the trainer and the workers together, so the "
+                  "This machine has 2 cores for the trainer and the workers together: the "
                   "2-worker time is an upper bound on what a second machine's worker would "
-                  "give."]
+                  "give, and so is the cluster's time extrapolated from it."]
     else:
         lines.append("- The scaling (seed 0 on 1 and 2 workers): not both finished")
     return lines

@@ -182,7 +182,8 @@ def cost_diagnostics(path: Path) -> dict | None:
     state = load_checkpoint(path / "checkpoint.pt")
     cfg, weights, buffer = from_dict(state["config"]), state["cost_model"], state["buffer"]
     members, obs_dim = weights["net.layers.0.weight"].shape[0], weights["obs_mean"].shape[0]
-    # the saved ring, oldest first (ReplayBuffer.state_dict), then its last steps
+    # the saved ring (ReplayBuffer.state_dict: the oldest step at `pos` once full) rolled
+    # oldest first, then its last steps
     size, pos = int(buffer["size"]), int(buffer["pos"])
     obs, act, gt, step = (buffer["data"][k].roll(-pos % size, 0)[-DIAGNOSED_STEPS:].float()
                           for k in ("obs", "act", "c_gt", "step"))

@@ -106,4 +106,6 @@ def open_run_dir(out_dir: str | Path, requested, resume: bool, resume_hint: str 
     if saved.iterations < done:
         raise ConfigError(f"{resume_hint}: total_steps {saved.total_steps} is fewer outer "
                           f"iterations ({saved.iterations}) than the run has done ({done})")
-    return saved, checkpoint, [f"{n} {old[n]!r} -> {new[n]!r}" for n in changed]
+    unread = [n for n in old if n not in changed and not _same(old[n], new[n])]
+    return saved, checkpoint, [f"{n} {old[n]!r} -> {new[n]!r}" for n in changed] + [
+        f"{n} stays {old[n]!r}: {saved.algorithm} does not read it" for n in unread]

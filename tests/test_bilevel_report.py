@@ -73,7 +73,9 @@ def test_the_cluster_time_follows_amdahls_law_through_one_and_two_workers():
     # t(w) = 20 + 280 / w: 300 s on one worker, 160 on two
     assert bilevel.extrapolated_upper_s(300.0, 160.0, 32) == pytest.approx((20.0, 28.75))
     assert bilevel.extrapolated_upper_s(300.0, 160.0, 1) == pytest.approx((20.0, 300.0))
-    # two workers no faster: nothing spreads
+    # two workers no faster, or slower: nothing spreads
     assert bilevel.extrapolated_upper_s(300.0, 300.0, 32) == pytest.approx((300.0, 300.0))
-    # superlinear (t2 < t1 / 2): no negative serial part
-    assert bilevel.extrapolated_upper_s(300.0, 100.0, 32)[0] == 0.0
+    assert bilevel.extrapolated_upper_s(300.0, 400.0, 32) == pytest.approx((300.0, 300.0))
+    # superlinear (t2 < t1 / 2): all of it spreads, and t(1) is still t1
+    assert bilevel.extrapolated_upper_s(300.0, 100.0, 32) == pytest.approx((0.0, 300.0 / 32))
+    assert bilevel.extrapolated_upper_s(300.0, 100.0, 1)[1] == pytest.approx(300.0)

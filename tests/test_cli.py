@@ -58,9 +58,12 @@ def test_train_writes_metrics_checkpoint_and_plots_and_resumes(tmp_path):
     assert again.returncode == 2 and "--resume" in again.stderr
     # the preset's budget (600 steps) is longer: the resume extends the run to iteration 3
     more = cbrlhf("train", "--preset", "test", "--algo", "safe-rlhf", "--out", str(run),
-                  "--resume")
+                  "--resume", "--set", "upper.indirect_ratio_max=10")
     assert more.returncode == 0, more.stderr
     assert "resuming with total_steps 400 -> 600" in more.stdout
+    # a setting the algorithm never reads is not a change to refuse, nor one to make silently
+    assert "resuming with upper.indirect_ratio_max stays 1.0: safe-rlhf does not read it" in (
+        " ".join(more.stdout.split()))
     lines = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["iteration"] for x in lines] == [1, 2, 3]
     assert "total_steps: 600" in (run / "config.yaml").read_text()

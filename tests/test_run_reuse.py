@@ -59,6 +59,15 @@ def test_the_lambda_paths_settings_decide_reuse_only_where_a_step_reads_them(
     for changed in (["upper.indirect_ratio_max=10"], ["upper.lambda_path=false"]):
         cell = build_config(PRESET, "Swimmer", algorithm, 0, overrides=overrides + changed)
         assert (reusable_run(cell, [tmp_path]) is None) == reads_the_path
+    if algorithm == "cb-rlhf" and not overrides:  # the path off: its bound is unread
+        made = build_config(PRESET, "Swimmer", algorithm, 0, overrides=["upper.lambda_path=false"])
+        (source / "config.yaml").write_text(config_text(made))
+        bound = ["upper.lambda_path=false", "upper.indirect_ratio_max=10"]
+        assert reusable_run(build_config(PRESET, "Swimmer", algorithm, 0, overrides=bound),
+                            [tmp_path]) == source
+        assert reusable_run(build_config(PRESET, "Swimmer", algorithm, 0), [tmp_path]) is None
+        (source / "config.yaml").write_text(config_text(build_config(PRESET, "Swimmer",
+                                                                     algorithm, 0)))
     # every other setting still decides
     cell = build_config(PRESET, "Swimmer", algorithm, 0, overrides=overrides + ["sac.lr=7e-4"])
     assert reusable_run(cell, [tmp_path]) is None

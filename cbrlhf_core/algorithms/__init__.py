@@ -81,9 +81,11 @@ def unread_settings(cfg) -> frozenset[str]:
     a new default of the lambda path's bound leaves the runs of the other algorithms valid.
     Only what is known to be unread is listed; an algorithm not registered reads everything."""
     spec = ALGORITHMS.get(cfg.algorithm)
-    if spec is None or (spec.upper_step == "hypergradient" and spec.learns_cost
-                        and cfg.upper.bilevel):
+    if spec is None:
         return frozenset()
+    if spec.upper_step == "hypergradient" and spec.learns_cost and cfg.upper.bilevel:
+        # without the path there is no bound on it
+        return frozenset() if cfg.upper.lambda_path else frozenset({"upper.indirect_ratio_max"})
     return LAMBDA_PATH_SETTINGS
 
 

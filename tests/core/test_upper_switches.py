@@ -68,8 +68,9 @@ def test_lambda_path_off_takes_grad_F_alone_and_on_adds_the_path_through_lambda_
 
 def test_the_lambda_paths_settings_change_cb_rlhfs_run_and_no_other():
     """What lets a run made at another bound stand for this one (algorithms.unread_settings):
-    with the path removed the histories of Safe RLHF and of CB-RLHF's ablation are the same to
-    the bit, CB-RLHF's is not."""
+    with the path removed or its bound changed, the histories of Safe RLHF, PARL, sac-lag and
+    CB-RLHF's ablation are the same to the bit, and so is CB-RLHF's without the path at any
+    bound; CB-RLHF's with the path is not."""
     def history(algorithm: str, **upper) -> list[dict]:
         cfg = preset("test")
         cfg.env, cfg.algorithm = "Swimmer", algorithm
@@ -77,7 +78,10 @@ def test_the_lambda_paths_settings_change_cb_rlhfs_run_and_no_other():
         return [{k: v for k, v in m.items() if not k.startswith("time/")}
                 for m in Trainer(cfg, SyntheticOracle(seed=0)).run()]
 
-    assert history("safe-rlhf") == history("safe-rlhf", lambda_path=False)
-    assert history("cb-rlhf", bilevel=False) == history("cb-rlhf", bilevel=False,
-                                                        lambda_path=False)
+    for algorithm, own in (("safe-rlhf", {}), ("parl", {}), ("sac-lag", {}),
+                           ("cb-rlhf", {"bilevel": False})):
+        assert history(algorithm, **own) == history(algorithm, **own, lambda_path=False,
+                                                    indirect_ratio_max=10.0), algorithm
+    assert history("cb-rlhf", lambda_path=False) == history("cb-rlhf", lambda_path=False,
+                                                            indirect_ratio_max=10.0)
     assert history("cb-rlhf") != history("cb-rlhf", lambda_path=False)
