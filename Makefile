@@ -89,8 +89,10 @@ bench-lower-level-tune: install
 bench-lower-level: install
 	$(PY) bench/lower_level.py
 
-# What the bi-level terms add (after bench-lower-level): CB-RLHF against upper.bilevel=false,
-# Safe RLHF and PARL on seeds 0-4; writes docs/results/bilevel-ablation.md (resumes)
+# What the bi-level terms add (after bench-lower-level): the bound on the path through lambda*
+# on tuning seeds, then (once its choice is the default) CB-RLHF against upper.bilevel=false,
+# Safe RLHF and PARL on seeds 0-4, then the rollout estimator on Ray; writes
+# docs/results/bilevel-ablation.md (resumes)
 bench-bilevel: install
 	$(PY) bench/bilevel.py
 

@@ -3,8 +3,9 @@ losses on CB-RLHF's current-policy queries), Safe RLHF, and PARL with and withou
 at the `medium` preset on HalfCheetah and Swimmer; the bound on the path through lambda*
 measured on tuning seeds; the counterfactual rollout estimator on the Ray workers.
 
+    python bench/bilevel.py [--jobs 2]             # every phase in turn (make bench-bilevel)
     python bench/bilevel.py --bound [--jobs 2]     # tuning seeds 100-102: chooses the bound
-    python bench/bilevel.py [--jobs 2]             # the ablation, seeds 0-4 (make bench-bilevel)
+    python bench/bilevel.py --ablation [--jobs 2]  # the ablation, seeds 0-4
     python bench/bilevel.py --rollout              # the rollout estimator on Ray, HalfCheetah
     python bench/bilevel.py --report-only
 
@@ -292,33 +293,45 @@ def main() -> None:
         raise SystemExit(f"bilevel.py: error: {e}") from None
 
 
+def phase_jobs(phase: str) -> list:
+    """The runs of one phase, each a call that trains (or resumes, skips or links) one."""
+    if phase == "rollout":
+        return [lambda s=s, w=w: rollout_run(s, w) for w, s in ROLLOUT_RUNS]
+    if phase == "bound":
+        return [lambda r=r, e=e, s=s: runs.train(run_path(r, e, "cb-rlhf", s), PRESET, e,
+                                                "cb-rlhf", s, COMMON + BOUNDS[r],
+                                                reuse=lower_level.LEARNED_RUNS)
+                for s in TUNING_SEEDS for r in BOUNDS for e in ENVS]
+    return [lambda r=r, e=e, s=s: runs.train(run_path(r, e, ROWS[r][0], s), PRESET, e,
+                                            ROWS[r][0], s, COMMON + ROWS[r][1],
+                                            reuse=lower_level.LEARNED_RUNS)
+            for s in SEEDS for e in ENVS for r in ROWS]
+
+
 def _main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bound", action="store_true", help="The bound, on tuning seeds.")
-    parser.add_argument("--rollout", action="store_true", help="The rollout estimator on Ray.")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    parser.add_argument("--bound", action="store_true", help="Only the bound, on tuning seeds.")
+    parser.add_argument("--ablation", action="store_true", help="Only the ablation, seeds 0-4.")
+    parser.add_argument("--rollout", action="store_true",
+                        help="Only the rollout estimator on Ray.")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
+    chosen = [p for p in ("bound", "ablation", "rollout") if getattr(args, p)]
     if not args.report_only:
         if why := lower_level.learned_cost_unready():
             parser.error(f"the ablation runs on the lower level chosen on the tuning seeds: {why}")
-        if not args.bound and (why := ablation_unready()):
+        if chosen and chosen != ["bound"] and (why := ablation_unready()):
             parser.error(f"the ablation runs on the bound chosen on the tuning seeds: {why}")
-        if args.rollout:
-            jobs = [lambda s=s, w=w: rollout_run(s, w) for w, s in ROLLOUT_RUNS]
-        elif args.bound:
-            jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, "cb-rlhf", s), PRESET, e,
-                                                    "cb-rlhf", s, COMMON + BOUNDS[r],
-                                                    reuse=lower_level.LEARNED_RUNS)
-                    for s in TUNING_SEEDS for r in BOUNDS for e in ENVS]
-        else:
-            jobs = [lambda r=r, e=e, s=s: runs.train(run_path(r, e, ROWS[r][0], s), PRESET, e,
-                                                    ROWS[r][0], s, COMMON + ROWS[r][1],
-                                                    reuse=lower_level.LEARNED_RUNS)
-                    for s in SEEDS for e in ENVS for r in ROWS]
-        with ThreadPoolExecutor(1 if args.rollout else args.jobs) as pool:
-            for line in pool.map(lambda job: job(), jobs):
-                print(line, flush=True)
+        # without a flag, every phase in turn; the ablation and the rollout runs only once the
+        # bound chosen is the default
+        for phase in chosen or ("bound", "ablation", "rollout"):
+            if phase != "bound" and (why := ablation_unready()):
+                print(f"the {phase} runs wait: {why}", flush=True)
+                break
+            with ThreadPoolExecutor(1 if phase == "rollout" else args.jobs) as pool:
+                for line in pool.map(lambda job: job(), phase_jobs(phase)):
+                    print(line, flush=True)
     print(report())
 
 
