@@ -215,27 +215,34 @@ def held(env: str, c: dict) -> bool:
             and c["reward"][0] >= REWARD_SHARE * TABLE1_REWARD[env])
 
 
-def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Path) -> None:
+def plot_lambda(out: Path, variants: list[str], seeds: tuple[int, ...], path: Path,
+                algorithms: tuple[str, ...] = ("sac-lag",),
+                envs: tuple[str, ...] = ENVS) -> None:
+    """lambda and the deterministic violation rate over training, a line for each variant
+    and algorithm (named by the variant alone where there is one algorithm)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(ENVS), figsize=(4.5 * len(ENVS), 7), squeeze=False)
-    # one colour per variant, everywhere; tab20's pairs of shades only where ten are too few
-    colours = dict(zip(variants, plt.get_cmap("tab10" if len(variants) <= 10 else "tab20").colors))
-    for j, env in enumerate(ENVS):
-        for variant in variants:
-            runs = [r for s in seeds if (r := finished(out, variant, env, s))]
+    lines = [(v, a, v if len(algorithms) == 1 else f"{a} ({v})")
+             for a in algorithms for v in variants]
+    fig, axes = plt.subplots(2, len(envs), figsize=(4.5 * len(envs), 7), squeeze=False)
+    # one colour per line, everywhere; tab20's pairs of shades only where ten are too few
+    colours = dict(zip([n for *_, n in lines],
+                       plt.get_cmap("tab10" if len(lines) <= 10 else "tab20").colors))
+    for j, env in enumerate(envs):
+        for variant, algorithm, name in lines:
+            runs = [r for s in seeds if (r := finished(out, variant, env, s, algorithm))]
             if not runs:
                 continue
-            style = {"marker": "o", "ms": 3, "label": variant, "color": colours[variant]}
+            style = {"marker": "o", "ms": 3, "label": name, "color": colours[name]}
             for ax, key in zip(axes[:, j], ("lagrange/lambda", "eval/violation_rate")):
                 # the mean over seeds, matched by env step, with a band of one std
                 steps, mean, std = seed_band(runs, "env_steps", key)
                 ax.plot(steps, mean, **style)
                 ax.fill_between(steps, *clipped_band(key, mean - std, mean + std),
-                                color=colours[variant], alpha=0.15)
+                                color=colours[name], alpha=0.15)
         axes[0][j].set_title(f"{env}: lambda (log)", fontsize=10)
         axes[0][j].set_yscale("symlog", linthresh=0.01)  # from 0.01 to 60: none flattens the rest
         axes[1][j].set_title(f"{env}: violation rate (deterministic)", fontsize=10)
@@ -485,6 +492,11 @@ def reported_report(out: Path, doc: Path) -> str:
                          f"{c['reward'][0]:.0f} ± {c['reward'][1]:.0f} | "
                          f"{b['violation'][0]:.2f} | {b['reward'][0]:.0f} | "
                          f"{'yes' if ok else 'no'} |")
+    learned_plot = doc.with_name(doc.stem + "-learned-cost.png")
+    plot_lambda(out, ["default"], seeds, learned_plot, ("sac-lag", *LEARNED_COST),
+                LEARNED_COST_ENVS)
+    lines += ["", f"![lambda and the violation rate of the learned-cost methods and the bound "
+              f"over training]({learned_plot.name})"]
     lines += ["", "### The learned cost on the steps that violate", "",
               f"The final c_psi on each run's last {DIAGNOSED_STEPS:,} training steps, split by "
               "the ground truth: its mean on the steps whose GT cost is > 0 and on the others, "
