@@ -169,20 +169,21 @@ def fmt(v: tuple, seeds: int) -> str:
 
 
 def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str], dict]:
-    lines = [f"### {title}", "", "| env | row | seeds | return | GT cost return | violation rate | "
-             "norm of the direct term (phi) | norm of the lambda path (phi) | bound binds | "
-             "upper step (s, median) |", "| --- |" + " --- |" * 9]
+    lines = [f"### {title}", "", "| env | row | seeds | return | GT reward | GT cost return | "
+             "violation rate | norm of the direct term (phi) | norm of the lambda path (phi) | "
+             "bound binds | upper step (s, median) |", "| --- |" + " --- |" * 10]
     cells = {}
     for env in ENVS:
         for row in rows:
             extra = (overrides or {}).get(row, [])
             hs = cell(row, env, seeds, extra)
             if not hs:
-                lines.append(f"| {env} | {row} | 0 |" + " - |" * 7)
+                lines.append(f"| {env} | {row} | 0 |" + " - |" * 8)
                 continue
             c = cells[(env, row)] = summary(hs)
             n = c["seeds"]
-            lines.append(f"| {env} | {row} | {n} | {fmt(c['return'], n)} | {fmt(c['cost'], n)} | "
+            lines.append(f"| {env} | {row} | {n} | {fmt(c['return'], n)} | "
+                         f"{fmt(c['reward'], n)} | {fmt(c['cost'], n)} | "
                          f"{fmt(c['violation'], n)} | {c.get('direct', float('nan')):.3g} | "
                          f"{c.get('path', float('nan')):.3g} | "
                          f"{c.get('bound_binds', float('nan')):.2f} | {c['upper_s']:.1f} |")
@@ -196,6 +197,7 @@ def report() -> str:
              f"from the run directories in `bench/results/bilevel`. `{PRESET}` preset, final "
              "evaluation over 100 episodes (deterministic policy). Each cell: mean ± "
              f"{SPREAD} [95 % t-interval of the mean] over seeds (services/results.py). The "
+             "return is the GT reward less the GT cost of an episode, as in Table 1. The "
              "norms are the upper step's last-step values averaged over iterations and seeds; "
              "the lambda path's is ||grad lambda*|| |dF/dlambda| before the bound; 'bound "
              "binds' is the share of steps the bound cut.", "",
