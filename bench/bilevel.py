@@ -190,6 +190,33 @@ def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str]
     return lines, cells
 
 
+def plot_cells(cells: dict, rows: list[str], path: Path) -> None:
+    """The GT reward and the violation rate of each row per env: the mean over seeds with its
+    95 % t-interval, one seed a point without one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(ENVS), figsize=(4.5 * len(ENVS), 6.5), squeeze=False)
+    for j, env in enumerate(ENVS):
+        for ax, key, title in zip(axes[:, j], ("reward", "violation"),
+                                  ("GT reward", "violation rate (deterministic)")):
+            for i, row in enumerate(rows):
+                if not (c := cells.get((env, row))):
+                    continue
+                mean, _, lo, hi = c[key]
+                ax.errorbar([i], [mean], yerr=[[mean - lo], [hi - mean]], fmt="o", capsize=4,
+                            color=plt.get_cmap("tab10").colors[i])
+            ax.set_xticks(range(len(rows)), rows, rotation=30, ha="right", fontsize=8)
+            ax.set_title(f"{env}: {title}", fontsize=10)
+            ax.grid(alpha=0.3)
+        axes[1][j].set_ylim(-0.05, 1.05)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def report() -> str:
     info = machine.describe()
     lines = ["# What the bi-level terms add", "",
@@ -204,6 +231,10 @@ def report() -> str:
              f"Machine: {info['cpu']}, {info['cpus']} CPUs, {info['date']}.", ""]
     body, cells = table(list(ROWS), SEEDS, f"The ablation, seeds {SEEDS[0]}-{SEEDS[-1]}")
     lines += body + [""]
+    if cells:
+        figure = REPORT.with_suffix(".png")
+        plot_cells(cells, list(ROWS), figure)
+        lines += [f"![the ablation's GT reward and violation rate]({figure.name})", ""]
     matter = 0
     for env in ENVS:
         a, b = cells.get((env, "cb-rlhf")), cells.get((env, "cb-rlhf-bilevel-off"))
@@ -222,11 +253,16 @@ def report() -> str:
                                      "no separated interval: the terms are not measurably "
                                      "different from their ablation"))
     bound_rows = {name: ov for name, ov in BOUNDS.items()}
-    body, _ = table(list(BOUNDS), TUNING_SEEDS,
-                    "The bound on the path through lambda*, tuning seeds 100-102 (CB-RLHF)",
-                    overrides=bound_rows)
+    body, bound_cells = table(list(BOUNDS), TUNING_SEEDS,
+                              "The bound on the path through lambda*, tuning seeds 100-102 "
+                              "(CB-RLHF)", overrides=bound_rows)
+    lines += ["", *body, ""]
+    if bound_cells:
+        bound_figure = REPORT.with_name(REPORT.stem + "-bound.png")
+        plot_cells(bound_cells, list(BOUNDS), bound_figure)
+        lines += [f"![each bound's GT reward and violation rate]({bound_figure.name})", ""]
     chosen, means = bound_choice()
-    lines += ["", *body, "", f"The rule, fixed before these runs: of the bounds within "
+    lines += [f"The rule, fixed before these runs: of the bounds within "
               f"{BOUND_MARGIN} of the lowest mean deterministic violation rate over both tasks "
               "and the three seeds, the one with the highest mean GT reward as a share of "
               "Table 1's `sac-lag` mean." + "".join(
