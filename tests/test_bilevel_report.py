@@ -79,3 +79,36 @@ def test_the_cluster_time_follows_amdahls_law_through_one_and_two_workers():
     # superlinear (t2 < t1 / 2): all of it spreads, and t(1) is still t1
     assert bilevel.extrapolated_upper_s(300.0, 100.0, 32) == pytest.approx((0.0, 300.0 / 32))
     assert bilevel.extrapolated_upper_s(300.0, 100.0, 1)[1] == pytest.approx(300.0)
+
+
+def _write_row(row: str, env: str, seed: int, cost: float, ret: float) -> None:
+    algorithm, own = bilevel.ROWS[row]
+    path = bilevel.run_path(row, env, algorithm, seed)
+    path.mkdir(parents=True)
+    cfg = build_config(bilevel.PRESET, env, algorithm, seed, overrides=bilevel.COMMON + own)
+    (path / "config.yaml").write_text(config_text(cfg))
+    final = {"eval/violation_rate": min(1.0, cost), "eval/return": ret, "eval/cost_return": cost,
+             "eval/reward_return": ret + cost}
+    (path / "metrics.jsonl").write_text("".join(
+        json.dumps({"iteration": k, "time/upper_s": 1.0, "time/iteration_s": 2.0, **final})
+        + "\n" for k in range(1, cfg.iterations + 1)))
+
+
+@pytest.mark.parametrize("swimmer_off_return, matter", [(0.0, "1/2"), (20.0, "2/2")])
+def test_each_env_says_whether_cb_rlhf_and_its_ablation_separate_and_which_is_better(
+        runs_in, tmp_path, monkeypatch, swimmer_off_return, matter):
+    monkeypatch.setattr(bilevel, "REPORT", tmp_path / "bilevel-ablation.md")
+    spread = [-0.2, -0.1, 0.0, 0.1, 0.2]
+    for seed, d in zip(bilevel.SEEDS, spread):
+        # HalfCheetah: CB-RLHF's cost far below its ablation's; the returns overlap
+        _write_row("cb-rlhf", "HalfCheetah", seed, cost=0.1 + d / 10, ret=1.0 + d)
+        _write_row("cb-rlhf-bilevel-off", "HalfCheetah", seed, cost=5.0 + d, ret=1.0 - d)
+        # Swimmer: the costs overlap; the ablation's return above CB-RLHF's, or the same
+        _write_row("cb-rlhf", "Swimmer", seed, cost=1.0 + d, ret=d)
+        _write_row("cb-rlhf-bilevel-off", "Swimmer", seed, cost=1.0 - d,
+                   ret=swimmer_off_return - d)
+    assert bilevel.report() == f"bilevel_terms_matter_envs={matter}"
+    text = (tmp_path / "bilevel-ablation.md").read_text()
+    assert "- HalfCheetah: GT cost return: separated, CB-RLHF better\n" in text
+    assert ("- Swimmer: return: separated, CB-RLHF worse\n" in text) == (matter == "2/2")
+    assert ("- Swimmer: no separated interval" in text) == (matter == "1/2")
