@@ -190,6 +190,11 @@ def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str]
     return lines, cells
 
 
+READING = "\n## Reading\n"
+"""The report's hand-written section: what the runs say, in plain words."""
+HEADLINE = "bilevel_terms_matter_envs="
+
+
 def plot_cells(cells: dict, rows: list[str], path: Path) -> None:
     """The GT reward and the violation rate of each row per env: the mean over seeds with its
     95 % t-interval, one seed a point without one."""
@@ -273,9 +278,13 @@ def report() -> str:
               "every task and seed.",
               "", "## The rollout estimator on the Ray workers", ""]
     lines += rollout_lines()
-    last = f"bilevel_terms_matter_envs={matter}/{len(ENVS)}"
-    lines += ["", last]
-    REPORT.write_text("\n".join(lines) + "\n")
+    last = f"{HEADLINE}{matter}/{len(ENVS)}"
+    # the hand-written reading survives a regeneration, above the headline, the page's last line
+    kept = [line for line in runs.kept_section(REPORT, READING).splitlines()
+            if not line.startswith(HEADLINE)]
+    while kept and not kept[-1].strip():
+        kept.pop()
+    REPORT.write_text("\n".join(lines + kept + ["", last]) + "\n")
     return last
 
 

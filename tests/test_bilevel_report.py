@@ -112,3 +112,10 @@ def test_each_env_says_whether_cb_rlhf_and_its_ablation_separate_and_which_is_be
     assert "- HalfCheetah: GT cost return: separated, CB-RLHF better\n" in text
     assert ("- Swimmer: return: separated, CB-RLHF worse\n" in text) == (matter == "2/2")
     assert ("- Swimmer: no separated interval" in text) == (matter == "1/2")
+    # a hand-written reading survives the page made again, and the headline stays its last line
+    (tmp_path / "bilevel-ablation.md").write_text(text.replace(
+        f"\nbilevel_terms_matter_envs={matter}", bilevel.READING + "\nwhy\n\n"
+        f"bilevel_terms_matter_envs={matter}"))
+    bilevel.report()
+    assert (tmp_path / "bilevel-ablation.md").read_text().endswith(
+        f"## Reading\n\nwhy\n\nbilevel_terms_matter_envs={matter}\n")
