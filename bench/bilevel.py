@@ -257,10 +257,9 @@ def report() -> str:
         lines.append(f"- {env}: " + ("; ".join(verdicts) if verdicts else
                                      "no separated interval: the terms are not measurably "
                                      "different from their ablation"))
-    bound_rows = {name: ov for name, ov in BOUNDS.items()}
     body, bound_cells = table(list(BOUNDS), TUNING_SEEDS,
                               "The bound on the path through lambda*, tuning seeds 100-102 "
-                              "(CB-RLHF)", overrides=bound_rows)
+                              "(CB-RLHF)", overrides=BOUNDS)
     lines += ["", *body, ""]
     if bound_cells:
         bound_figure = REPORT.with_name(REPORT.stem + "-bound.png")
