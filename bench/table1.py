@@ -258,8 +258,11 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         "hyperparameter is the preset's, the same for every algorithm but its own switches, "
         "fixed before these seeds ran; tuning used seed 100 only.",
         "- one cell again: `cbrlhf train " + " ".join(sweep.options.to_args())
-        + " --env ENV --algo ALGO --seed SEED` (`cbrlhf run` with the same flags, or a one-run "
-        "sweep, gives the same numbers). It repeats a cell bit for bit on the code and the "
+        + " --env ENV --algo ALGO --seed SEED`" + "".join(
+            f"; the row {row}: `--algo {v.algorithm}" + "".join(f" --set {o}" for o in v.overrides)
+            + "`" for row, v in sweep.variants.items())
+        + " (`cbrlhf run` with the same flags, or a one-run sweep, gives the same numbers). It "
+        "repeats a cell bit for bit on the code and the "
         "kind of processor it ran on: another processor's BLAS kernels round differently, and "
         "a run departs from its first iteration on (a `sac-lag` cell run on an AMD EPYC with "
         "the same code differs from iteration 1). Before 1b0e147, `train` drew its in-process "

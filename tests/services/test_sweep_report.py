@@ -197,6 +197,8 @@ def test_a_variant_row_is_reported_beside_the_algorithms(tmp_path):
         in text
     assert "30.5 ± 0.7 [24, 37]" in text
     assert checks["checked"] == 1
+    # the command that repeats one of its cells carries its own settings
+    assert "the row cb-rlhf-bilevel-off: `--algo cb-rlhf --set upper.bilevel=false`" in text
     # CB-RLHF against its ablation, across tasks: every ablation run has the higher return
     assert checks["prob_improvement"]["cb-rlhf-bilevel-off"] == pytest.approx((0.0, 0.0, 0.0))
     from cbrlhf.sweep import aggregate
