@@ -53,7 +53,6 @@ from cbrlhf.sweep import (  # noqa: E402
     Sweep,
     cell_name,
     code_commit,
-    env_steps_done,
     final_evaluations,
     load_sweep,
     run_history,
@@ -135,11 +134,34 @@ def run_commits(sweep: Sweep, out: Path) -> list[str]:
     return commits
 
 
+def reused_runs(sweep: Sweep, out: Path) -> list[Path]:
+    """The cells that are runs of other benchmarks (`reuse:` in the sweep file), linked in
+    rather than run again: the sweep's own wall time holds none of their work."""
+    return [out / cell_name(row, cfg) for row, cfg in sweep.cells()
+            if (out / cell_name(row, cfg)).is_symlink()]
+
+
+def wall_time_line(sweep: Sweep, out: Path, seconds: float) -> str:
+    """The sweep's measured wall time, and the rates of the runs it made itself in it."""
+    if seconds <= 0:
+        return "- wall time of the sweep: not recorded (no sessions.log);"
+    reused = set(reused_runs(sweep, out))
+    own = [path for row, cfg in sweep.cells()
+           if (path := out / cell_name(row, cfg)) not in reused]
+    done = sum(not (out / run_name(env, row, seed)).is_symlink()
+               for (row, env), by_seed in final_evaluations(sweep, out).items()
+               for seed in by_seed)
+    steps = sum(h[-1]["env_steps"] for path in own if (h := run_history(path)))
+    return (f"- wall time of the sweep: {seconds / 3600:.2f} h over all its sessions "
+            f"({sweep.concurrency} runs at a time), in which it finished {done} runs of its "
+            f"own: {done / (seconds / 3600):.1f} runs per hour, {steps / seconds:.0f} env "
+            "steps/s of training for the whole machine;")
+
+
 def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
-    """The report's line on the cells that are runs of other benchmarks (`reuse:` in the sweep
-    file), linked in rather than run again."""
-    links = [out / cell_name(row, cfg) for row, cfg in sweep.cells()
-             if (out / cell_name(row, cfg)).is_symlink()]
+    """The report's line on the reused cells (reused_runs) and the run time they took where
+    they ran."""
+    links = reused_runs(sweep, out)
     if not links:
         return []
     folders = {link.resolve().parent for link in links}
@@ -231,7 +253,6 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     fb, ev = cfg.feedback, cfg.eval
     runs_done = sum(len(c.seeds) for c in cells.values())
     runs_total = len(sweep.configs())
-    env_steps = env_steps_done(sweep, out)
     ran_on = (", ".join(sweep_processors(out))
               or f"{cpu_model()} (this report's; the runs' was not recorded)")
     lines = [f"# Table 1: `{config}`", ""]
@@ -269,11 +290,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         "rollout's actor from the training generator and differed from `run` and the sweep.",
         "",
         "## Time", "",
-        (f"- wall time of the sweep: {seconds / 3600:.2f} h over all its sessions "
-         f"({sweep.concurrency} runs at a time), {runs_done} runs: "
-         f"{runs_done / (seconds / 3600):.1f} runs per hour, "
-         f"{env_steps / seconds:.0f} env steps/s of training for the whole machine;"
-         if seconds > 0 else "- wall time of the sweep: not recorded (no sessions.log);"),
+        wall_time_line(sweep, out, seconds),
         *reused_line(sweep, out, runs_done),
         *run_times(finals, out, columns),
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "

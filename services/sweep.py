@@ -421,15 +421,6 @@ def final_evaluations(sweep: Sweep, out_dir: Path) -> dict[tuple[str, str], dict
     return out
 
 
-def env_steps_done(sweep: Sweep, out_dir: Path) -> int:
-    """Env steps of training logged by every run of the sweep, finished or not."""
-    total = 0
-    for row, cfg in sweep.cells():
-        history = run_history(out_dir / cell_name(row, cfg))
-        total += history[-1]["env_steps"] if history else 0
-    return total
-
-
 def _finished(run_dir: Path, cfg: ExperimentConfig) -> bool:
     """Whether `run_dir` holds the cell's run, finished. A link (`reuse:`) counts only where
     the run behind it has the cell's settings: a link made by hand to another run does not."""

@@ -98,7 +98,7 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     sampled_table = text[text.index("## Final return / violation rate of the sampled policy"):]
     # t-interval at n = 2: 17.5 +- 12.71 * 0.71 / sqrt(2)
     assert "17.5 ± 0.7 [11, 24] / 0.90 ± 0.00 [0.90, 0.90]" in sampled_table
-    assert "20 runs: 20.0 runs per hour" in text
+    assert "in which it finished 20 runs of its own: 20.0 runs per hour" in text
     assert "the runs ran at commit 1234abc, the report was built at abc" in text
     # a run's time: iterations of 10 and 20 s, plus its seed (0 or 1)
     assert "median 31 s, 30-32 s over the 20 finished runs; median by algorithm: PEBBLE 31 s" \
@@ -137,6 +137,9 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     linked, same = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc",
                                 reps=REPS)
     assert "1 of the 20 runs were made by other benchmarks" in linked
+    # the sweep's rates count only the runs it made in its own wall time
+    assert f"finished 19 runs of its own: 19.0 runs per hour, {19 * 400 / 3600:.0f} env" \
+        in linked
     assert "They took 0.01 h of run time where they ran" in linked
     assert "the runs ran at commit 1234abc, 5678def" in linked
     assert same["held"] == checks["held"] and same["envs"] == checks["envs"]
@@ -146,7 +149,8 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     text, partial = build_report(sweep, out, "tiny.yaml", doc, 3600.0, "abc", reps=REPS)
     assert partial["checked"] == 1 and "Hopper" not in partial["envs"]
     assert "Incomplete: 19 of 20 runs have finished" in text
-    assert "19 runs: 19.0 runs per hour" in text and f"{(19 * 400 + 200) / 3600:.0f} env steps/s" in text
+    assert "finished 18 runs of its own: 18.0 runs per hour" in text
+    assert f"{(18 * 400 + 200) / 3600:.0f} env steps/s" in text
 
 
 def test_a_task_where_every_method_violates_alike_is_a_tie(tmp_path):
