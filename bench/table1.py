@@ -158,9 +158,9 @@ def wall_time_line(sweep: Sweep, out: Path, seconds: float) -> str:
             "steps/s of training for the whole machine;")
 
 
-def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
-    """The report's line on the reused cells (reused_runs) and the run time they took where
-    they ran."""
+def reused_line(sweep: Sweep, out: Path, runs_done: int, seconds: float) -> list[str]:
+    """The report's lines on the reused cells (reused_runs), the run time they took where
+    they ran, and the grid's whole time: the sweep's wall time and theirs."""
     links = reused_runs(sweep, out)
     if not links:
         return []
@@ -172,7 +172,10 @@ def reused_line(sweep: Sweep, out: Path, runs_done: int) -> list[str]:
             "same settings and are reused, not run again (one config, one run: "
             f"{', '.join(shown)}); the sweep's wall time leaves them out. They took "
             f"{hours:.2f} h of run time where they ran, {hours / sweep.concurrency:.2f} h at "
-            f"{sweep.concurrency} at a time, to add for the grid's whole time;"]
+            f"{sweep.concurrency} at a time, to add for the grid's whole time;",
+            f"- the whole grid: {seconds / 3600 + hours / sweep.concurrency:.2f} h on this "
+            f"machine ({seconds / 3600:.2f} h of the sweep's wall time and "
+            f"{hours / sweep.concurrency:.2f} h of the reused runs');"]
 
 
 def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:
@@ -291,7 +294,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         "",
         "## Time", "",
         wall_time_line(sweep, out, seconds),
-        *reused_line(sweep, out, runs_done),
+        *reused_line(sweep, out, runs_done, seconds),
         *run_times(finals, out, columns),
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(run_commits(sweep, out)) or 'unrecorded'}, the report was built at {commit}, "

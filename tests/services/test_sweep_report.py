@@ -141,6 +141,12 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert f"finished 19 runs of its own: 19.0 runs per hour, {19 * 400 / 3600:.0f} env" \
         in linked
     assert "They took 0.01 h of run time where they ran" in linked
+    # the grid's whole time: the sweep's hour and the reused run's time at two at a time
+    metrics = elsewhere / "metrics.jsonl"
+    metrics.write_text("".join(json.dumps({**m, "time/iteration_s": 1800.0}) + "\n"
+                               for m in map(json.loads, metrics.read_text().splitlines())))
+    longer, _ = build_report(sweep, out, "tiny.yaml", doc, 3600.0, "abc", reps=REPS)
+    assert "the whole grid: 1.50 h on this machine" in longer
     assert "the runs ran at commit 1234abc, 5678def" in linked
     assert same["held"] == checks["held"] and same["envs"] == checks["envs"]
     # a run still going counts for the throughput, not in the table; its cell is not checked
