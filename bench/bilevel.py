@@ -193,6 +193,7 @@ def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str]
 READING = "\n## Reading\n"
 """The report's hand-written section: what the runs say, in plain words."""
 HEADLINE = "bilevel_terms_matter_envs="
+EVERY_RUN = "\n## Every run\n"
 
 
 def plot_cells(cells: dict, rows: list[str], path: Path) -> None:
@@ -278,13 +279,51 @@ def report() -> str:
               "", "## The rollout estimator on the Ray workers", ""]
     lines += rollout_lines()
     last = f"{HEADLINE}{matter}/{len(ENVS)}"
-    # the hand-written reading survives a regeneration, above the headline, the page's last line
-    kept = [line for line in runs.kept_section(REPORT, READING).splitlines()
-            if not line.startswith(HEADLINE)]
+    # the hand-written reading survives a regeneration, below the results and above the list of
+    # every run and the headline, the page's last line
+    kept = runs.kept_section(REPORT, READING).split(EVERY_RUN)[0].splitlines()
+    kept = [line for line in kept if not line.startswith(HEADLINE)]
     while kept and not kept[-1].strip():
         kept.pop()
-    REPORT.write_text("\n".join(lines + kept + ["", last]) + "\n")
+    REPORT.write_text("\n".join(lines + kept + ["", *every_run_lines(), "", last]) + "\n")
     return last
+
+
+def every_run_lines() -> list[str]:
+    """Each run of the report, finished or not: its final evaluation, its upper step's terms
+    (summary over its own iterations) and its time; a reused run says where it was made."""
+    lines = [EVERY_RUN.strip(), "",
+             "The final evaluation of each run (deterministic policy), the norms of its upper "
+             "step averaged over its iterations, the share of its steps the bound cut, and its "
+             "time (the sum of its iterations').", "",
+             "| row | env | seed | return | GT reward | GT cost return | violation rate | "
+             "direct term (phi) | lambda path (phi) | bound binds | time (s) | made by |",
+             "| --- |" + " --- |" * 11]
+    pending = []
+    runs_of = ([(row, env, ROWS[row][0], seed, ROWS[row][1])
+                for row in ROWS for env in ENVS for seed in SEEDS]
+               + [(row, env, "cb-rlhf", seed, BOUNDS[row])
+                  for row in BOUNDS for env in ENVS for seed in TUNING_SEEDS]
+               + [(f"rollout-{w}w", "HalfCheetah", "cb-rlhf", seed, ROLLOUT)
+                  for w, seed in ROLLOUT_RUNS])
+    for row, env, algorithm, seed, own in runs_of:
+        path = run_path(row, env, algorithm, seed)
+        h = runs.finished(path, PRESET, env, algorithm, COMMON + own)
+        if not h:
+            pending.append(f"{row}/{path.name}")
+            continue
+        c, m = summary([h]), h[-1]
+        made = (f"`{path.resolve().relative_to(OUT.parent)}`" if path.is_symlink()
+                else "this benchmark")
+        lines.append(
+            f"| {row} | {env} | {seed} | {m['eval/return']:.1f} | {m['eval/reward_return']:.1f} "
+            f"| {m['eval/cost_return']:.2f} | {m['eval/violation_rate']:.2f} | "
+            + " | ".join(f"{c[k]:{f}}" if k in c else "-"  # a Bradley-Terry step has none
+                         for k, f in (("direct", ".3g"), ("path", ".3g"), ("bound_binds", ".2f")))
+            + f" | {sum(x.get('time/iteration_s', 0.0) for x in h):.0f} | {made} |")
+    if pending:
+        lines += ["", f"Not finished yet ({len(pending)}): " + ", ".join(pending) + "."]
+    return lines
 
 
 def rollout_history(workers: int, seed: int) -> list[dict]:
