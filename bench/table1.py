@@ -200,6 +200,47 @@ def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:
             f"{by_algo};"]
 
 
+# a run's time, piece by piece: the keys each iteration logs (cbrlhf_core/trainer.py), the
+# rest of an iteration being its evaluation
+TIME_PIECES = (("time/inner_s", "inner loop (SAC)"), ("time/feedback_s", "labels"),
+               ("time/upper_s", "upper step"))
+
+
+def time_split(finals: dict, out: Path, columns: list[str], seconds: float,
+               concurrency: int) -> list[str]:
+    """Where the grid's time went: per algorithm the median run's time piece by piece, and the
+    share of the sweep's wall time that no run's iterations account for (starting runs, the
+    cluster, idle cores)."""
+    pieces: dict[str, list[list[float]]] = {}
+    own = 0.0
+    for (algo, env), by_seed in finals.items():
+        for seed in by_seed:
+            path = out / run_name(env, algo, seed)
+            history = run_history(path)
+            total = sum(m.get("time/iteration_s", 0.0) for m in history)
+            parts = [sum(m.get(key, 0.0) for m in history) for key, _ in TIME_PIECES]
+            pieces.setdefault(algo, []).append([*parts, total - sum(parts), total])
+            own += 0.0 if path.is_symlink() else total
+    if not pieces:
+        return []
+    names = [name for _, name in TIME_PIECES] + ["evaluation and the rest", "run"]
+    lines = ["", "Where a run's time goes (the median run of each row, seconds):", "",
+             "| row | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+    for algo in columns:
+        if algo in pieces:
+            medians = np.median(np.array(pieces[algo]), axis=0)
+            lines.append(f"| {NAMES.get(algo, algo)} | " + " | ".join(f"{v:,.0f}" for v in medians)
+                         + " |")
+    if seconds > 0:
+        busy = own / concurrency
+        lines += ["", f"The sweep's own runs account for {busy / 3600:.2f} h of its "
+                  f"{seconds / 3600:.2f} h wall time at {concurrency} at a time; the other "
+                  f"{max(0.0, seconds - busy) / 3600:.2f} h went to starting runs and the "
+                  "cluster, to runs interrupted before their last checkpoint, and to cores "
+                  "left idle at the grid's end."]
+    return lines
+
+
 # the final evaluation's two policies: the mean action (the headline, fixed before the sweep
 # ran) and the sampled policy, which is how the paper evaluates (its section 7)
 POLICIES = {"eval": "deterministic policy (the mean action)",
@@ -298,7 +339,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         *run_times(finals, out, columns),
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(run_commits(sweep, out)) or 'unrecorded'}, the report was built at {commit}, "
-        f"{time.strftime('%Y-%m-%d')}.", "",
+        f"{time.strftime('%Y-%m-%d')}.",
+        *time_split(finals, out, columns, seconds, sweep.concurrency), "",
         "## Final return / violation rate", "",
         f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "
         "below; in bold each task's highest return and lowest violation rate among the "

@@ -58,7 +58,8 @@ def _write_run(out: Path, env: str, algo: str, seed: int, ret: float, viol: floa
                       "eval/return": ret * k / 2, "eval/violation_rate": viol,
                       "eval/reward_return": ret * k / 2 + 1, "eval/cost_return": 1.0,
                       "diag/acc_y_r": 0.5 + 0.1 * k, "lagrange/lambda": 0.1 * k,
-                      "time/iteration_s": 10.0 * k + seed})
+                      "time/iteration_s": 10.0 * k + seed, "time/inner_s": 6.0 * k,
+                      "time/upper_s": 1.0 * k})
         if sampled_viol is not None:  # the sampled policy: 3 lower return
             lines[-1].update({"eval_sampled/return": ret * k / 2 - 3,
                               "eval_sampled/violation_rate": sampled_viol,
@@ -103,6 +104,11 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     # a run's time: iterations of 10 and 20 s, plus its seed (0 or 1)
     assert "median 31 s, 30-32 s over the 20 finished runs; median by algorithm: PEBBLE 31 s" \
         in text
+    # a run piece by piece: 6 + 12 s of inner loop, 1 + 2 of upper step, no labelling time
+    # logged, the rest of its 30 or 32 s evaluation; 20 runs of ~31 s at two at a time leave
+    # most of the hour unaccounted
+    assert "| CB-RLHF | 18 | 0 | 3 | 10 | 31 |" in text
+    assert f"account for {20 * 31 / 2 / 3600:.2f} h of its 1.00 h wall time" in text
     # Swimmer CB-RLHF: returns 20, 21 -> mean 20.5, std 0.71, t-interval [14, 27]; its
     # violation rate is the lowest of the label learners' (bold), PARL's return the highest
     assert "20.5 ± 0.7 [14, 27] / **0.10 ± 0.00 [0.10, 0.10]**" in text
