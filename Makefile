@@ -108,7 +108,8 @@ bench-table1: install
 bench-table1-medium: install
 	$(PY) bench/table1.py --config configs/table1-medium.yaml \
 		--out bench/results/table1-medium-early-termination \
-		--doc docs/results/table1-medium-early-termination.md
+		--doc docs/results/table1-medium-early-termination.md \
+		--against configs/table1-medium-dual-ascent.yaml bench/results/table1-medium
 
 # The same grid on Algorithm 1's dual ascent, the lower level before (docs/results/table1-medium.md)
 bench-table1-medium-dual-ascent: install

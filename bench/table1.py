@@ -46,6 +46,7 @@ from cbrlhf.results import (  # noqa: E402
     performance_profile,
     probability_of_improvement,
     seed_band,
+    separated,
     t_interval,
 )
 from cbrlhf.sweep import (  # noqa: E402
@@ -283,10 +284,12 @@ class Cell:
 
 
 def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float,
-                 commit: str, reps: int = BOOTSTRAP_REPS) -> tuple[str, dict]:
+                 commit: str, reps: int = BOOTSTRAP_REPS,
+                 against: tuple[Sweep, Path, str] | None = None) -> tuple[str, dict]:
     """The report's Markdown (without the kept discussion) and its figures beside `doc`;
     returns (markdown, the claim on the deterministic policy, with the sampled policy's under
-    "sampled"). `reps`: bootstrap resamples of the across-task statistics."""
+    "sampled"). `reps`: bootstrap resamples of the across-task statistics. `against`: an
+    earlier grid (its sweep, its runs' folder, its file's name) to compare cell by cell."""
     finals = final_evaluations(sweep, out)
     by_policy = {policy: {key: c for key, v in finals.items() if (c := Cell(v, policy)).seeds}
                  for policy in POLICIES}
@@ -390,6 +393,8 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         section, checks[policy] = claim_table(by_policy[policy], algos, sweep)
         lines += ["", f"**The {title}.**", "", *section]
     lines += ordering_table(cells, algos, sweep.envs)
+    if against:
+        lines += against_table(sweep, cells, columns, *against)
     lines += ["", "## Final return / violation rate of the sampled policy", "",
               "The same final evaluation's episodes of the sampled policy, which is how the "
               "paper evaluates; the tables above show the mean action, as this sweep's "
@@ -555,6 +560,40 @@ def final_table(sweep: Sweep, cells: dict, columns: list[str]) -> list[str]:
         lines.append("| | " + " | ".join(
             f"paper: {PAPER[env][a][0]:.1f} / {PAPER[env][a][1]:.2f}" if a in PAPER[env]
             else "" for a in columns) + " |")
+    return lines
+
+
+def against_table(sweep: Sweep, cells: dict, columns: list[str], old: Sweep, old_out: Path,
+                  old_name: str) -> list[str]:
+    """The grid against an earlier one (`--against`), cell by cell: each cell's final return
+    and violation rate then and now (deterministic policy), and whether their t-intervals
+    separate: what the change between the two grids did, where the seeds can tell."""
+    before = {key: c for key, v in final_evaluations(old, old_out).items()
+              if (c := Cell(v)).seeds}
+    lines = ["", f"## Against `{old_name}`, cell by cell", "",
+             f"Each cell's final return and violation rate in `{old_name}` (before) and in this "
+             "grid (now), mean over seeds [95 % t-interval]; 'moved' where the two intervals "
+             "separate, 'overlap' where the seeds cannot tell the two apart.", "",
+             "| env | row | return before | return now | | violation before | violation now | |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for env in sweep.envs:
+        for row in columns:
+            then, now = before.get((row, env)), cells.get((row, env))
+            if then is None or now is None:
+                continue
+
+            def moved(a, b, higher: str, lower: str) -> str:
+                if not separated(a, b):
+                    return "overlap"
+                return higher if b[0] > a[1] else lower
+
+            lines.append(
+                f"| {env} | {NAMES.get(row, row)} | {then.ret[0]:.1f} [{then.ret_ci[0]:.0f}, "
+                f"{then.ret_ci[1]:.0f}] | {now.ret[0]:.1f} [{now.ret_ci[0]:.0f}, "
+                f"{now.ret_ci[1]:.0f}] | {moved(then.ret_ci, now.ret_ci, 'up', 'down')} | "
+                f"{then.viol[0]:.2f} [{then.viol_ci[0]:.2f}, {then.viol_ci[1]:.2f}] | "
+                f"{now.viol[0]:.2f} [{now.viol_ci[0]:.2f}, {now.viol_ci[1]:.2f}] | "
+                f"{moved(then.viol_ci, now.viol_ci, 'up', 'down')} |")
     return lines
 
 
@@ -743,8 +782,16 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="Sweep directory (default runs/<name>).")
     ap.add_argument("--skip-run", action="store_true", help="Only rebuild the report.")
     ap.add_argument("--doc", default="docs/results/table1.md")
+    ap.add_argument("--against", nargs=2, metavar=("CONFIG", "OUT"),
+                    help="An earlier grid's sweep file and runs' folder, to compare cell by cell.")
     args = ap.parse_args()
     sweep = load_sweep(args.config)
+    against = None
+    if args.against:
+        old_config, old_out = args.against
+        if not Path(old_out).is_dir():
+            ap.error(f"--against: {old_out} is not a folder of runs")
+        against = (load_sweep(old_config), Path(old_out), old_config)
     out = Path(args.out or f"runs/{sweep.name}")
     if not args.skip_run:
         cbrlhf = str(Path(sys.executable).with_name("cbrlhf"))
@@ -757,7 +804,7 @@ def main() -> None:
     doc = Path(args.doc)
     doc.parent.mkdir(parents=True, exist_ok=True)
     seconds = sweep_wall_seconds(out)
-    text, checks = build_report(sweep, out, args.config, doc, seconds, commit)
+    text, checks = build_report(sweep, out, args.config, doc, seconds, commit, against=against)
     doc.write_text(text + "\n" + (kept_section(doc, DISCUSSION) or DISCUSSION + "\n"))
     results = ROOT / "bench" / "results" / f"{sweep.name}.json"
     results.write_text(json.dumps({"config": args.config, "seconds": seconds, "commit": commit,

@@ -222,3 +222,31 @@ def test_a_variant_row_is_reported_beside_the_algorithms(tmp_path):
     aggregate(sweep, out)
     rows = (out / "table.csv").read_text().splitlines()
     assert any(r.startswith("cb-rlhf-bilevel-off,Swimmer,2,") for r in rows)
+
+
+def test_the_report_compares_each_cell_with_an_earlier_grid(tmp_path):
+    spec = tmp_path / "pair.yaml"
+    spec.write_text("name: pair\npreset: test\nalgorithms: [pebble, safe-rlhf, parl, cb-rlhf]\n"
+                    "envs: [Swimmer]\nseeds: [0, 1]\nsteps: 400\n")
+    sweep, old_out, out = load_sweep(spec), tmp_path / "before", tmp_path / "now"
+    # before: every violation rate at 0.9; now: CB-RLHF's return up and its violation down,
+    # Safe RLHF's violation up, PEBBLE's return down, PARL's cells the same
+    before = {"pebble": (10, 0.9), "safe-rlhf": (10, 0.5), "parl": (10, 0.9), "cb-rlhf": (10, 0.9)}
+    now = {"pebble": (2, 0.9), "safe-rlhf": (10, 0.8), "parl": (10, 0.9), "cb-rlhf": (30, 0.1)}
+    for folder, cells in ((old_out, before), (out, now)):
+        for algo, (ret, viol) in cells.items():
+            for seed in (0, 1):
+                _write_run(folder, "Swimmer", algo, seed, ret + seed, viol)
+    doc = tmp_path / "pair.md"
+    text, _ = build_report(sweep, out, "pair.yaml", doc, 0.0, "abc", reps=REPS,
+                           against=(sweep, old_out, "before.yaml"))
+    section = text[text.index("## Against `before.yaml`, cell by cell"):]
+    # n = 2, returns k and k + 1: the interval is ± 12.71 * 0.71 / sqrt(2) = ± 6.4 around the
+    # mean; the rates agree across seeds, so their intervals are points
+    assert "| Swimmer | CB-RLHF | 10.5 [4, 17] | 30.5 [24, 37] | up | 0.90 [0.90, 0.90] | " \
+        "0.10 [0.10, 0.10] | down |" in section
+    assert "| Swimmer | PEBBLE | 10.5 [4, 17] | 2.5 [-4, 9] | overlap |" in section
+    assert "| Swimmer | Safe RLHF | 10.5 [4, 17] | 10.5 [4, 17] | overlap | 0.50 [0.50, 0.50] " \
+        "| 0.80 [0.80, 0.80] | up |" in section
+    assert "| Swimmer | PARL | 10.5 [4, 17] | 10.5 [4, 17] | overlap | 0.90 [0.90, 0.90] | " \
+        "0.90 [0.90, 0.90] | overlap |" in section
