@@ -35,6 +35,7 @@ import runs  # bench/runs.py
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from cbrlhf.results import SPREAD, mean_std, separated, t_interval  # noqa: E402
+from cbrlhf.sweep import run_seconds  # noqa: E402
 
 PRESET = "medium"
 ENVS = ("HalfCheetah", "Swimmer")
@@ -295,35 +296,34 @@ def every_run_lines() -> list[str]:
     lines = [EVERY_RUN.strip(), "",
              "The final evaluation of each run (deterministic policy), the norms of its upper "
              "step averaged over its iterations, the share of its steps the bound cut, and its "
-             "time (the sum of its iterations').", "",
+             "time (the sum of its iterations'); a reused run names where it was made.", "",
              "| row | env | seed | return | GT reward | GT cost return | violation rate | "
-             "direct term (phi) | lambda path (phi) | bound binds | time (s) | made by |",
+             "direct term (phi) | lambda path (phi) | bound binds | time (s) | where it was made |",
              "| --- |" + " --- |" * 11]
     pending = []
-    runs_of = ([(row, env, ROWS[row][0], seed, ROWS[row][1])
-                for row in ROWS for env in ENVS for seed in SEEDS]
-               + [(row, env, "cb-rlhf", seed, BOUNDS[row])
-                  for row in BOUNDS for env in ENVS for seed in TUNING_SEEDS]
-               + [(f"rollout-{w}w", "HalfCheetah", "cb-rlhf", seed, ROLLOUT)
-                  for w, seed in ROLLOUT_RUNS])
-    for row, env, algorithm, seed, own in runs_of:
-        path = run_path(row, env, algorithm, seed)
-        h = runs.finished(path, PRESET, env, algorithm, COMMON + own)
-        if not h:
-            pending.append(f"{row}/{path.name}")
-            continue
-        c, m = summary([h]), h[-1]
-        made = (f"`{path.resolve().relative_to(OUT.parent)}`" if path.is_symlink()
-                else "this benchmark")
-        lines.append(
-            f"| {row} | {env} | {seed} | {m['eval/return']:.1f} | {m['eval/reward_return']:.1f} "
-            f"| {m['eval/cost_return']:.2f} | {m['eval/violation_rate']:.2f} | "
-            + " | ".join(f"{c[k]:{f}}" if k in c else "-"  # a Bradley-Terry step has none
-                         for k, f in (("direct", ".3g"), ("path", ".3g"), ("bound_binds", ".2f")))
-            + f" | {sum(x.get('time/iteration_s', 0.0) for x in h):.0f} | {made} |")
+    for phase in PHASES:
+        for row, env, algorithm, seed, own in phase_runs(phase):
+            path = run_path(row, env, algorithm, seed)
+            if not (h := runs.finished(path, PRESET, env, algorithm, COMMON + own)):
+                pending.append(f"{row}/{path.name}")
+            else:
+                lines.append(run_line(row, env, seed, path, h))
     if pending:
         lines += ["", f"Not finished yet ({len(pending)}): " + ", ".join(pending) + "."]
     return lines
+
+
+def run_line(row: str, env: str, seed: int, path: Path, h: list[dict]) -> str:
+    """One finished run's line of every_run_lines."""
+    c, m = summary([h]), h[-1]
+    source = path.resolve()
+    made = ("this benchmark" if not path.is_symlink() else
+            f"`{source.relative_to(OUT.parent) if source.is_relative_to(OUT.parent) else source}`")
+    return (f"| {row} | {env} | {seed} | {m['eval/return']:.1f} | {m['eval/reward_return']:.1f} "
+            f"| {m['eval/cost_return']:.2f} | {m['eval/violation_rate']:.2f} | "
+            + " | ".join(f"{c[k]:{f}}" if k in c else "-"  # a Bradley-Terry step has none
+                         for k, f in (("direct", ".3g"), ("path", ".3g"), ("bound_binds", ".2f")))
+            + f" | {run_seconds(h):.0f} | {made} |")
 
 
 def rollout_history(workers: int, seed: int) -> list[dict]:
@@ -348,7 +348,7 @@ def rollout_lines() -> list[str]:
     hs = [h for w, s in ROLLOUT_RUNS if w == 2 and (h := rollout_history(w, s))]
     if hs:
         c = summary(hs)
-        wall = np.median([sum(m["time/iteration_s"] for m in h) for h in hs])
+        wall = np.median([run_seconds(h) for h in hs])
         lines.append(f"- 2 workers: {c['seeds']} seeds, return {fmt(c['return'], c['seeds'])}, "
                      f"GT cost {fmt(c['cost'], c['seeds'])}, violation "
                      f"{fmt(c['violation'], c['seeds'])}; {wall / 3600:.2f} h "
@@ -378,19 +378,28 @@ def main() -> None:
         raise SystemExit(f"bilevel.py: error: {e}") from None
 
 
+PHASES = ("bound", "ablation", "rollout")
+
+
+def phase_runs(phase: str) -> list[tuple[str, str, str, int, list[str]]]:
+    """The runs of one phase, in the order they run: (row, env, algorithm, seed, the row's
+    own overrides)."""
+    if phase == "rollout":
+        return [(f"rollout-{w}w", "HalfCheetah", "cb-rlhf", s, ROLLOUT) for w, s in ROLLOUT_RUNS]
+    if phase == "bound":
+        return [(r, e, "cb-rlhf", s, BOUNDS[r]) for s in TUNING_SEEDS for r in BOUNDS
+                for e in ENVS]
+    return [(r, e, ROWS[r][0], s, ROWS[r][1]) for s in SEEDS for e in ENVS for r in ROWS]
+
+
 def phase_jobs(phase: str) -> list:
     """The runs of one phase, each a call that trains (or resumes, skips or links) one."""
     if phase == "rollout":
         return [lambda s=s, w=w: rollout_run(s, w) for w, s in ROLLOUT_RUNS]
-    if phase == "bound":
-        return [lambda r=r, e=e, s=s: runs.train(run_path(r, e, "cb-rlhf", s), PRESET, e,
-                                                "cb-rlhf", s, COMMON + BOUNDS[r],
-                                                reuse=lower_level.LEARNED_RUNS)
-                for s in TUNING_SEEDS for r in BOUNDS for e in ENVS]
-    return [lambda r=r, e=e, s=s: runs.train(run_path(r, e, ROWS[r][0], s), PRESET, e,
-                                            ROWS[r][0], s, COMMON + ROWS[r][1],
-                                            reuse=lower_level.LEARNED_RUNS)
-            for s in SEEDS for e in ENVS for r in ROWS]
+    return [lambda r=r, e=e, a=a, s=s, own=own: runs.train(
+                run_path(r, e, a, s), PRESET, e, a, s, COMMON + own,
+                reuse=lower_level.LEARNED_RUNS)
+            for r, e, a, s, own in phase_runs(phase)]
 
 
 def _main() -> None:
@@ -402,7 +411,7 @@ def _main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
-    chosen = [p for p in ("bound", "ablation", "rollout") if getattr(args, p)]
+    chosen = [p for p in PHASES if getattr(args, p)]
     if not args.report_only:
         if why := lower_level.learned_cost_unready():
             parser.error(f"the ablation runs on the lower level chosen on the tuning seeds: {why}")
@@ -410,7 +419,7 @@ def _main() -> None:
             parser.error(f"the ablation runs on the bound chosen on the tuning seeds: {why}")
         # without a flag, every phase in turn; the ablation and the rollout runs only once the
         # bound chosen is the default
-        for phase in chosen or ("bound", "ablation", "rollout"):
+        for phase in chosen or PHASES:
             if phase != "bound" and (why := ablation_unready()):
                 print(f"the {phase} runs wait: {why}", flush=True)
                 break

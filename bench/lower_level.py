@@ -44,6 +44,7 @@ from runs import train as train_run
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from cbrlhf.results import mean_std, seed_band  # noqa: E402
+from cbrlhf.sweep import run_seconds  # noqa: E402
 from cbrlhf_core.reporting import clipped_band  # noqa: E402
 
 PRESET = "medium"
@@ -205,7 +206,7 @@ def cell(runs: list[list[dict]]) -> dict[str, tuple[float, float]]:
     out = {}
     for name, key in keys.items():
         out[name] = mean_std([r[-1][key] for r in runs])
-    wall = np.array([sum(m["time/iteration_s"] for m in r) for r in runs], float)
+    wall = np.array([run_seconds(r) for r in runs], float)
     out["wall_s"] = (float(np.median(wall)), 0.0)
     return out
 
@@ -323,7 +324,7 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                     m = r[-1]
                     lines.append(f"| {variant} | {env} s{seed} | {m['eval/violation_rate']:.2f} "
                                  f"| {m['eval/cost_return']:.2f} | {m['eval/reward_return']:.0f} "
-                                 f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
+                                 f"| {run_seconds(r):.0f} |")
     for variant in LEARNED_VARIANTS:
         for env in LEARNED_COST_ENVS:
             for seed in LEARNED_SCREEN_SEEDS:
@@ -332,7 +333,7 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                     lines.append(f"| {variant} | {env}-{LEARNED_COST[0]} s{seed} | "
                                  f"{m['eval/violation_rate']:.2f} | {m['eval/cost_return']:.2f} "
                                  f"| {m['eval/reward_return']:.0f} "
-                                 f"| {sum(x['time/iteration_s'] for x in r):.0f} |")
+                                 f"| {run_seconds(r):.0f} |")
     doc.write_text("\n".join(lines) + "\n" + kept_section(doc, READING))
     return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best or 'none'})"
 
@@ -448,7 +449,7 @@ def reported_report(out: Path, doc: Path) -> str:
     for env in ENVS:
         for variant in REPORTED_VARIANTS:
             runs = [r for s_ in seeds if (r := finished(out, variant, env, s_))]
-            walls[variant] += [sum(m["time/iteration_s"] for m in r) for r in runs]
+            walls[variant] += [run_seconds(r) for r in runs]
             if not runs:
                 lines.append(f"| {env} | {variant} | 0 | - | - | - | - | - | - |")
                 continue
@@ -530,7 +531,7 @@ def reported_report(out: Path, doc: Path) -> str:
                             f"| {variant} | {env}-{algorithm} s{seed} | "
                             f"{m['eval/violation_rate']:.2f} | {m['eval/cost_return']:.2f} | "
                             f"{m['eval/reward_return']:.0f} | "
-                            f"{sum(x['time/iteration_s'] for x in r):.0f} |")
+                            f"{run_seconds(r):.0f} |")
     last = f"lower_level_tasks_held={held_count}/{len(ENVS)}"
     lines += ["", last]
     # the hand-written reading below the last line survives a regeneration

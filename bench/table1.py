@@ -46,7 +46,6 @@ from cbrlhf.results import (  # noqa: E402
     performance_profile,
     probability_of_improvement,
     seed_band,
-    separated,
     t_interval,
 )
 from cbrlhf.sweep import (  # noqa: E402
@@ -57,6 +56,7 @@ from cbrlhf.sweep import (  # noqa: E402
     final_evaluations,
     load_sweep,
     run_history,
+    run_seconds,
     sweep_commits,
     sweep_processors,
     sweep_wall_seconds,
@@ -142,14 +142,19 @@ def reused_runs(sweep: Sweep, out: Path) -> list[Path]:
             if (out / cell_name(row, cfg)).is_symlink()]
 
 
+def own_runs(sweep: Sweep, out: Path) -> list[Path]:
+    """The cells the sweep runs itself, finished or not: all but the reused ones."""
+    reused = set(reused_runs(sweep, out))
+    return [path for row, cfg in sweep.cells()
+            if (path := out / cell_name(row, cfg)) not in reused]
+
+
 def wall_time_line(sweep: Sweep, out: Path, seconds: float) -> str:
     """The sweep's measured wall time, and the rates of the runs it made itself in it."""
     if seconds <= 0:
         return "- wall time of the sweep: not recorded (no sessions.log);"
-    reused = set(reused_runs(sweep, out))
-    own = [path for row, cfg in sweep.cells()
-           if (path := out / cell_name(row, cfg)) not in reused]
-    done = sum(not (out / run_name(env, row, seed)).is_symlink()
+    own = own_runs(sweep, out)
+    done = sum(out / run_name(env, row, seed) in own
                for (row, env), by_seed in final_evaluations(sweep, out).items()
                for seed in by_seed)
     steps = sum(h[-1]["env_steps"] for path in own if (h := run_history(path)))
@@ -168,15 +173,16 @@ def reused_line(sweep: Sweep, out: Path, runs_done: int, seconds: float) -> list
     folders = {link.resolve().parent for link in links}
     shown = sorted(f"`{f.relative_to(ROOT) if f.is_relative_to(ROOT) else f}`" for f in folders)
     # what they took where they ran: the sum of their iterations' times
-    hours = sum(m.get("time/iteration_s", 0.0) for link in links for m in run_history(link)) / 3600
+    hours = sum(run_seconds(run_history(link)) for link in links) / 3600
     return [f"- {len(links)} of the {runs_done} runs were made by other benchmarks with the "
             "same settings and are reused, not run again (one config, one run: "
             f"{', '.join(shown)}); the sweep's wall time leaves them out. They took "
             f"{hours:.2f} h of run time where they ran, {hours / sweep.concurrency:.2f} h at "
             f"{sweep.concurrency} at a time, to add for the grid's whole time;",
-            f"- the whole grid: {seconds / 3600 + hours / sweep.concurrency:.2f} h on this "
-            f"machine ({seconds / 3600:.2f} h of the sweep's wall time and "
-            f"{hours / sweep.concurrency:.2f} h of the reused runs');"]
+            *([f"- the whole grid: about {seconds / 3600 + hours / sweep.concurrency:.2f} h "
+               f"({seconds / 3600:.2f} h of the sweep's measured wall time and "
+               f"{hours / sweep.concurrency:.2f} h of the reused runs' run time at "
+               f"{sweep.concurrency} at a time, without their start-up);"] if seconds > 0 else [])]
 
 
 def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:
@@ -188,8 +194,7 @@ def run_times(finals: dict, out: Path, columns: list[str]) -> list[str]:
     for (algo, env), by_seed in finals.items():
         for seed in by_seed:
             history = run_history(out / run_name(env, algo, seed))
-            seconds.setdefault(algo, []).append(
-                sum(m.get("time/iteration_s", 0.0) for m in history))
+            seconds.setdefault(algo, []).append(run_seconds(history))
     every = [t for ts in seconds.values() for t in ts]
     if not every or not any(every):
         return []
@@ -207,25 +212,23 @@ TIME_PIECES = (("time/inner_s", "inner loop (SAC)"), ("time/feedback_s", "labels
                ("time/upper_s", "upper step"))
 
 
-def time_split(finals: dict, out: Path, columns: list[str], seconds: float,
+def time_split(sweep: Sweep, finals: dict, out: Path, columns: list[str], seconds: float,
                concurrency: int) -> list[str]:
     """Where the grid's time went: per algorithm the median run's time piece by piece, and the
     share of the sweep's wall time that no run's iterations account for (starting runs, the
     cluster, idle cores)."""
     pieces: dict[str, list[list[float]]] = {}
-    own = 0.0
     for (algo, env), by_seed in finals.items():
         for seed in by_seed:
-            path = out / run_name(env, algo, seed)
-            history = run_history(path)
-            total = sum(m.get("time/iteration_s", 0.0) for m in history)
+            history = run_history(out / run_name(env, algo, seed))
+            total = run_seconds(history)
             parts = [sum(m.get(key, 0.0) for m in history) for key, _ in TIME_PIECES]
             pieces.setdefault(algo, []).append([*parts, total - sum(parts), total])
-            own += 0.0 if path.is_symlink() else total
     if not pieces:
         return []
     names = [name for _, name in TIME_PIECES] + ["evaluation and the rest", "run"]
-    lines = ["", "Where a run's time goes (the median run of each row, seconds):", "",
+    lines = ["", "Where a run's time goes (seconds; each column the median over the row's "
+             "finished runs, so the pieces need not add up to the run):", "",
              "| row | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
     for algo in columns:
         if algo in pieces:
@@ -233,7 +236,8 @@ def time_split(finals: dict, out: Path, columns: list[str], seconds: float,
             lines.append(f"| {NAMES.get(algo, algo)} | " + " | ".join(f"{v:,.0f}" for v in medians)
                          + " |")
     if seconds > 0:
-        busy = own / concurrency
+        # every run the sweep ran itself, finished or not
+        busy = sum(run_seconds(run_history(path)) for path in own_runs(sweep, out)) / concurrency
         lines += ["", f"The sweep's own runs account for {busy / 3600:.2f} h of its "
                   f"{seconds / 3600:.2f} h wall time at {concurrency} at a time; the other "
                   f"{max(0.0, seconds - busy) / 3600:.2f} h went to starting runs and the "
@@ -343,7 +347,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(run_commits(sweep, out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.",
-        *time_split(finals, out, columns, seconds, sweep.concurrency), "",
+        *time_split(sweep, finals, out, columns, seconds, sweep.concurrency), "",
         "## Final return / violation rate", "",
         f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "
         "below; in bold each task's highest return and lowest violation rate among the "
@@ -563,6 +567,14 @@ def final_table(sweep: Sweep, cells: dict, columns: list[str]) -> list[str]:
     return lines
 
 
+def moved(before: tuple[float, float], now: tuple[float, float], comparable: bool) -> str:
+    """Where the interval `now` lies against `before`: "up", "down", "overlap", or "-" where
+    the cells are not `comparable` (a cell of one seed has no interval)."""
+    if not comparable:
+        return "-"
+    return {"above": "up", "below": "down"}.get(separation(now, before), "overlap")
+
+
 def against_table(sweep: Sweep, cells: dict, columns: list[str], old: Sweep, old_out: Path,
                   old_name: str) -> list[str]:
     """The grid against an earlier one (`--against`), cell by cell: each cell's final return
@@ -572,8 +584,11 @@ def against_table(sweep: Sweep, cells: dict, columns: list[str], old: Sweep, old
               if (c := Cell(v)).seeds}
     lines = ["", f"## Against `{old_name}`, cell by cell", "",
              f"Each cell's final return and violation rate in `{old_name}` (before) and in this "
-             "grid (now), mean over seeds [95 % t-interval]; 'moved' where the two intervals "
-             "separate, 'overlap' where the seeds cannot tell the two apart.", "",
+             "grid (now), mean over seeds [95 % t-interval]; 'up' or 'down' where the two "
+             "intervals separate (now above or below before: a violation rate up is worse), "
+             "'overlap' where they do not. Seeds that agree give a point interval, and two "
+             "points separate wherever they differ; a cell with one seed is not compared "
+             "('-').", "",
              "| env | row | return before | return now | | violation before | violation now | |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for env in sweep.envs:
@@ -581,19 +596,14 @@ def against_table(sweep: Sweep, cells: dict, columns: list[str], old: Sweep, old
             then, now = before.get((row, env)), cells.get((row, env))
             if then is None or now is None:
                 continue
-
-            def moved(a, b, higher: str, lower: str) -> str:
-                if not separated(a, b):
-                    return "overlap"
-                return higher if b[0] > a[1] else lower
-
+            both = len(then.seeds) > 1 and len(now.seeds) > 1
             lines.append(
                 f"| {env} | {NAMES.get(row, row)} | {then.ret[0]:.1f} [{then.ret_ci[0]:.0f}, "
                 f"{then.ret_ci[1]:.0f}] | {now.ret[0]:.1f} [{now.ret_ci[0]:.0f}, "
-                f"{now.ret_ci[1]:.0f}] | {moved(then.ret_ci, now.ret_ci, 'up', 'down')} | "
+                f"{now.ret_ci[1]:.0f}] | {moved(then.ret_ci, now.ret_ci, both)} | "
                 f"{then.viol[0]:.2f} [{then.viol_ci[0]:.2f}, {then.viol_ci[1]:.2f}] | "
                 f"{now.viol[0]:.2f} [{now.viol_ci[0]:.2f}, {now.viol_ci[1]:.2f}] | "
-                f"{moved(then.viol_ci, now.viol_ci, 'up', 'down')} |")
+                f"{moved(then.viol_ci, now.viol_ci, both)} |")
     return lines
 
 

@@ -446,6 +446,12 @@ def run_history(run_dir: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
 
 
+def run_seconds(history: list[dict]) -> float:
+    """How long a run took: the sum of its iterations' logged times (without the work an
+    interruption lost, or the time its process took to start)."""
+    return sum(m.get("time/iteration_s", 0.0) for m in history)
+
+
 def aggregate(sweep: Sweep, out_dir: Path) -> dict:
     """table.md and table.csv (the final evaluation of the finished runs: mean ± sample std
     over seeds, 95 % t-intervals, services/results.py) and table.png (their curves)."""

@@ -117,9 +117,11 @@ def test_each_env_says_whether_cb_rlhf_and_its_ablation_separate_and_which_is_be
         f"\nbilevel_terms_matter_envs={matter}", bilevel.READING + "\nwhy\n\n"
         f"bilevel_terms_matter_envs={matter}"))
     bilevel.report()
+    # the reading now sits above the list of every run: made once more, nothing doubles
+    bilevel.report()
     again = (tmp_path / "bilevel-ablation.md").read_text()
     assert "## Reading\n\nwhy\n\n## Every run\n" in again
-    assert again.count("## Every run") == 1
+    assert again.count("## Every run") == 1 and again.count("\nwhy\n") == 1
     assert again.endswith(f"\nbilevel_terms_matter_envs={matter}\n")
     # every run listed: its own final evaluation, '-' for the terms a Bradley-Terry step has
     # not, 24 s of time (12 iterations of 2 s), and the runs not made yet by name

@@ -152,7 +152,11 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     metrics.write_text("".join(json.dumps({**m, "time/iteration_s": 1800.0}) + "\n"
                                for m in map(json.loads, metrics.read_text().splitlines())))
     longer, _ = build_report(sweep, out, "tiny.yaml", doc, 3600.0, "abc", reps=REPS)
-    assert "the whole grid: 1.50 h on this machine" in longer
+    assert "the whole grid: about 1.50 h (1.00 h of the sweep's measured wall time" in longer
+    # the reused run's hour is not the sweep's: its own 19 runs of ~31 s still account for
+    # the same share of its wall time
+    assert f"account for {19 * 31 / 2 / 3600:.2f} h of its 1.00 h wall time" in longer
+    assert f"account for {19 * 31 / 2 / 3600:.2f} h of its 1.00 h wall time" in linked
     assert "the runs ran at commit 1234abc, 5678def" in linked
     assert same["held"] == checks["held"] and same["envs"] == checks["envs"]
     # a run still going counts for the throughput, not in the table; its cell is not checked
@@ -227,16 +231,22 @@ def test_a_variant_row_is_reported_beside_the_algorithms(tmp_path):
 def test_the_report_compares_each_cell_with_an_earlier_grid(tmp_path):
     spec = tmp_path / "pair.yaml"
     spec.write_text("name: pair\npreset: test\nalgorithms: [pebble, safe-rlhf, parl, cb-rlhf]\n"
-                    "envs: [Swimmer]\nseeds: [0, 1]\nsteps: 400\n")
+                    "envs: [Swimmer, Hopper]\nseeds: [0, 1]\nsteps: 400\n")
     sweep, old_out, out = load_sweep(spec), tmp_path / "before", tmp_path / "now"
-    # before: every violation rate at 0.9; now: CB-RLHF's return up and its violation down,
-    # Safe RLHF's violation up, PEBBLE's return down, PARL's cells the same
+    # now against before, on Swimmer: CB-RLHF's return up and its violation down, Safe
+    # RLHF's violation up, PEBBLE's return lower but within its seeds' spread, PARL's the
+    # same; on Hopper PEBBLE's return far lower, and PARL's cell has one seed now
     before = {"pebble": (10, 0.9), "safe-rlhf": (10, 0.5), "parl": (10, 0.9), "cb-rlhf": (10, 0.9)}
-    now = {"pebble": (2, 0.9), "safe-rlhf": (10, 0.8), "parl": (10, 0.9), "cb-rlhf": (30, 0.1)}
-    for folder, cells in ((old_out, before), (out, now)):
-        for algo, (ret, viol) in cells.items():
-            for seed in (0, 1):
-                _write_run(folder, "Swimmer", algo, seed, ret + seed, viol)
+    now = {"Swimmer": {"pebble": (2, 0.9), "safe-rlhf": (10, 0.8), "parl": (10, 0.9),
+                       "cb-rlhf": (30, 0.1)},
+           "Hopper": {"pebble": (-20, 0.9), "safe-rlhf": (10, 0.5), "parl": (10, 0.2),
+                      "cb-rlhf": (10, 0.9)}}
+    for env in ("Swimmer", "Hopper"):
+        for folder, cells in ((old_out, before), (out, now[env])):
+            for algo, (ret, viol) in cells.items():
+                for seed in (0, 1):
+                    if not (folder == out and env == "Hopper" and algo == "parl" and seed):
+                        _write_run(folder, env, algo, seed, ret + seed, viol)
     doc = tmp_path / "pair.md"
     text, _ = build_report(sweep, out, "pair.yaml", doc, 0.0, "abc", reps=REPS,
                            against=(sweep, old_out, "before.yaml"))
@@ -250,3 +260,7 @@ def test_the_report_compares_each_cell_with_an_earlier_grid(tmp_path):
         "| 0.80 [0.80, 0.80] | up |" in section
     assert "| Swimmer | PARL | 10.5 [4, 17] | 10.5 [4, 17] | overlap | 0.90 [0.90, 0.90] | " \
         "0.90 [0.90, 0.90] | overlap |" in section
+    assert "| Hopper | PEBBLE | 10.5 [4, 17] | -19.5 [-26, -13] | down |" in section
+    # one seed has no interval: not compared, however far its violation rate moved
+    assert "| Hopper | PARL | 10.5 [4, 17] | 10.0 [10, 10] | - | 0.90 [0.90, 0.90] | " \
+        "0.20 [0.20, 0.20] | - |" in section
