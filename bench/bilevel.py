@@ -169,6 +169,13 @@ def fmt(v: tuple, seeds: int) -> str:
     return f"{v[0]:.2f} ± {v[1]:.2f} [{v[2]:.2f}, {v[3]:.2f}]"
 
 
+def terms(c: dict) -> str:
+    """A summary's direct term, lambda path and bound-binds cells; '-' where the upper step is
+    a Bradley-Terry fit, which has none."""
+    return " | ".join(f"{c[k]:{f}}" if k in c else "-"
+                      for k, f in (("direct", ".3g"), ("path", ".3g"), ("bound_binds", ".2f")))
+
+
 def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str], dict]:
     lines = [f"### {title}", "", "| env | row | seeds | return | GT reward | GT cost return | "
              "violation rate | norm of the direct term (phi) | norm of the lambda path (phi) | "
@@ -185,9 +192,7 @@ def table(rows: list[str], seeds, title: str, overrides=None) -> tuple[list[str]
             n = c["seeds"]
             lines.append(f"| {env} | {row} | {n} | {fmt(c['return'], n)} | "
                          f"{fmt(c['reward'], n)} | {fmt(c['cost'], n)} | "
-                         f"{fmt(c['violation'], n)} | {c.get('direct', float('nan')):.3g} | "
-                         f"{c.get('path', float('nan')):.3g} | "
-                         f"{c.get('bound_binds', float('nan')):.2f} | {c['upper_s']:.1f} |")
+                         f"{fmt(c['violation'], n)} | {terms(c)} | {c['upper_s']:.1f} |")
     return lines, cells
 
 
@@ -321,9 +326,7 @@ def run_line(row: str, env: str, seed: int, path: Path, h: list[dict]) -> str:
             f"`{source.relative_to(OUT.parent) if source.is_relative_to(OUT.parent) else source}`")
     return (f"| {row} | {env} | {seed} | {m['eval/return']:.1f} | {m['eval/reward_return']:.1f} "
             f"| {m['eval/cost_return']:.2f} | {m['eval/violation_rate']:.2f} | "
-            + " | ".join(f"{c[k]:{f}}" if k in c else "-"  # a Bradley-Terry step has none
-                         for k, f in (("direct", ".3g"), ("path", ".3g"), ("bound_binds", ".2f")))
-            + f" | {run_seconds(h):.0f} | {made} |")
+            f"{terms(c)} | {run_seconds(h):.0f} | {made} |")
 
 
 def rollout_history(workers: int, seed: int) -> list[dict]:
