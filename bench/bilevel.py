@@ -41,8 +41,11 @@ PRESET = "medium"
 ENVS = ("HalfCheetah", "Swimmer")
 SEEDS = (0, 1, 2, 3, 4)
 TUNING_SEEDS = (100, 101, 102)
-# (workers, seed): the three seeds on two workers; the scaling from seed 0 on one worker too
+# (workers, seed): the three seeds on two workers; the scaling from seed 0 on one worker too,
+# for its first SCALING_ITERATIONS only (the time of an iteration is what it measures; the
+# learning of seed 0 is the two-worker run's)
 ROLLOUT_RUNS = ((2, 0), (2, 1), (2, 2), (1, 0))
+SCALING_ITERATIONS = 3
 CLUSTER_WORKERS = 32  # what the scaling is extrapolated to
 OUT = ROOT / "bench/results/bilevel"
 REPORT = ROOT / "docs/results/bilevel-ablation.md"
@@ -78,12 +81,23 @@ def run_path(row: str, env: str, algorithm: str, seed: int) -> Path:
     return OUT / row / f"{env}-{algorithm}-s{seed}"
 
 
+def rollout_overrides(workers: int) -> list[str]:
+    """A rollout run's settings: the one-worker run is cut to SCALING_ITERATIONS."""
+    if workers > 1:
+        return ROLLOUT
+    sys.path.insert(0, str(ROOT))
+    from cbrlhf_core.config import build_config
+
+    per_iter = build_config(PRESET, "HalfCheetah", "cb-rlhf", 0).steps_per_iter
+    return [*ROLLOUT, f"total_steps={SCALING_ITERATIONS * per_iter}"]
+
+
 def rollout_run(seed: int, workers: int) -> str:
     """CB-RLHF with the rollout estimator through `cbrlhf run`: the rollout workers simulate."""
     path = run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", seed)
     return f"({workers} workers) " + runs.train(
-        path, PRESET, "HalfCheetah", "cb-rlhf", seed, COMMON + ROLLOUT, command="run",
-        extra=("--oracle", "--no-clips", "--workers", str(workers)))
+        path, PRESET, "HalfCheetah", "cb-rlhf", seed, COMMON + rollout_overrides(workers),
+        command="run", extra=("--oracle", "--no-clips", "--workers", str(workers)))
 
 
 def cell(row: str, env: str, seeds, overrides: list[str]) -> list[list[dict]]:
@@ -331,7 +345,7 @@ def run_line(row: str, env: str, seed: int, path: Path, h: list[dict]) -> str:
 
 def rollout_history(workers: int, seed: int) -> list[dict]:
     return runs.finished(run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", seed),
-                         PRESET, "HalfCheetah", "cb-rlhf", COMMON + ROLLOUT)
+                         PRESET, "HalfCheetah", "cb-rlhf", COMMON + rollout_overrides(workers))
 
 
 def extrapolated_upper_s(t1: float, t2: float, workers: int) -> tuple[float, float]:
@@ -360,10 +374,13 @@ def rollout_lines() -> list[str]:
         lines.append("- 2 workers: no finished run")
     one, two = rollout_history(1, 0), rollout_history(2, 0)
     if one and two:
-        t1, t2 = (float(np.median([m["time/upper_s"] for m in h])) for h in (one, two))
+        # the same iterations of the same seed on one and on two workers
+        t1, t2 = (float(np.median([m["time/upper_s"] for m in h[:SCALING_ITERATIONS]]))
+                  for h in (one, two))
         serial, cluster = extrapolated_upper_s(t1, t2, CLUSTER_WORKERS)
-        lines += [f"- The upper step, seed 0, median over iterations: {t1:.0f} s on 1 worker, "
-                  f"{t2:.0f} s on 2 (speed-up {t1 / t2:.2f}). Through Amdahl's law, "
+        lines += [f"- The upper step, seed 0, median over its first {SCALING_ITERATIONS} "
+                  f"iterations: {t1:.0f} s on 1 worker, {t2:.0f} s on 2 (speed-up "
+                  f"{t1 / t2:.2f}). Through Amdahl's law, "
                   f"{serial:.0f} s of it does not spread over workers; on "
                   f"{CLUSTER_WORKERS} workers it would take {cluster:.0f} s an iteration. "
                   "This machine has 2 cores for the trainer and the workers together: the "
@@ -388,7 +405,8 @@ def phase_runs(phase: str) -> list[tuple[str, str, str, int, list[str]]]:
     """The runs of one phase, in the order they run: (row, env, algorithm, seed, the row's
     own overrides)."""
     if phase == "rollout":
-        return [(f"rollout-{w}w", "HalfCheetah", "cb-rlhf", s, ROLLOUT) for w, s in ROLLOUT_RUNS]
+        return [(f"rollout-{w}w", "HalfCheetah", "cb-rlhf", s, rollout_overrides(w))
+                for w, s in ROLLOUT_RUNS]
     if phase == "bound":
         return [(r, e, "cb-rlhf", s, BOUNDS[r]) for s in TUNING_SEEDS for r in BOUNDS
                 for e in ENVS]

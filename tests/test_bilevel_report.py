@@ -128,3 +128,28 @@ def test_each_env_says_whether_cb_rlhf_and_its_ablation_separate_and_which_is_be
     assert ("| cb-rlhf-bilevel-off | HalfCheetah | 4 | 0.8 | 6.0 | 5.20 | 1.00 | - | - | - | "
             "24 | this benchmark |") in again
     assert "safe-rlhf/HalfCheetah-safe-rlhf-s0" in again.split("Not finished yet (")[1]
+
+
+def _write_rollout(workers: int, seed: int, upper_s: list[float]) -> None:
+    path = bilevel.run_path(f"rollout-{workers}w", "HalfCheetah", "cb-rlhf", seed)
+    path.mkdir(parents=True)
+    cfg = build_config(bilevel.PRESET, "HalfCheetah", "cb-rlhf", seed,
+                       overrides=bilevel.COMMON + bilevel.rollout_overrides(workers))
+    assert cfg.iterations == len(upper_s)
+    (path / "config.yaml").write_text(config_text(cfg))
+    final = {"eval/violation_rate": 0.0, "eval/return": 1.0, "eval/cost_return": 0.0,
+             "eval/reward_return": 1.0}
+    (path / "metrics.jsonl").write_text("".join(
+        json.dumps({"iteration": k, "time/upper_s": t, "time/iteration_s": t + 1, **final})
+        + "\n" for k, t in enumerate(upper_s, 1)))
+
+
+def test_the_scaling_compares_the_same_first_iterations_on_one_and_two_workers(runs_in):
+    # one worker: the first three iterations only, 300 s each; two workers: the whole run,
+    # 160 s in its first three iterations and 10 s later (the median of all would be 10)
+    _write_rollout(1, 0, [300.0] * bilevel.SCALING_ITERATIONS)
+    _write_rollout(2, 0, [160.0] * bilevel.SCALING_ITERATIONS + [10.0] * 9)
+    text = "\n".join(bilevel.rollout_lines())
+    # t(w) = 20 + 280 / w through 300 and 160
+    assert "300 s on 1 worker, 160 s on 2 (speed-up 1.88)" in text
+    assert "20 s of it does not spread over workers; on 32 workers it would take 29 s" in text
