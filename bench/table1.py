@@ -402,7 +402,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
     lines += ["", "## Final return / violation rate of the sampled policy", "",
               "The same final evaluation's episodes of the sampled policy, which is how the "
               "paper evaluates; the tables above show the mean action, as this sweep's "
-              "headline was fixed before it ran. Mean ± std [95 % bootstrap interval]:", "",
+              "headline was fixed before it ran. Mean ± std [95 % t-interval of the mean]:", "",
               *final_table(sweep, by_policy["eval_sampled"], columns)]
     curves = doc.with_suffix(".png")
     if (out / "table.png").exists():
@@ -589,7 +589,8 @@ def against_table(sweep: Sweep, cells: dict, columns: list[str], old: Sweep, old
              "'overlap' where they do not. Seeds that agree give a point interval, and two "
              "points separate wherever they differ; a cell with one seed is not compared "
              "('-').", "",
-             "| env | row | return before | return now | | violation before | violation now | |",
+             "| env | row | return before | return now | change | violation before | "
+             "violation now | change |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for env in sweep.envs:
         for row in columns:
