@@ -144,9 +144,8 @@ def reused_runs(sweep: Sweep, out: Path) -> list[Path]:
 
 def own_runs(sweep: Sweep, out: Path) -> list[Path]:
     """The cells the sweep runs itself, finished or not: all but the reused ones."""
-    reused = set(reused_runs(sweep, out))
-    return [path for row, cfg in sweep.cells()
-            if (path := out / cell_name(row, cfg)) not in reused]
+    return [out / cell_name(row, cfg) for row, cfg in sweep.cells()
+            if not (out / cell_name(row, cfg)).is_symlink()]
 
 
 def wall_time_line(sweep: Sweep, out: Path, seconds: float) -> str:
@@ -154,7 +153,7 @@ def wall_time_line(sweep: Sweep, out: Path, seconds: float) -> str:
     if seconds <= 0:
         return "- wall time of the sweep: not recorded (no sessions.log);"
     own = own_runs(sweep, out)
-    done = sum(out / run_name(env, row, seed) in own
+    done = sum(not (out / run_name(env, row, seed)).is_symlink()
                for (row, env), by_seed in final_evaluations(sweep, out).items()
                for seed in by_seed)
     steps = sum(h[-1]["env_steps"] for path in own if (h := run_history(path)))
@@ -212,8 +211,8 @@ TIME_PIECES = (("time/inner_s", "inner loop (SAC)"), ("time/feedback_s", "labels
                ("time/upper_s", "upper step"))
 
 
-def time_split(sweep: Sweep, finals: dict, out: Path, columns: list[str], seconds: float,
-               concurrency: int) -> list[str]:
+def time_split(sweep: Sweep, finals: dict, out: Path, columns: list[str],
+               seconds: float) -> list[str]:
     """Where the grid's time went: per algorithm the median run's time piece by piece, and the
     share of the sweep's wall time that no run's iterations account for (starting runs, the
     cluster, idle cores)."""
@@ -237,9 +236,10 @@ def time_split(sweep: Sweep, finals: dict, out: Path, columns: list[str], second
                          + " |")
     if seconds > 0:
         # every run the sweep ran itself, finished or not
-        busy = sum(run_seconds(run_history(path)) for path in own_runs(sweep, out)) / concurrency
+        busy = (sum(run_seconds(run_history(path)) for path in own_runs(sweep, out))
+                / sweep.concurrency)
         lines += ["", f"The sweep's own runs account for {busy / 3600:.2f} h of its "
-                  f"{seconds / 3600:.2f} h wall time at {concurrency} at a time; the other "
+                  f"{seconds / 3600:.2f} h wall time at {sweep.concurrency} at a time; the other "
                   f"{max(0.0, seconds - busy) / 3600:.2f} h went to starting runs and the "
                   "cluster, to runs interrupted before their last checkpoint, and to cores "
                   "left idle at the grid's end."]
@@ -328,7 +328,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"- preset `{sweep.options.preset}`, overrides {sweep.options.overrides}; "
         f"{len(sweep.seeds)} seeds ({', '.join(map(str, sweep.seeds))}). Every "
         "hyperparameter is the preset's, the same for every algorithm but its own switches, "
-        "fixed before these seeds ran; tuning used seed 100 only.",
+        "fixed before these seeds ran; tuning used only seeds 100 and above.",
         "- one cell again: `cbrlhf train " + " ".join(sweep.options.to_args())
         + " --env ENV --algo ALGO --seed SEED`" + "".join(
             f"; the row {row}: `--algo {v.algorithm}" + "".join(f" --set {o}" for o in v.overrides)
@@ -347,7 +347,7 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         f"- machine: {ran_on}, {os.cpu_count()} CPUs; the runs ran at commit "
         f"{', '.join(run_commits(sweep, out)) or 'unrecorded'}, the report was built at {commit}, "
         f"{time.strftime('%Y-%m-%d')}.",
-        *time_split(sweep, finals, out, columns, seconds, sweep.concurrency), "",
+        *time_split(sweep, finals, out, columns, seconds), "",
         "## Final return / violation rate", "",
         f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "
         "below; in bold each task's highest return and lowest violation rate among the "
