@@ -59,6 +59,7 @@ services:
               "--num-cpus=${RAY_HEAD_CPUS:-2}", "--disable-usage-stats"]
     environment:
       RAY_AUTH_MODE: disabled
+      RAY_worker_niceness: "0"
     shm_size: 2gb
     ports:
       - "${RAY_DASHBOARD_PORT:-8265}:8265"
@@ -77,6 +78,7 @@ services:
               "--num-cpus=${RAY_WORKER_CPUS:-2}", "--disable-usage-stats"]
     environment:
       RAY_AUTH_MODE: disabled
+      RAY_worker_niceness: "0"  # the trainer at full priority; clip workers lower their own
       MUJOCO_GL: osmesa
     shm_size: 2gb
     volumes:
@@ -96,6 +98,7 @@ services:
               "--num-cpus=${RAY_WORKER_CPUS:-2}", "--num-gpus=1", "--disable-usage-stats"]
     environment:
       RAY_AUTH_MODE: disabled
+      RAY_worker_niceness: "0"  # the trainer at full priority; clip workers lower their own
       MUJOCO_GL: egl
     shm_size: 2gb
     volumes:

@@ -77,8 +77,12 @@ def start_ray(address: str | None) -> bool:
                 log.warning("joining the Ray cluster at %s failed (%s); trying again in %d s",
                             address, reason, retry_in_s)
                 time.sleep(retry_in_s)
-    # address="local": a new cluster even where `ray start` left a cluster file behind
-    ray.init(address="local", num_cpus=os.cpu_count() or 2, include_dashboard=False, **kwargs)
+    # address="local": a new cluster even where `ray start` left a cluster file behind.
+    # Ray starts its workers at niceness 15, the trainer actor among them: beside any other
+    # work on a laptop the run would crawl. Ours run at the driver's priority (the clip
+    # workers lower their own, CLIP_NICENESS).
+    ray.init(address="local", num_cpus=os.cpu_count() or 2, include_dashboard=False,
+             _system_config={"worker_niceness": 0}, **kwargs)
     return True
 
 

@@ -34,7 +34,8 @@ class RolloutWorker:
         self.local = LocalRollout(self.cfg)
 
     def info(self) -> dict:
-        return {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id()}
+        return {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id(),
+                "niceness": os.nice(0)}
 
     def rollout(self, actor_state: dict, policy_version: int, seeds: Sequence[int]) -> list[Trajectory]:
         return self.local(actor_state, policy_version, seeds)
