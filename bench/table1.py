@@ -55,6 +55,7 @@ from cbrlhf.sweep import (  # noqa: E402
     code_commit,
     final_evaluations,
     load_sweep,
+    reusable_run,
     run_history,
     run_seconds,
     sweep_commits,
@@ -137,9 +138,11 @@ def run_commits(sweep: Sweep, out: Path) -> list[str]:
 
 def reused_runs(sweep: Sweep, out: Path) -> list[Path]:
     """The cells that are runs of other benchmarks (`reuse:` in the sweep file), linked in
-    rather than run again: the sweep's own wall time holds none of their work."""
-    return [out / cell_name(row, cfg) for row, cfg in sweep.cells()
-            if (out / cell_name(row, cfg)).is_symlink()]
+    rather than run again: the sweep's own wall time holds none of their work. A link to a
+    run with other settings (made by hand) is no cell's run, as the sweep reads it."""
+    return [out / name for row, cfg in sweep.cells()
+            if (out / (name := cell_name(row, cfg))).is_symlink()
+            and reusable_run(cfg, [out], name) == out / name]
 
 
 def own_runs(sweep: Sweep, out: Path) -> list[Path]:

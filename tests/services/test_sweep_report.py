@@ -158,6 +158,18 @@ def test_the_report_checks_the_claim_on_a_tiny_grid(tmp_path):
     assert f"account for {19 * 31 / 2 / 3600:.2f} h of its 1.00 h wall time" in longer
     assert f"account for {19 * 31 / 2 / 3600:.2f} h of its 1.00 h wall time" in linked
     assert "the runs ran at commit 1234abc, 5678def" in linked
+    # a link made by hand to a run with other settings is no cell's run: not counted as reused
+    other = tmp_path / "elsewhere" / "Hopper-sac-lag-s0"
+    (out / "Hopper-sac-lag-s0").rename(other)
+    (out / "Hopper-sac-lag-s0").symlink_to(other)
+    hopper = next(c for c in sweep.configs() if c.run_name == other.name)
+    hopper.total_steps *= 2
+    (other / "config.yaml").write_text(config_text(hopper))
+    by_hand, _ = build_report(sweep, out, "tiny.yaml", doc, sweep_wall_seconds(out), "abc",
+                              reps=REPS)
+    assert "1 of the 19 runs were made by other benchmarks" in by_hand
+    (out / "Hopper-sac-lag-s0").unlink()
+    other.rename(out / "Hopper-sac-lag-s0")
     assert same["held"] == checks["held"] and same["envs"] == checks["envs"]
     # a run still going counts for the throughput, not in the table; its cell is not checked
     metrics = out / "Hopper-parl-s1" / "metrics.jsonl"
