@@ -59,6 +59,8 @@ services:
               "--num-cpus=${RAY_HEAD_CPUS:-2}", "--disable-usage-stats"]
     environment:
       RAY_AUTH_MODE: disabled
+      # Ray's workers at full priority, the trainer among them (Ray's default is niceness
+      # 15); the clip workers lower their own (docs/pipeline.md)
       RAY_worker_niceness: "0"
     shm_size: 2gb
     ports:
@@ -78,7 +80,7 @@ services:
               "--num-cpus=${RAY_WORKER_CPUS:-2}", "--disable-usage-stats"]
     environment:
       RAY_AUTH_MODE: disabled
-      RAY_worker_niceness: "0"  # the trainer at full priority; clip workers lower their own
+      RAY_worker_niceness: "0"
       MUJOCO_GL: osmesa
     shm_size: 2gb
     volumes:
@@ -98,7 +100,7 @@ services:
               "--num-cpus=${RAY_WORKER_CPUS:-2}", "--num-gpus=1", "--disable-usage-stats"]
     environment:
       RAY_AUTH_MODE: disabled
-      RAY_worker_niceness: "0"  # the trainer at full priority; clip workers lower their own
+      RAY_worker_niceness: "0"
       MUJOCO_GL: egl
     shm_size: 2gb
     volumes:
