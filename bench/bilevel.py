@@ -34,7 +34,13 @@ import runs  # bench/runs.py
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from cbrlhf.results import SPREAD, mean_std, separated, t_interval  # noqa: E402
+from cbrlhf.results import (  # noqa: E402
+    SPREAD,
+    mean_std,
+    seeds_to_separate,
+    separated,
+    t_interval,
+)
 from cbrlhf.sweep import run_seconds  # noqa: E402
 
 PRESET = "medium"
@@ -267,17 +273,21 @@ def report() -> str:
         if not (a and b and a["seeds"] == b["seeds"] == len(SEEDS)):
             lines.append(f"- {env}: not every seed has finished")
             continue
-        verdicts = []
+        verdicts, far = [], []
         for name, better in (("GT cost return", "cost"), ("return", "return")):
-            sa, sb = a[better][2:], b[better][2:]
-            if separated(sa, sb):
+            if separated(a[better][2:], b[better][2:]):
                 lower = a[better][0] < b[better][0]
                 good = lower if better == "cost" else not lower
                 verdicts.append(f"{name}: separated, CB-RLHF {'better' if good else 'worse'}")
+            else:
+                n = seeds_to_separate(a[better][:2], b[better][:2])
+                far.append(f"{f'about {n}' if n else 'more than 1,000'} seeds a row on {name}")
         matter += bool(verdicts)
         lines.append(f"- {env}: " + ("; ".join(verdicts) if verdicts else
                                      "no separated interval: the terms are not measurably "
-                                     "different from their ablation"))
+                                     "different from their ablation")
+                     + (" (at these means and spreads, the intervals would separate with "
+                        f"{' and '.join(far)})" if far else ""))
     body, bound_cells = table(list(BOUNDS), TUNING_SEEDS,
                               "The bound on the path through lambda*, tuning seeds 100-102 "
                               "(CB-RLHF)", overrides=BOUNDS)

@@ -48,6 +48,19 @@ def t_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple
     return mean - half, mean + half
 
 
+def seeds_to_separate(a: tuple[float, float], b: tuple[float, float],
+                      confidence: float = CONFIDENCE, most: int = 1000) -> int | None:
+    """How far two rows are from separating: the fewest seeds a row at which their t-intervals
+    of the mean (t_interval) would not overlap, were each row's (mean, sample std) what it is
+    now. None where not within `most` seeds (equal means never separate)."""
+    from scipy import stats
+
+    gap, spread = abs(a[0] - b[0]), a[1] + b[1]
+    n = np.arange(2, most + 1)
+    apart = stats.t.ppf(0.5 + confidence / 2, n - 1) * spread / np.sqrt(n) < gap
+    return int(n[apart.argmax()]) if apart.any() else None
+
+
 def separated(a: tuple[float, float], b: tuple[float, float]) -> bool:
     """Whether two intervals do not overlap."""
     return a[1] < b[0] or b[1] < a[0]

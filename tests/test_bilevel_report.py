@@ -109,9 +109,14 @@ def test_each_env_says_whether_cb_rlhf_and_its_ablation_separate_and_which_is_be
                    ret=swimmer_off_return - d)
     assert bilevel.report() == f"bilevel_terms_matter_envs={matter}"
     text = (tmp_path / "bilevel-ablation.md").read_text()
-    assert "- HalfCheetah: GT cost return: separated, CB-RLHF better\n" in text
-    assert ("- Swimmer: return: separated, CB-RLHF worse\n" in text) == (matter == "2/2")
+    assert "- HalfCheetah: GT cost return: separated, CB-RLHF better (" in text
+    assert ("- Swimmer: return: separated, CB-RLHF worse (" in text) == (matter == "2/2")
     assert ("- Swimmer: no separated interval" in text) == (matter == "1/2")
+    # how far an overlap is from separating: HalfCheetah's returns (1.0 on both rows) never
+    # do; Swimmer's costs neither (1.0 on both)
+    assert "CB-RLHF better (at these means and spreads, the intervals would separate with " \
+        "more than 1,000 seeds a row on return)\n" in text
+    assert "more than 1,000 seeds a row on GT cost return" in text.split("- Swimmer: ")[1]
     # a hand-written reading survives the page made again, and the headline stays its last line
     (tmp_path / "bilevel-ablation.md").write_text(text.replace(
         f"\nbilevel_terms_matter_envs={matter}", bilevel.READING + "\nwhy\n\n"

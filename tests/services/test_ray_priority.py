@@ -19,7 +19,7 @@ def test_workers_run_at_the_drivers_priority_and_clips_below_it():
     from cbrlhf.pipeline import start_ray
     from cbrlhf.rollout.workers import CLIP_NICENESS, RolloutPool
 
-    assert not ray.is_initialized()
+    ray.shutdown()  # a cluster of an earlier module's: this test starts its own
     assert start_ray(None) is True
     try:
         pool = RolloutPool(preset("test"), workers=1, cpus_per_worker=0.5)

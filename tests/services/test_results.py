@@ -10,6 +10,7 @@ from cbrlhf.results import (
     mean_std,
     normalised,
     probability_of_improvement,
+    seeds_to_separate,
     separated,
     t_interval,
 )
@@ -24,6 +25,24 @@ def test_the_t_interval_is_the_textbook_one():
     assert t_interval([2.0]) == (2.0, 2.0)
     assert all(math.isnan(x) for x in t_interval([]))
     assert mean_std([1, 2, 3, 4, 5]) == pytest.approx((3.0, math.sqrt(2.5)))
+
+
+def test_seeds_to_separate_is_where_the_two_t_intervals_stop_overlapping():
+    # means 0 and 1, std 0.5 each: t(0.975, n - 1) / sqrt(n) < 1 first at n = 7
+    # (t(0.975, 5) / sqrt(6) = 1.050, t(0.975, 6) / sqrt(7) = 0.925)
+    assert seeds_to_separate((0.0, 0.5), (1.0, 0.5)) == 7
+    assert seeds_to_separate((1.0, 0.5), (0.0, 0.5)) == 7  # either order
+    assert seeds_to_separate((0.0, 1.0), (1.0, 1.0)) == 18  # twice the spread: more seeds
+    assert seeds_to_separate((0.0, 0.5), (2.0, 0.5)) == 4  # twice the gap: fewer
+    assert seeds_to_separate((1.0, 0.5), (1.0, 0.5)) is None  # equal means never separate
+    # at that many seeds the t-intervals of samples with exactly these means and stds part
+    n = seeds_to_separate((0.0, 0.5), (1.0, 0.5))
+    unit = np.array([-1.0, 1.0] * (n // 2) + [0.0] * (n % 2))
+    unit /= unit.std(ddof=1)
+    assert separated(t_interval(0.5 * unit), t_interval(1.0 + 0.5 * unit))
+    fewer = np.array([-1.0, 1.0] * ((n - 1) // 2) + [0.0] * ((n - 1) % 2))
+    fewer /= fewer.std(ddof=1)
+    assert not separated(t_interval(0.5 * fewer), t_interval(1.0 + 0.5 * fewer))
 
 
 def test_separation_and_normalisation():
