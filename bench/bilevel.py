@@ -315,7 +315,8 @@ def report() -> str:
     kept = [line for line in kept if not line.startswith(HEADLINE)]
     while kept and not kept[-1].strip():
         kept.pop()
-    REPORT.write_text("\n".join(lines + kept + ["", *every_run_lines(), "", last]) + "\n")
+    runs.write_report(REPORT, "\n".join(lines + kept + ["", *every_run_lines(), "", last])
+                      + "\n")
     return last
 
 

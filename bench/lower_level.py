@@ -38,7 +38,7 @@ import machine  # bench/machine.py, beside this script
 import numpy as np
 import runs  # bench/runs.py
 from runs import finished as runs_finished
-from runs import kept_section
+from runs import kept_section, write_report
 from runs import train as train_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -334,7 +334,7 @@ def report(out: Path, variants: list[str], seeds: tuple[int, ...], doc: Path) ->
                                  f"{m['eval/violation_rate']:.2f} | {m['eval/cost_return']:.2f} "
                                  f"| {m['eval/reward_return']:.0f} "
                                  f"| {run_seconds(r):.0f} |")
-    doc.write_text("\n".join(lines) + "\n" + kept_section(doc, READING))
+    write_report(doc, "\n".join(lines) + "\n" + kept_section(doc, READING))
     return f"lower_level_tune_best_held={best_held}/{len(ENVS)} ({best or 'none'})"
 
 
@@ -535,7 +535,7 @@ def reported_report(out: Path, doc: Path) -> str:
     last = f"lower_level_tasks_held={held_count}/{len(ENVS)}"
     lines += ["", last]
     # the hand-written reading below the last line survives a regeneration
-    doc.write_text("\n".join(lines) + "\n" + kept_section(doc, READING))
+    write_report(doc, "\n".join(lines) + "\n" + kept_section(doc, READING))
     return last
 
 

@@ -100,3 +100,21 @@ def kept_section(doc: Path, heading: str) -> str:
     a report made again from its runs carries over."""
     text = doc.read_text() if doc.is_file() else ""
     return text[text.index(heading):] if heading in text else ""
+
+
+SUPERSEDED = "> **Superseded"
+
+
+def write_report(doc: Path, text: str) -> None:
+    """Write a report made again from its runs. A superseded note that the page carries (a
+    blockquote starting SUPERSEDED, put there when a newer page replaced it) stays under the
+    title, so that remaking an old page never makes it read as current again."""
+    old = doc.read_text().splitlines() if doc.is_file() else []
+    start = next((i for i, line in enumerate(old) if line.startswith(SUPERSEDED)), None)
+    if start is not None and SUPERSEDED not in text:
+        end = start
+        while end < len(old) and old[end].startswith(">"):
+            end += 1
+        title, _, body = text.partition("\n")
+        text = "\n".join([title, "", *old[start:end], "", body.lstrip("\n")])
+    doc.write_text(text)

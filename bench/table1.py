@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import cpu_model  # noqa: E402
-from bench.runs import kept_section  # noqa: E402
+from bench.runs import kept_section, write_report  # noqa: E402
 from cbrlhf.results import (  # noqa: E402
     BOOTSTRAP_REPS,
     SPREAD,
@@ -819,7 +819,7 @@ def main() -> None:
     doc.parent.mkdir(parents=True, exist_ok=True)
     seconds = sweep_wall_seconds(out)
     text, checks = build_report(sweep, out, args.config, doc, seconds, commit, against=against)
-    doc.write_text(text + "\n" + (kept_section(doc, DISCUSSION) or DISCUSSION + "\n"))
+    write_report(doc, text + "\n" + (kept_section(doc, DISCUSSION) or DISCUSSION + "\n"))
     results = ROOT / "bench" / "results" / f"{sweep.name}.json"
     results.write_text(json.dumps({"config": args.config, "seconds": seconds, "commit": commit,
                                    "claim": checks}, indent=2) + "\n")

@@ -137,3 +137,18 @@ def test_a_variant_is_a_row_of_its_own_with_its_settings_and_its_name(tmp_path):
         spec.write_text(grid + "variants:\n" + text)
         with pytest.raises(SweepError, match=words):
             load_sweep(spec)
+
+
+def test_a_page_made_again_keeps_its_superseded_note(tmp_path):
+    doc = tmp_path / "old.md"
+    note = ["> **Superseded by [the new page](new.md)** for every number it shares.",
+            "> Read the new page for results."]
+    doc.write_text("\n".join(["# Old results", "", *note, "", "| a | b |", ""]))
+    runs.write_report(doc, "# Old results\n\nRemade from the runs.\n")
+    assert doc.read_text() == "\n".join(["# Old results", "", *note, "", "Remade from the runs.\n"])
+    # a current page stays as written, and a note already in the new text is not doubled
+    runs.write_report(doc, "# Old results\n\n" + note[0] + "\n\nx\n")
+    assert doc.read_text().count(runs.SUPERSEDED) == 1
+    fresh = tmp_path / "fresh.md"
+    runs.write_report(fresh, "# New\n\ny\n")
+    assert fresh.read_text() == "# New\n\ny\n"
