@@ -368,6 +368,44 @@ def extrapolated_upper_s(t1: float, t2: float, workers: int) -> tuple[float, flo
     return serial, serial + (t1 - serial) / workers
 
 
+def label_fit(histories: list[list[dict]]) -> dict[str, float] | None:
+    """What the upper step did to the reward model, over runs: each run's largest norm of
+    grad F_phi in an iteration (the label fit plus the terms through phi; lowest and highest
+    over runs), the reward model's label loss L_r at the last iteration (lowest, highest), and
+    its accuracy on the fresh labels of the last 3 iterations (before fitting them)."""
+    largest = [max(norms) for h in histories
+               if (norms := [m["upper/norm_grad_F_phi"] for m in h
+                             if "upper/norm_grad_F_phi" in m])]
+    if not largest:
+        return None
+    last = [h[-1]["upper/L_r"] for h in histories if "upper/L_r" in h[-1]]
+    accuracy = [m["diag/acc_y_r"] for h in histories for m in h[-3:] if "diag/acc_y_r" in m]
+    return {"norm_lo": min(largest), "norm_hi": max(largest),
+            "loss_lo": min(last, default=np.nan), "loss_hi": max(last, default=np.nan),
+            "accuracy": float(np.mean(accuracy)) if accuracy else np.nan}
+
+
+def label_fit_lines(seeds: list[int]) -> list[str]:
+    """The rollout runs' label fit beside that of the ablation's CB-RLHF (`lambda-only`, the
+    default estimator) on the same seeds."""
+    rollout = label_fit([rollout_history(2, s) for s in seeds])
+    default = label_fit(cell("cb-rlhf", "HalfCheetah", seeds, []))
+    if rollout is None or default is None:
+        return []
+
+    def text(f: dict[str, float]) -> str:
+        return (f"a run's largest ||grad F_phi|| {f['norm_lo']:.3g}-{f['norm_hi']:.3g}, "
+                f"the reward model's label loss L_r at the last iteration "
+                f"{f['loss_lo']:.2f}-{f['loss_hi']:.2f}, its accuracy on the last 3 "
+                f"iterations' fresh labels {f['accuracy']:.2f}")
+
+    return [f"- What the score terms did to the reward model (seeds "
+            f"{', '.join(map(str, seeds))}): with `{ROLLOUT[0]}`, {text(rollout)}; with "
+            f"`lambda-only` on the same seeds, {text(default)}. A label loss of ln 2 = 0.69 "
+            "is a model that prefers neither clip of any pair; a norm far above the label "
+            "fit's is the score terms taking over the step."]
+
+
 def rollout_lines() -> list[str]:
     """The rollout runs: the learning on two workers over seeds, and the upper step's time per
     iteration on one and two workers (seed 0), extrapolated to a CLUSTER_WORKERS cluster."""
@@ -381,6 +419,7 @@ def rollout_lines() -> list[str]:
                      f"GT cost {fmt(c['cost'], c['seeds'])}, violation "
                      f"{fmt(c['violation'], c['seeds'])}; {wall / 3600:.2f} h "
                      "a run (median)")
+        lines += label_fit_lines([s for w, s in ROLLOUT_RUNS if w == 2 and rollout_history(w, s)])
     else:
         lines.append("- 2 workers: no finished run")
     one, two = rollout_history(1, 0), rollout_history(2, 0)

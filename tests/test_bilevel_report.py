@@ -158,3 +158,35 @@ def test_the_scaling_compares_the_same_first_iterations_on_one_and_two_workers(r
     # t(w) = 20 + 280 / w through 300 and 160
     assert "300 s on 1 worker, 160 s on 2 (speed-up 1.88)" in text
     assert "20 s of it does not spread over workers; on 32 workers it would take 29 s" in text
+
+
+def _write_upper(path: Path, overrides: list[str], norms: list[float], losses: list[float],
+                 accuracies: list[float]) -> None:
+    path.mkdir(parents=True)
+    cfg = build_config(bilevel.PRESET, "HalfCheetah", "cb-rlhf", 0,
+                       overrides=bilevel.COMMON + overrides)
+    assert cfg.iterations == len(norms)
+    (path / "config.yaml").write_text(config_text(cfg))
+    final = {"eval/violation_rate": 0.0, "eval/return": 1.0, "eval/cost_return": 0.0,
+             "eval/reward_return": 1.0}
+    (path / "metrics.jsonl").write_text("".join(
+        json.dumps({"iteration": k, "upper/norm_grad_F_phi": n, "upper/L_r": loss,
+                    "diag/acc_y_r": acc, "time/upper_s": 1.0, **final}) + "\n"
+        for k, (n, loss, acc) in enumerate(zip(norms, losses, accuracies), 1)))
+
+
+def test_the_rollout_runs_label_fit_is_read_beside_the_default_estimators(runs_in):
+    n = build_config(bilevel.PRESET, "HalfCheetah", "cb-rlhf", 0).iterations
+    # the rollout run: one iteration's score terms 2e4 long, the reward model dead at the end
+    _write_upper(bilevel.run_path("rollout-2w", "HalfCheetah", "cb-rlhf", 0),
+                 bilevel.rollout_overrides(2), [1.0] * (n - 1) + [2.0e4],
+                 [0.1] * (n - 1) + [0.693], [0.9] * (n - 3) + [0.5, 0.4, 0.3])
+    _write_upper(bilevel.run_path("cb-rlhf", "HalfCheetah", "cb-rlhf", 0), [],
+                 [0.5] * n, [0.2] * (n - 1) + [0.07], [0.8] * n)
+    text = "\n".join(bilevel.rollout_lines())
+    rollout, default = text.split("with `lambda-only` on the same seeds")
+    assert "largest ||grad F_phi|| 2e+04-2e+04" in rollout
+    assert "L_r at the last iteration 0.69-0.69" in rollout
+    assert "fresh labels 0.40" in rollout  # the mean of the last 3 iterations
+    assert "largest ||grad F_phi|| 0.5-0.5" in default
+    assert "L_r at the last iteration 0.07-0.07" in default and "fresh labels 0.80" in default
