@@ -411,15 +411,25 @@ def rollout_lines() -> list[str]:
     iteration on one and two workers (seed 0), extrapolated to a CLUSTER_WORKERS cluster."""
     lines = [f"CB-RLHF with `{ROLLOUT[0]}` through `cbrlhf run --oracle --workers <n>` on "
              "HalfCheetah: the rollout workers simulate the counterfactual rollouts.", ""]
-    hs = [h for w, s in ROLLOUT_RUNS if w == 2 and (h := rollout_history(w, s))]
-    if hs:
+    seeds = [s for w, s in ROLLOUT_RUNS if w == 2 and rollout_history(w, s)]
+    if seeds:
+        hs = [rollout_history(2, s) for s in seeds]
         c = summary(hs)
         wall = np.median([run_seconds(h) for h in hs])
         lines.append(f"- 2 workers: {c['seeds']} seeds, return {fmt(c['return'], c['seeds'])}, "
                      f"GT cost {fmt(c['cost'], c['seeds'])}, violation "
                      f"{fmt(c['violation'], c['seeds'])}; {wall / 3600:.2f} h "
                      "a run (median)")
-        lines += label_fit_lines([s for w, s in ROLLOUT_RUNS if w == 2 and rollout_history(w, s)])
+        # the ablation's CB-RLHF: the default estimator, seed for seed
+        pairs = [(h, d[0]) for s, h in zip(seeds, hs) if (d := cell("cb-rlhf", "HalfCheetah", [s], []))]
+        if pairs:
+            d = summary([o for _, o in pairs])
+            lower = sum(r[-1]["eval/return"] < o[-1]["eval/return"] for r, o in pairs)
+            lines.append(f"- `lambda-only` on the same seeds (the ablation's CB-RLHF): return "
+                         f"{fmt(d['return'], d['seeds'])}, GT cost {fmt(d['cost'], d['seeds'])}, "
+                         f"violation {fmt(d['violation'], d['seeds'])}; the rollout runs' "
+                         f"return is the lower on {lower} of {len(pairs)} seeds")
+        lines += label_fit_lines(seeds)
     else:
         lines.append("- 2 workers: no finished run")
     one, two = rollout_history(1, 0), rollout_history(2, 0)

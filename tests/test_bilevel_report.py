@@ -161,14 +161,14 @@ def test_the_scaling_compares_the_same_first_iterations_on_one_and_two_workers(r
 
 
 def _write_upper(path: Path, overrides: list[str], norms: list[float], losses: list[float],
-                 accuracies: list[float]) -> None:
+                 accuracies: list[float], ret: float) -> None:
     path.mkdir(parents=True)
     cfg = build_config(bilevel.PRESET, "HalfCheetah", "cb-rlhf", 0,
                        overrides=bilevel.COMMON + overrides)
     assert cfg.iterations == len(norms)
     (path / "config.yaml").write_text(config_text(cfg))
-    final = {"eval/violation_rate": 0.0, "eval/return": 1.0, "eval/cost_return": 0.0,
-             "eval/reward_return": 1.0}
+    final = {"eval/violation_rate": 0.0, "eval/return": ret, "eval/cost_return": 0.0,
+             "eval/reward_return": ret}
     (path / "metrics.jsonl").write_text("".join(
         json.dumps({"iteration": k, "upper/norm_grad_F_phi": n, "upper/L_r": loss,
                     "diag/acc_y_r": acc, "time/upper_s": 1.0, **final}) + "\n"
@@ -180,10 +180,13 @@ def test_the_rollout_runs_label_fit_is_read_beside_the_default_estimators(runs_i
     # the rollout run: one iteration's score terms 2e4 long, the reward model dead at the end
     _write_upper(bilevel.run_path("rollout-2w", "HalfCheetah", "cb-rlhf", 0),
                  bilevel.rollout_overrides(2), [1.0] * (n - 1) + [2.0e4],
-                 [0.1] * (n - 1) + [0.693], [0.9] * (n - 3) + [0.5, 0.4, 0.3])
+                 [0.1] * (n - 1) + [0.693], [0.9] * (n - 3) + [0.5, 0.4, 0.3], ret=-400.0)
     _write_upper(bilevel.run_path("cb-rlhf", "HalfCheetah", "cb-rlhf", 0), [],
-                 [0.5] * n, [0.2] * (n - 1) + [0.07], [0.8] * n)
+                 [0.5] * n, [0.2] * (n - 1) + [0.07], [0.8] * n, ret=900.0)
     text = "\n".join(bilevel.rollout_lines())
+    assert "- 2 workers: 1 seeds, return -400.00" in text
+    assert ("(the ablation's CB-RLHF): return 900.00" in text
+            and "the rollout runs' return is the lower on 1 of 1 seeds" in text)
     rollout, default = text.split("with `lambda-only` on the same seeds")
     assert "largest ||grad F_phi|| 2e+04-2e+04" in rollout
     assert "L_r at the last iteration 0.69-0.69" in rollout
