@@ -296,10 +296,13 @@ def reusable_run(cfg: ExperimentConfig, folders: list[Path], name: str | None = 
 
 def link_run(run_dir: Path, source: Path) -> bool:
     """Make `run_dir`, where nothing is yet, a relative symbolic link to the run `source`: one
-    run, read from both places. Whether `run_dir` is now that link."""
+    run, read from both places. Whether `run_dir` is now that link. The link goes between the
+    real folders, so that it reads the same from any checkout, whichever of its folders was
+    reached through another link (a frozen tree's results)."""
     if not run_dir.exists() and not run_dir.is_symlink():
         run_dir.parent.mkdir(parents=True, exist_ok=True)
-        run_dir.symlink_to(os.path.relpath(source, run_dir.parent), target_is_directory=True)
+        run_dir.symlink_to(os.path.relpath(source.resolve(), run_dir.parent.resolve()),
+                           target_is_directory=True)
     return run_dir.is_symlink() and run_dir.resolve() == source.resolve()
 
 

@@ -93,6 +93,22 @@ def test_a_benchmark_links_the_run_instead_of_training_it_again(tmp_path):
     assert not link_run(own, source) and not own.is_symlink()
 
 
+def test_a_link_made_through_a_linked_folder_reads_the_same_from_the_real_checkout(tmp_path):
+    # a frozen tree's results folders are links into the checkout; the sweep's `reuse:`
+    # folders are resolved, its output folder is not
+    checkout, frozen = tmp_path / "main" / "results", tmp_path / "frozen" / "results"
+    source = _finished_run(checkout / "lower-level", "Swimmer", "safe-rlhf", 2)
+    (checkout / "table1").mkdir()
+    frozen.mkdir(parents=True)
+    (frozen / "table1").symlink_to(checkout / "table1", target_is_directory=True)
+    assert link_run(frozen / "table1" / source.name, source.resolve())
+    link = checkout / "table1" / source.name
+    assert link.readlink() == Path("../lower-level") / source.name
+    moved = tmp_path / "clone"  # another checkout's name: the link still finds its run
+    checkout.parent.rename(moved)
+    assert (moved / "results" / "table1" / source.name / "metrics.jsonl").is_file()
+
+
 def test_a_sweep_files_reuse_folders_are_relative_to_the_file(tmp_path):
     (tmp_path / "configs").mkdir()
     (tmp_path / "runs" / "a").mkdir(parents=True)
