@@ -809,7 +809,11 @@ def main() -> None:
     out = Path(args.out or f"runs/{sweep.name}")
     if not args.skip_run:
         cbrlhf = str(Path(sys.executable).with_name("cbrlhf"))
-        subprocess.run([cbrlhf, "sweep", args.config, "--out", str(out)], check=True)
+        if rc := subprocess.run([cbrlhf, "sweep", args.config, "--out", str(out)]).returncode:
+            # the sweep said why (an interrupt: 130); what finished stays, and the same
+            # command resumes it
+            raise SystemExit(f"table1.py: the sweep stopped (exit {rc}); run the same command "
+                             "again to resume it, or add --skip-run to report what finished")
     else:  # aggregate what is there (table.csv, table.png) without running anything
         from cbrlhf.sweep import aggregate
 
