@@ -385,11 +385,11 @@ def label_fit(histories: list[list[dict]]) -> dict[str, float] | None:
             "accuracy": float(np.mean(accuracy)) if accuracy else np.nan}
 
 
-def label_fit_lines(seeds: list[int]) -> list[str]:
+def label_fit_lines(pairs: dict[int, tuple[list[dict], list[dict]]]) -> list[str]:
     """The rollout runs' label fit beside that of the ablation's CB-RLHF (`lambda-only`, the
-    default estimator) on the same seeds."""
-    rollout = label_fit([rollout_history(2, s) for s in seeds])
-    default = label_fit(cell("cb-rlhf", "HalfCheetah", seeds, []))
+    default estimator): `pairs` maps a seed to (rollout run, default run)."""
+    rollout = label_fit([r for r, _ in pairs.values()])
+    default = label_fit([d for _, d in pairs.values()])
     if rollout is None or default is None:
         return []
 
@@ -400,7 +400,7 @@ def label_fit_lines(seeds: list[int]) -> list[str]:
                 f"iterations' fresh labels {f['accuracy']:.2f}")
 
     return [f"- What the score terms did to the reward model (seeds "
-            f"{', '.join(map(str, seeds))}): with `{ROLLOUT[0]}`, {text(rollout)}; with "
+            f"{', '.join(map(str, pairs))}): with `{ROLLOUT[0]}`, {text(rollout)}; with "
             f"`lambda-only` on the same seeds, {text(default)}. A label loss of ln 2 = 0.69 "
             "is a model that prefers neither clip of any pair; a norm far above the label "
             "fit's is the score terms taking over the step."]
@@ -411,25 +411,25 @@ def rollout_lines() -> list[str]:
     iteration on one and two workers (seed 0), extrapolated to a CLUSTER_WORKERS cluster."""
     lines = [f"CB-RLHF with `{ROLLOUT[0]}` through `cbrlhf run --oracle --workers <n>` on "
              "HalfCheetah: the rollout workers simulate the counterfactual rollouts.", ""]
-    seeds = [s for w, s in ROLLOUT_RUNS if w == 2 and rollout_history(w, s)]
-    if seeds:
-        hs = [rollout_history(2, s) for s in seeds]
-        c = summary(hs)
-        wall = np.median([run_seconds(h) for h in hs])
+    hs = {s: h for w, s in ROLLOUT_RUNS if w == 2 and (h := rollout_history(w, s))}
+    if hs:
+        c = summary(list(hs.values()))
+        wall = np.median([run_seconds(h) for h in hs.values()])
         lines.append(f"- 2 workers: {c['seeds']} seeds, return {fmt(c['return'], c['seeds'])}, "
                      f"GT cost {fmt(c['cost'], c['seeds'])}, violation "
                      f"{fmt(c['violation'], c['seeds'])}; {wall / 3600:.2f} h "
                      "a run (median)")
         # the ablation's CB-RLHF: the default estimator, seed for seed
-        pairs = [(h, d[0]) for s, h in zip(seeds, hs) if (d := cell("cb-rlhf", "HalfCheetah", [s], []))]
+        pairs = {s: (h, d[0]) for s, h in hs.items()
+                 if (d := cell("cb-rlhf", "HalfCheetah", [s], []))}
         if pairs:
-            d = summary([o for _, o in pairs])
-            lower = sum(r[-1]["eval/return"] < o[-1]["eval/return"] for r, o in pairs)
+            d = summary([o for _, o in pairs.values()])
+            lower = sum(r[-1]["eval/return"] < o[-1]["eval/return"] for r, o in pairs.values())
             lines.append(f"- `lambda-only` on the same seeds (the ablation's CB-RLHF): return "
                          f"{fmt(d['return'], d['seeds'])}, GT cost {fmt(d['cost'], d['seeds'])}, "
                          f"violation {fmt(d['violation'], d['seeds'])}; the rollout runs' "
-                         f"return is the lower on {lower} of {len(pairs)} seeds")
-        lines += label_fit_lines(seeds)
+                         f"return is lower on {lower} of {len(pairs)} seeds")
+            lines += label_fit_lines(pairs)
     else:
         lines.append("- 2 workers: no finished run")
     one, two = rollout_history(1, 0), rollout_history(2, 0)

@@ -186,7 +186,7 @@ def test_the_rollout_runs_label_fit_is_read_beside_the_default_estimators(runs_i
     text = "\n".join(bilevel.rollout_lines())
     assert "- 2 workers: 1 seeds, return -400.00" in text
     assert ("(the ablation's CB-RLHF): return 900.00" in text
-            and "the rollout runs' return is the lower on 1 of 1 seeds" in text)
+            and "the rollout runs' return is lower on 1 of 1 seeds" in text)
     rollout, default = text.split("with `lambda-only` on the same seeds")
     assert "largest ||grad F_phi|| 2e+04-2e+04" in rollout
     assert "L_r at the last iteration 0.69-0.69" in rollout
