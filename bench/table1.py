@@ -354,8 +354,10 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         "## Final return / violation rate", "",
         f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "
         "below; in bold each task's highest return and lowest violation rate among the "
-        "methods that learn from labels. The deterministic policy (the mean action); the "
-        "sampled policy's table is further down.", "",
+        "methods that learn from labels (no rate where they all tie). A rate's t-interval is "
+        "printed as computed and can reach past [0, 1] where the seeds spread widely. The "
+        "deterministic policy (the mean action); the sampled policy's table is further down.",
+        "",
         *final_table(sweep, cells, columns)]
     if UPPER_BOUND in sweep.rows:
         lines += ["", "## Share of the upper bound", "",
@@ -559,7 +561,8 @@ def final_table(sweep: Sweep, cells: dict, columns: list[str]) -> list[str]:
         learners = {a: cells[(a, env)] for a in columns
                     if (a, env) in cells and ALGORITHMS[sweep.algorithm_of(a)].uses_labels}
         top = max((c.ret[0] for c in learners.values()), default=None)
-        safest = min((c.viol[0] for c in learners.values()), default=None)
+        rates = {c.viol[0] for c in learners.values()}
+        safest = min(rates) if len(rates) > 1 else None  # all tie: none is the lowest
         lines.append(f"| {env} | " + " | ".join(
             cells[(a, env)].text(a in learners and cells[(a, env)].ret[0] == top,
                                  a in learners and cells[(a, env)].viol[0] == safest)

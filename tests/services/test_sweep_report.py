@@ -195,6 +195,9 @@ def test_a_task_where_every_method_violates_alike_is_a_tie(tmp_path):
     assert checks["held"] == 1 and checks["ties"] == 1 and checks["held_without_ties"] == 0
     assert "| Walker2d | tie |" in text
     assert "without the 1 tied, in 0 of 1" in text
+    # nor is any rate bold in the table: none is the lowest; the highest return still is
+    final = text[text.index("## Final return / violation rate"):text.index("## The paper's claim")]
+    assert "/ **" not in final and "**15.5 ± 0.7" in final, final
 
 
 def test_seed_bands_match_runs_by_iteration_where_one_skips_an_iteration():
