@@ -224,11 +224,6 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                     state["done"] += 1
                 on_update(dict(state))
                 return
-            if _finished(run_dir, cfg):
-                with lock:
-                    state["done"] += 1
-                on_update(dict(state))
-                return
 
             def progress(p: dict) -> None:
                 if stopping.is_set():  # the run's own cleanup ends its actors, Ray still up
@@ -261,7 +256,16 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                     state["done"] += 1
                 on_update(dict(state))
 
-        futures = [pool.submit(one, row, cfg) for row, cfg in cells]
+        def kept(row: str, cfg: ExperimentConfig) -> bool:  # finished here, or reused
+            run_dir = out_dir / cell_name(row, cfg)
+            foreign = run_dir.is_symlink() and cell_name(row, cfg) not in state["reused"]
+            return not foreign and _finished(run_dir, cfg)
+
+        # the count starts at what is already done, not at what the pool has passed over
+        todo = [(row, cfg) for row, cfg in cells if not kept(row, cfg)]
+        state["done"] = len(cells) - len(todo)
+        on_update(dict(state))
+        futures = [pool.submit(one, row, cfg) for row, cfg in todo]
         for future in futures:
             future.result()
     except KeyboardInterrupt:

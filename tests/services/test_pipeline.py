@@ -276,43 +276,48 @@ def test_sweep_runs_a_grid_and_writes_the_table(tmp_path):
 
 def test_a_sweep_reuses_a_run_made_elsewhere_and_never_trains_into_a_foreign_one(tmp_path):
     """`reuse:`: a cell that `cbrlhf train` made with the cell's settings is linked in, not run
-    again; the same name made with other settings is passed over and the cell runs; a link to
-    a run that is not the cell's is refused as a failed cell, the run behind it untouched."""
+    again, and counted done from the start; the same name made with other settings is passed
+    over and the cell runs; a link to a run that is not the cell's is refused as a failed
+    cell, the run behind it untouched."""
     flags = ["--preset", "test", "--steps", "200", "--pairs-per-iter", "4", "--env", "Swimmer",
              "--algorithm", "pebble", "--quiet"]
     made, other = tmp_path / "made", tmp_path / "other"
-    for out, extra in ((made / "Swimmer-pebble-s0", ["--seed", "0"]),
-                       (other / "Swimmer-pebble-s1", ["--seed", "1", "--set", "sac.lr=0.002"])):
+    for out, extra in ((made / "Swimmer-pebble-s1", ["--seed", "1"]),
+                       (other / "Swimmer-pebble-s0", ["--seed", "0", "--set", "sac.lr=0.002"])):
         proc = subprocess.run([CBRLHF, "train", *flags, *extra, "--out", str(out)],
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stdout + proc.stderr
-    kept = (made / "Swimmer-pebble-s0" / "metrics.jsonl").read_bytes()
-    foreign = (other / "Swimmer-pebble-s1" / "metrics.jsonl").read_bytes()
+    kept = (made / "Swimmer-pebble-s1" / "metrics.jsonl").read_bytes()
+    foreign = (other / "Swimmer-pebble-s0" / "metrics.jsonl").read_bytes()
     (tmp_path / "specs").mkdir()
     spec = tmp_path / "specs" / "grid.yaml"
     grid = "name: grid\npreset: test\nalgorithms: [pebble]\nenvs: [Swimmer]\nsteps: 200\n" \
            "pairs_per_iter: 4\nconcurrency: 1\n"
     spec.write_text(grid + "seeds: [0, 1]\nreuse: [../other, ../made]\n")
     out = tmp_path / "sweep"
-    proc = subprocess.run([CBRLHF, "sweep", str(spec), "--out", str(out)], capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "1 of 2 runs reused" in proc.stdout, proc.stdout
-    reused, ran = out / "Swimmer-pebble-s0", out / "Swimmer-pebble-s1"
-    assert reused.is_symlink() and reused.resolve() == (made / "Swimmer-pebble-s0").resolve()
+    ran, reused = out / "Swimmer-pebble-s0", out / "Swimmer-pebble-s1"
+    proc = subprocess.Popen([CBRLHF, "sweep", str(spec), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    first = next(line for line in proc.stdout if line.startswith("runs "))
+    # the reused cell counts before the one ahead of it in the grid has run
+    assert first.startswith("runs 1/2") and not (ran / "checkpoint.pt").exists(), first
+    rest, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, first + rest
+    assert "1 of 2 runs reused" in rest, rest
+    assert reused.is_symlink() and reused.resolve() == (made / "Swimmer-pebble-s1").resolve()
     assert (reused / "metrics.jsonl").read_bytes() == kept  # not run again
     assert not ran.is_symlink() and (ran / "checkpoint.pt").is_file()  # other settings: ran
     assert (out / "table.csv").read_text().splitlines()[1].split(",")[2] == "2"  # both seeds
     # a link the sweep did not make to a run with other settings: refused, not trained into
-    spec.write_text(grid + "seeds: [1]\n")
+    spec.write_text(grid + "seeds: [0]\n")
     stray = tmp_path / "stray"
     stray.mkdir()
-    (stray / "Swimmer-pebble-s1").symlink_to(other / "Swimmer-pebble-s1")
+    (stray / "Swimmer-pebble-s0").symlink_to(other / "Swimmer-pebble-s0")
     proc = subprocess.run([CBRLHF, "sweep", str(spec), "--out", str(stray)], capture_output=True,
                           text=True, timeout=600)
     said = " ".join(proc.stderr.split())  # as one line, whatever the console's width
     assert proc.returncode == 1 and "remove the link to run the cell here" in said, said
-    assert (other / "Swimmer-pebble-s1" / "metrics.jsonl").read_bytes() == foreign
+    assert (other / "Swimmer-pebble-s0" / "metrics.jsonl").read_bytes() == foreign
     assert (stray / "table.csv").read_text().splitlines()[1].split(",")[2] == "0"  # nor read
 
 
