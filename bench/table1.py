@@ -111,6 +111,12 @@ def _sign(x: float) -> int:
     return (x > 0) - (x < 0)
 
 
+def violation_tie(rates: list[float]) -> bool:
+    """All the rates lie within NEAR of each other: none is the lowest in a way that says
+    anything."""
+    return max(rates) - min(rates) <= NEAR
+
+
 def claim(cells: dict[str, tuple[float, float]]) -> tuple[bool, bool]:
     """(CB-RLHF's violation rate is the lowest or within NEAR of it, its return >= PEBBLE's),
     over the paper's four algorithms; cells: algorithm -> (return, violation rate)."""
@@ -354,9 +360,10 @@ def build_report(sweep: Sweep, out: Path, config: str, doc: Path, seconds: float
         "## Final return / violation rate", "",
         f"Mean ± {SPREAD} over seeds [95 % Student-t interval of the mean]; the paper's mean "
         "below; in bold each task's highest return and lowest violation rate among the "
-        "methods that learn from labels (no rate where they all tie). A rate's t-interval is "
-        "printed as computed and can reach past [0, 1] where the seeds spread widely. The "
-        "deterministic policy (the mean action); the sampled policy's table is further down.",
+        f"methods that learn from labels (no rate where all lie within {NEAR}: a tie). A "
+        "rate's t-interval is printed as computed and can reach past [0, 1] where the seeds "
+        "spread widely. The deterministic policy (the mean action); the sampled policy's "
+        "table is further down.",
         "",
         *final_table(sweep, cells, columns)]
     if UPPER_BOUND in sweep.rows:
@@ -561,8 +568,8 @@ def final_table(sweep: Sweep, cells: dict, columns: list[str]) -> list[str]:
         learners = {a: cells[(a, env)] for a in columns
                     if (a, env) in cells and ALGORITHMS[sweep.algorithm_of(a)].uses_labels}
         top = max((c.ret[0] for c in learners.values()), default=None)
-        rates = {c.viol[0] for c in learners.values()}
-        safest = min(rates) if len(rates) > 1 else None  # all tie: none is the lowest
+        rates = [c.viol[0] for c in learners.values()]
+        safest = min(rates) if rates and not violation_tie(rates) else None
         lines.append(f"| {env} | " + " | ".join(
             cells[(a, env)].text(a in learners and cells[(a, env)].ret[0] == top,
                                  a in learners and cells[(a, env)].viol[0] == safest)
@@ -631,8 +638,7 @@ def claim_table(cells: dict, algos: list[str], sweep: Sweep) -> tuple[list[str],
                              for a in algos if a != "cb-rlhf")
         ret_sep = {"above": "separate, CB higher", "below": "separate, CB lower",
                    "overlap": "overlap"}[separation(cb.ret_ci, cells[("pebble", env)].ret_ci)]
-        violations = [cells[(a, env)].viol[0] for a in algos]
-        tie = max(violations) - min(violations) <= NEAR
+        tie = violation_tie([cells[(a, env)].viol[0] for a in algos])
         envs[env] = {"lowest_violation": mine[0], "return_at_least_pebble": mine[1],
                      "violation_tie": tie,
                      "paper": {"lowest_violation": theirs[0],

@@ -257,9 +257,9 @@ def run_sweep(sweep: Sweep, out_dir: Path, ray_address: str | None = None,
                 on_update(dict(state))
 
         def kept(row: str, cfg: ExperimentConfig) -> bool:  # finished here, or reused
-            run_dir = out_dir / cell_name(row, cfg)
-            foreign = run_dir.is_symlink() and cell_name(row, cfg) not in state["reused"]
-            return not foreign and _finished(run_dir, cfg)
+            name = cell_name(row, cfg)
+            foreign = (out_dir / name).is_symlink() and name not in state["reused"]
+            return not foreign and _finished(out_dir / name, cfg)
 
         # the count starts at what is already done, not at what the pool has passed over
         todo = [(row, cfg) for row, cfg in cells if not kept(row, cfg)]

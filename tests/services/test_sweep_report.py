@@ -187,11 +187,12 @@ def test_a_task_where_every_method_violates_alike_is_a_tie(tmp_path):
                     "envs: [Walker2d]\nseeds: [0, 1]\nsteps: 400\n")
     sweep, out = load_sweep(spec), tmp_path / "sweep"
     for algo, ret in (("pebble", 10), ("safe-rlhf", 12), ("parl", 9), ("cb-rlhf", 15)):
-        for seed in (0, 1):
-            _write_run(out, "Walker2d", algo, seed, ret + seed, 1.0 - 0.01 * seed, 1.0)
+        for seed in (0, 1):  # PARL 0.02 below the others: within the tie
+            viol = 1.0 - 0.01 * seed - (0.02 if algo == "parl" else 0.0)
+            _write_run(out, "Walker2d", algo, seed, ret + seed, viol, 1.0)
     doc = tmp_path / "report.md"
     text, checks = build_report(sweep, out, "tie.yaml", doc, 0.0, "abc", reps=REPS)
-    # every violation rate is 0.99-1.00: the claim holds, but only as a tie
+    # every violation rate is 0.97-1.00: the claim holds, but only as a tie
     assert checks["held"] == 1 and checks["ties"] == 1 and checks["held_without_ties"] == 0
     assert "| Walker2d | tie |" in text
     assert "without the 1 tied, in 0 of 1" in text
