@@ -167,7 +167,8 @@ def wall_time_line(sweep: Sweep, out: Path, seconds: float) -> str:
                for seed in by_seed)
     steps = sum(h[-1]["env_steps"] for path in own if (h := run_history(path)))
     return (f"- wall time of the sweep: {seconds / 3600:.2f} h over all its sessions "
-            f"({sweep.concurrency} runs at a time), in which it finished {done} runs of its "
+            f"({sweep.concurrency} runs at a time; a session cut off without its end counts "
+            f"to the last start or end of a run in it), in which it finished {done} runs of its "
             f"own: {done / (seconds / 3600):.1f} runs per hour, {steps / seconds:.0f} env "
             "steps/s of training for the whole machine;")
 

@@ -390,30 +390,42 @@ def sweep_commits(out_dir: Path) -> list[str]:
 
 def sweep_wall_seconds(out_dir: Path) -> float:
     """The sweep's wall time over all its sessions: each start to its end, less the pauses.
-    A session cut off without an end (a reboot, a killed process) ends at its last write of
-    a run's metrics."""
+    A session cut off without an end (a reboot, a killed process) ends at the last start or
+    end of a run that its runs' own sessions.log record in its span: the work after that,
+    which the cut-off lost, is not counted. Times come from the logs' text, never from file
+    times, which a fresh clone resets."""
     path = out_dir / SESSIONS
     if not path.is_file():
         return 0.0
     # a reused run (a link, `reuse:`) was timed where it ran, not in the sweep's sessions
-    metrics = [m.stat().st_mtime for m in out_dir.glob("*/metrics.jsonl")
-               if not m.parent.is_symlink()]
+    run_events = [t for log in out_dir.glob(f"*/{SESSIONS}") if not log.parent.is_symlink()
+                  for _, t in _session_events(log)]
+
+    def last_event(begun: float, until: float) -> float:
+        return max([t for t in run_events if begun <= t <= until], default=begun)
+
     total, begun = 0.0, None
-    for line in path.read_text().splitlines():
-        parts = line.split()
-        if len(parts) < 3:
-            continue
-        event, t = parts[0], float(parts[2])
+    for event, t in _session_events(path):
         if event in ("start", "resume"):
             if begun is not None:  # the previous session never said it ended
-                total += max(0.0, max([m for m in metrics if begun <= m <= t], default=begun) - begun)
+                total += last_event(begun, t) - begun
             begun = t
         elif event in ("end", "pause") and begun is not None:
             total += t - begun
             begun = None
     if begun is not None:
-        total += max(0.0, max([m for m in metrics if m >= begun], default=begun) - begun)
+        total += last_event(begun, float("inf")) - begun
     return total
+
+
+def _session_events(path: Path) -> list[tuple[str, float]]:
+    """The (event, epoch seconds) pairs of a sessions.log."""
+    events = []
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 3:
+            events.append((parts[0], float(parts[2])))
+    return events
 
 
 def final_evaluations(sweep: Sweep, out_dir: Path) -> dict[tuple[str, str], dict[int, dict]]:

@@ -25,15 +25,21 @@ REPS = 500  # bootstrap resamples: the checks here read the statistics, not thei
 def test_wall_time_counts_every_session_and_skips_pauses(tmp_path):
     run = tmp_path / "Swimmer-cb-rlhf-s0"
     run.mkdir()
-    (run / "metrics.jsonl").write_text("{}\n")
-    os.utime(run / "metrics.jsonl", (1_250, 1_250))
+    (run / "sessions.log").write_text("start 2026-01-01T00:00:10Z 1010\n"
+                                      "end 2026-01-01T00:04:10Z 1250\n"
+                                      "start 2026-01-01T00:10:10Z 2010\n")
+    os.utime(run / "sessions.log", (9_000, 9_000))  # a fresh clone's file time: never read
     (tmp_path / "sessions.log").write_text(
-        "start 2026-01-01T00:00:00Z 1000\n"      # cut off: ends at the last metrics write (1250)
+        "start 2026-01-01T00:00:00Z 1000\n"      # cut off: ends at its last run event (1250)
         "start 2026-01-01T00:10:00Z 2000\n"
         "pause 2026-01-01T00:11:00Z 2060\n"
         "resume 2026-01-01T00:20:00Z 2600\n"
-        "end 2026-01-01T00:21:00Z 2640\n")
+        "end 2026-01-01T00:21:00Z 2640\n"
+        "start 2026-01-01T01:00:00Z 4000\n")     # cut off before any run event: counts 0
     assert sweep_wall_seconds(tmp_path) == pytest.approx(250 + 60 + 40)
+    (run / "sessions.log").write_text((run / "sessions.log").read_text()
+                                      + "start 2026-01-01T01:05:00Z 4300\n")
+    assert sweep_wall_seconds(tmp_path) == pytest.approx(250 + 60 + 40 + 300)
     assert sweep_wall_seconds(tmp_path / "nowhere") == 0.0
 
 
