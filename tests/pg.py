@@ -24,10 +24,20 @@ def _bin_dir() -> Path | None:
     return Path(initdb).parent if initdb else None
 
 
+_handed_out: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port free now, and never one this process handed out before: the kernel
+    may give a just-closed port again, and Ray refuses a node whose flags name one port
+    twice ("... is trying to use a port number ... used by other components")."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _handed_out:
+            _handed_out.add(port)
+            return port
 
 
 class PostgresServer:
